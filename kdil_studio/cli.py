@@ -1,0 +1,92 @@
+"""The ``kdil-studio`` command line: parse, call the library, print.
+
+Heavy modules are imported inside each command so that ``--help`` stays fast. Every
+:class:`~kdil_studio.errors.KdilError` is printed as ``error: <message>`` and exits 2.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import typer
+
+from kdil_studio.errors import KdilError
+
+app = typer.Typer(no_args_is_help=True, add_completion=False, help=__doc__.splitlines()[0])
+template_app = typer.Typer(no_args_is_help=True, help="Inspect knowledge template files.")
+bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks that print tables and write JSON.")
+app.add_typer(template_app, name="template")
+app.add_typer(bench_app, name="bench")
+
+
+def _write_json(path: Path | None, obj: object) -> None:
+    if path is not None:
+        from kdil_studio.io import atomic_write_json
+
+        atomic_write_json(path, obj)
+        typer.echo(f"wrote {path}")
+
+
+@template_app.command("validate")
+def template_validate(file: Path) -> None:
+    """Check a template file; exit 2 with the first wrong field."""
+    from kdil_studio.template.model import KnowledgeTemplate
+
+    template = KnowledgeTemplate.load(file)
+    typer.echo(f"ok: {file} ({template.category}, {len(template.keypoints)} keypoints, {template.backend.name})")
+
+
+@template_app.command("show")
+def template_show(file: Path) -> None:
+    """Print a template's keypoints, backend and provenance."""
+    from kdil_studio.template.model import KnowledgeTemplate, describe
+
+    typer.echo(describe(KnowledgeTemplate.load(file)))
+
+
+@app.command("demo")
+def demo(seed: int = typer.Option(0, help="Seed of the generated scenes.")) -> None:
+    """End-to-end matching on generated scenes: build a template, match it, print errors."""
+    from kdil_studio.demo import run_demo
+
+    run_demo(seed=seed, echo=typer.echo)
+
+
+@bench_app.command("matching-speed")
+def bench_matching_speed(
+    json_path: Path = typer.Option(None, "--json", help="Write the results here as JSON."),
+    quick: bool = typer.Option(False, help="A small grid for CI."),
+    repeats: int = typer.Option(7, help="Timed repeats per case (median reported)."),
+) -> None:
+    """Median ms and error (mm) of top1 / coarse / fine vs open3d's RANSAC."""
+    from kdil_studio.bench.matching_speed import format_table, run
+
+    result = run(quick=quick, repeats=repeats)
+    typer.echo(format_table(result))
+    _write_json(json_path, result)
+
+
+def main() -> None:
+    """Console entry point: run the app, turning KdilError into a one-line error."""
+    try:
+        app(standalone_mode=False)
+    except KdilError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        sys.exit(2)
+    except typer.Abort:
+        typer.echo("aborted", err=True)
+        sys.exit(130)
+    except typer.Exit as exc:
+        sys.exit(exc.exit_code)
+    except Exception as exc:  # click's usage errors arrive here in non-standalone mode
+        import click
+
+        if isinstance(exc, click.ClickException):
+            exc.show()
+            sys.exit(exc.exit_code)
+        raise
+
+
+if __name__ == "__main__":
+    main()

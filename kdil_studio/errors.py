@@ -1,0 +1,28 @@
+"""The error family of kdil-studio.
+
+Every error a user can cause (bad input, a wrong file, a missing weight) is a
+:class:`KdilError` with a one-line message that says what to do; the CLI prints
+``error: <message>`` and exits with status 2. Anything else is a bug.
+"""
+
+from __future__ import annotations
+
+
+class KdilError(Exception):
+    """Base class: a user-facing error with a one-line, actionable message."""
+
+
+class InputError(KdilError):
+    """An argument or array has the wrong value, shape or dtype."""
+
+
+class FormatError(KdilError):
+    """A file (template, session, dataset) is malformed; the message names the field."""
+
+
+class BackendMismatchError(KdilError):
+    """A template was made with a different feature backend than the cloud it meets."""
+
+
+class NotFoundError(KdilError):
+    """A file, dataset, episode, instance or weight that was asked for does not exist."""
