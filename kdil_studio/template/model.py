@@ -1,0 +1,509 @@
+"""The knowledge template (paper, "Category-Level Knowledge Template") and its file format.
+
+A template is K semantic keypoints ``{(f_k, p_k)}`` of one object category, the
+feature backend that produced the features, and where the keypoints came from.
+
+File format (one JSON object, ``schema_version`` 1)::
+
+    {"schema_version": 1, "name": "mug-v1", "category": "mug",
+     "backend": {"name": "dense", "dim": 384, "weights_hash": "sha256:..."},
+     "keypoints": [{"name": "kp00", "position": [x, y, z], "feature": [f_1, ..., f_D],
+                    "pixel": [u, v] | null, "camera": 0 | null}, ...],
+     "provenance": {"session": "demo" | null, "episode": 3 | null, "frame": 0 | null,
+                    "created": "2025-01-01T12:00:00+00:00"}}
+
+Numbers are written with 9 significant digits, which round-trips float32 exactly.
+Unknown fields are rejected, so a typo in a hand-edited file is reported, not ignored.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from kdil_studio.errors import BackendMismatchError, FormatError, InputError, NotFoundError
+from kdil_studio.geometry.cloud import SemanticCloud
+from kdil_studio.io import atomic_write_json
+
+SCHEMA_VERSION = 1
+"""The template file version this code writes and reads."""
+MIN_KEYPOINTS = 3
+"""Fewest keypoints: coarse matching fits a similarity transform, which needs 3."""
+MAX_KEYPOINTS = 64
+"""Most keypoints; the paper uses 3-20, the policy input grows as 3 K."""
+
+
+@dataclass(frozen=True)
+class FeatureBackend:
+    """The feature extractor a template's features come from; matching requires the same one."""
+
+    name: str
+    """Registry name of the extractor, e.g. ``"dense"`` or ``"dinov2-vits14"``."""
+    dim: int
+    """Feature dimension D."""
+    weights_hash: str
+    """Hash of the extractor's weights, e.g. ``"sha256:<hex>"``."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise InputError("backend name must be a non-empty string")
+        if isinstance(self.dim, bool) or not isinstance(self.dim, int) or self.dim < 1:
+            raise InputError(f"backend dim must be a positive integer, got {self.dim!r}")
+        if not isinstance(self.weights_hash, str):
+            raise InputError("backend weights_hash must be a string")
+
+
+@dataclass(frozen=True)
+class Keypoint:
+    """One semantic keypoint (f_k, p_k) and the pixel it was picked from.
+
+    The arrays are stored as read-only float32 copies. Two keypoints are equal when
+    all fields are equal (arrays compared element-wise).
+    """
+
+    name: str
+    """Unique name within the template, e.g. ``"rim_front"``."""
+    position: np.ndarray
+    """(3,) float32 position in the robot base frame, metres."""
+    feature: np.ndarray
+    """(D,) float32 semantic feature."""
+    pixel: tuple[int, int] | None = None
+    """Source pixel (u = column, v = row), or None if the point had no pixel."""
+    camera: int | None = None
+    """Index of the source camera, or None if the point had no camera."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise InputError("keypoint name must be a non-empty string")
+        position = np.array(self.position, dtype=np.float32)
+        feature = np.array(self.feature, dtype=np.float32)
+        if position.shape != (3,):
+            raise InputError(f"keypoint {self.name}: position must have shape (3,), got {position.shape}")
+        if feature.ndim != 1 or feature.size == 0:
+            raise InputError(f"keypoint {self.name}: feature must have shape (D,), got {feature.shape}")
+        if not (np.isfinite(position).all() and np.isfinite(feature).all()):
+            raise InputError(f"keypoint {self.name}: position and feature must be finite")
+        if (self.pixel is None) != (self.camera is None):
+            raise InputError(f"keypoint {self.name}: pixel and camera must both be set or both be None")
+        position.flags.writeable = False
+        feature.flags.writeable = False
+        object.__setattr__(self, "position", position)
+        object.__setattr__(self, "feature", feature)
+        if self.pixel is not None:
+            object.__setattr__(self, "pixel", (int(self.pixel[0]), int(self.pixel[1])))
+            object.__setattr__(self, "camera", int(self.camera))
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Keypoint):
+            return NotImplemented
+        return (
+            self.name == other.name
+            and np.array_equal(self.position, other.position)
+            and np.array_equal(self.feature, other.feature)
+            and self.pixel == other.pixel
+            and self.camera == other.camera
+        )
+
+
+@dataclass(frozen=True)
+class Provenance:
+    """Where a template came from."""
+
+    session: str | None
+    """Studio session name, or None."""
+    episode: int | None
+    """Episode index in the session's dataset, or None."""
+    frame: int | None
+    """Frame index within the episode, or None."""
+    created: str
+    """Creation time, ISO 8601 in UTC, e.g. ``"2025-01-01T12:00:00+00:00"``."""
+
+    def __post_init__(self) -> None:
+        problem = _utc_problem(self.created)
+        if problem is not None:
+            raise InputError(f"provenance created: {problem}")
+
+    @staticmethod
+    def now(session: str | None = None, episode: int | None = None, frame: int | None = None) -> Provenance:
+        """A provenance stamped with the current UTC time (whole seconds)."""
+        created = datetime.now(timezone.utc).isoformat(timespec="seconds")
+        return Provenance(session=session, episode=episode, frame=frame, created=created)
+
+
+@dataclass(frozen=True)
+class KnowledgeTemplate:
+    """A category-level knowledge template: K named keypoints with features from one backend.
+
+    Invariants (checked on construction, :class:`InputError` otherwise): non-empty name
+    and category, ``MIN_KEYPOINTS <= K <= MAX_KEYPOINTS``, unique keypoint names, every
+    feature of length ``backend.dim``.
+    """
+
+    name: str
+    """Template name, e.g. ``"mug-v1"``."""
+    category: str
+    """Object category, e.g. ``"mug"``."""
+    backend: FeatureBackend
+    """Feature backend of every keypoint feature."""
+    keypoints: tuple[Keypoint, ...]
+    """The K keypoints, in order; the order is the policy's input order."""
+    provenance: Provenance
+    """Where the template came from."""
+    schema_version: int = SCHEMA_VERSION
+    """File format version."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "keypoints", tuple(self.keypoints))
+        problem = _invariant_problem(self.name, self.category, self.backend, self.keypoints)
+        if problem is not None:
+            raise InputError(problem)
+        if self.schema_version != SCHEMA_VERSION:
+            raise InputError(f"schema_version {self.schema_version} is not supported (expected {SCHEMA_VERSION})")
+
+    @property
+    def positions(self) -> np.ndarray:
+        """(K, 3) float32 keypoint positions in the robot base frame, metres."""
+        return np.stack([kp.position for kp in self.keypoints])
+
+    @property
+    def features(self) -> np.ndarray:
+        """(K, D) float32 keypoint features."""
+        return np.stack([kp.feature for kp in self.keypoints])
+
+    @property
+    def names(self) -> list[str]:
+        """The K keypoint names, in order."""
+        return [kp.name for kp in self.keypoints]
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON-ready dict of the file format (see the module docstring)."""
+        return {
+            "schema_version": self.schema_version,
+            "name": self.name,
+            "category": self.category,
+            "backend": {
+                "name": self.backend.name,
+                "dim": self.backend.dim,
+                "weights_hash": self.backend.weights_hash,
+            },
+            "keypoints": [
+                {
+                    "name": kp.name,
+                    "position": _floats(kp.position),
+                    "feature": _floats(kp.feature),
+                    "pixel": None if kp.pixel is None else list(kp.pixel),
+                    "camera": kp.camera,
+                }
+                for kp in self.keypoints
+            ],
+            "provenance": {
+                "session": self.provenance.session,
+                "episode": self.provenance.episode,
+                "frame": self.provenance.frame,
+                "created": self.provenance.created,
+            },
+        }
+
+    @staticmethod
+    def from_dict(d: object) -> KnowledgeTemplate:
+        """Parse and validate a template dict.
+
+        Raises:
+            FormatError: a field is missing, unknown, of the wrong type or value; the
+                message starts with the field's path, e.g. ``keypoints[3].feature``.
+        """
+        root = _Object(d, "template")
+        version = root.integer("schema_version")
+        if version != SCHEMA_VERSION:
+            raise FormatError(
+                f"schema_version: {version} is not supported (this kdil-studio reads {SCHEMA_VERSION}); "
+                "upgrade kdil-studio or re-create the template"
+            )
+        backend_obj = root.object("backend")
+        dim = backend_obj.integer("dim", minimum=1)
+        backend = FeatureBackend(
+            name=backend_obj.text("name"), dim=dim, weights_hash=backend_obj.text("weights_hash", allow_empty=True)
+        )
+        backend_obj.no_extra({"name", "dim", "weights_hash"})
+        raw_keypoints = root.get("keypoints")
+        if not isinstance(raw_keypoints, list):
+            raise FormatError(f"keypoints: expected a list, got {_kind(raw_keypoints)}")
+        keypoints = tuple(_parse_keypoint(raw, f"keypoints[{i}]", dim) for i, raw in enumerate(raw_keypoints))
+        prov_obj = root.object("provenance")
+        provenance = Provenance(
+            session=prov_obj.text("session", nullable=True),
+            episode=prov_obj.integer("episode", minimum=0, nullable=True),
+            frame=prov_obj.integer("frame", minimum=0, nullable=True),
+            created=prov_obj.timestamp("created"),
+        )
+        prov_obj.no_extra({"session", "episode", "frame", "created"})
+        name, category = root.text("name"), root.text("category")
+        root.no_extra({"schema_version", "name", "category", "backend", "keypoints", "provenance"})
+        problem = _invariant_problem(name, category, backend, keypoints)
+        if problem is not None:
+            raise FormatError(problem)
+        return KnowledgeTemplate(
+            name=name, category=category, backend=backend, keypoints=keypoints, provenance=provenance
+        )
+
+    def save(self, path: str | Path) -> None:
+        """Write the template to ``path`` as JSON, atomically (parent folders are created)."""
+        atomic_write_json(path, self.to_dict())
+
+    @staticmethod
+    def load(path: str | Path) -> KnowledgeTemplate:
+        """Read and validate a template file.
+
+        Raises:
+            NotFoundError: ``path`` does not exist.
+            FormatError: the file is not JSON or not a valid template; the message names
+                the file and the line/column or field.
+        """
+        path = Path(path)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            raise NotFoundError(f"template file {path} does not exist") from None
+        except UnicodeDecodeError:
+            raise FormatError(f"{path}: not a UTF-8 text file; a template is a JSON file") from None
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise FormatError(f"{path}: not valid JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
+        try:
+            return KnowledgeTemplate.from_dict(d)
+        except FormatError as e:
+            raise FormatError(f"{path}: {e}") from None
+
+
+def template_from_cloud(
+    cloud: SemanticCloud,
+    indices: Sequence[int],
+    *,
+    name: str,
+    category: str,
+    backend: FeatureBackend,
+    provenance: Provenance,
+    names: Sequence[str] | None = None,
+) -> KnowledgeTemplate:
+    """A template whose keypoints are the cloud points at ``indices``.
+
+    Args:
+        cloud: a cloud with features of dimension ``backend.dim``.
+        indices: K distinct point indices, in keypoint order.
+        name, category, backend, provenance: the template's fields.
+        names: K keypoint names; default ``kp00, kp01, ...``.
+
+    Raises:
+        InputError: the cloud has no features, an index is out of range or repeated,
+            ``names`` has the wrong length, or K is outside [3, 64].
+        BackendMismatchError: the cloud's feature dimension is not ``backend.dim``.
+    """
+    if cloud.features is None:
+        raise InputError("the cloud has no features; lift it with a feature backend before making a template")
+    if cloud.features.shape[1] != backend.dim:
+        raise BackendMismatchError(
+            f"cloud features have dimension {cloud.features.shape[1]} but backend {backend.name} has {backend.dim}; "
+            "lift the cloud with the template's backend"
+        )
+    idx = np.asarray(indices)
+    if idx.ndim != 1 or (idx.size and not np.issubdtype(idx.dtype, np.integer)):
+        raise InputError(f"indices must be a 1-D sequence of integers, got shape {idx.shape} dtype {idx.dtype}")
+    if idx.size and (idx.min() < 0 or idx.max() >= len(cloud)):
+        raise InputError(f"indices must lie in [0, {len(cloud)}), got {idx.min()}..{idx.max()}")
+    if np.unique(idx).size != idx.size:
+        raise InputError("indices contain repeats; pick each point once")
+    if names is None:
+        names = [f"kp{i:02d}" for i in range(idx.size)]
+    elif len(names) != idx.size:
+        raise InputError(f"got {len(names)} names for {idx.size} indices")
+    keypoints = []
+    for kp_name, i in zip(names, idx.tolist()):
+        u, v = (int(c) for c in cloud.pixels[i])
+        camera = int(cloud.camera_index[i])
+        has_pixel = u >= 0 and v >= 0 and camera >= 0
+        keypoints.append(
+            Keypoint(
+                name=kp_name,
+                position=cloud.points[i],
+                feature=cloud.features[i],
+                pixel=(u, v) if has_pixel else None,
+                camera=camera if has_pixel else None,
+            )
+        )
+    return KnowledgeTemplate(
+        name=name, category=category, backend=backend, keypoints=tuple(keypoints), provenance=provenance
+    )
+
+
+def describe(template: KnowledgeTemplate) -> str:
+    """A human multi-line summary (``kdil-studio template show``); positions in mm."""
+    p = template.provenance
+    lines = [
+        f"template {template.name}  category {template.category}  schema v{template.schema_version}",
+        f"backend  {template.backend.name}  dim {template.backend.dim}  weights {template.backend.weights_hash or '-'}",
+        f"source   session {_or_dash(p.session)}  episode {_or_dash(p.episode)}  frame {_or_dash(p.frame)}"
+        f"  created {p.created}",
+        f"{len(template.keypoints)} keypoints (position in mm, robot base frame):",
+    ]
+    width = max(len(n) for n in template.names)
+    for kp in template.keypoints:
+        x, y, z = (1000.0 * kp.position).tolist()
+        source = "-" if kp.pixel is None else f"camera {kp.camera} pixel ({kp.pixel[0]}, {kp.pixel[1]})"
+        norm = float(np.linalg.norm(kp.feature))
+        lines.append(f"  {kp.name:<{width}}  ({x:8.1f}, {y:8.1f}, {z:8.1f})  |f| {norm:6.3f}  {source}")
+    return "\n".join(lines)
+
+
+def _or_dash(value: object) -> str:
+    return "-" if value is None else str(value)
+
+
+def _floats(a: np.ndarray) -> list[float]:
+    """float32 values as Python floats with 9 significant digits (an exact float32 round trip)."""
+    return [float(f"{v:.9g}") for v in a.tolist()]
+
+
+def _invariant_problem(
+    name: str, category: str, backend: FeatureBackend, keypoints: tuple[Keypoint, ...]
+) -> str | None:
+    """The first broken template invariant as ``"<path>: <message>"``, or None."""
+    if not isinstance(name, str) or not name:
+        return "name: must be a non-empty string"
+    if not isinstance(category, str) or not category:
+        return "category: must be a non-empty string"
+    if not MIN_KEYPOINTS <= len(keypoints) <= MAX_KEYPOINTS:
+        return (
+            f"keypoints: expected {MIN_KEYPOINTS} to {MAX_KEYPOINTS} keypoints, got {len(keypoints)} "
+            f"(matching needs at least {MIN_KEYPOINTS})"
+        )
+    seen: dict[str, int] = {}
+    for i, kp in enumerate(keypoints):
+        if kp.name in seen:
+            return f"keypoints[{i}].name: {kp.name!r} is already used by keypoints[{seen[kp.name]}]"
+        seen[kp.name] = i
+        if kp.feature.shape[0] != backend.dim:
+            return f"keypoints[{i}].feature: expected {backend.dim} numbers, got {kp.feature.shape[0]}"
+    return None
+
+
+def _parse_keypoint(raw: object, path: str, dim: int) -> Keypoint:
+    obj = _Object(raw, path)
+    name = obj.text("name")
+    position = obj.numbers("position", 3)
+    feature = obj.numbers("feature", dim)
+    pixel_raw = obj.get("pixel")
+    if pixel_raw is not None and not (
+        isinstance(pixel_raw, list)
+        and len(pixel_raw) == 2
+        and all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in pixel_raw)
+    ):
+        raise FormatError(f"{path}.pixel: expected [u, v] with non-negative integers or null, got {pixel_raw!r}")
+    camera = obj.integer("camera", minimum=0, nullable=True)
+    if (pixel_raw is None) != (camera is None):
+        raise FormatError(f"{path}: pixel and camera must both be set or both be null")
+    obj.no_extra({"name", "position", "feature", "pixel", "camera"})
+    pixel = None if pixel_raw is None else (pixel_raw[0], pixel_raw[1])
+    return Keypoint(name=name, position=position, feature=feature, pixel=pixel, camera=camera)
+
+
+def _utc_problem(text: object) -> str | None:
+    """Why ``text`` is not an ISO 8601 UTC time, or None if it is one."""
+    if not isinstance(text, str):
+        return f"expected an ISO 8601 time string, got {text!r}"
+    try:
+        offset = datetime.fromisoformat(text).utcoffset()
+    except ValueError:
+        return f"{text!r} is not an ISO 8601 time"
+    if offset is None or offset.total_seconds() != 0:
+        return f"{text!r} must be in UTC (end with +00:00 or Z)"
+    return None
+
+
+def _kind(value: object) -> str:
+    """The JSON type name of ``value``, for messages."""
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "a boolean"
+    if isinstance(value, (int, float)):
+        return "a number"
+    if isinstance(value, str):
+        return "a string"
+    if isinstance(value, list):
+        return "a list"
+    return "an object"
+
+
+class _Object:
+    """A JSON object being validated; every accessor raises FormatError naming the field's path."""
+
+    def __init__(self, value: object, path: str) -> None:
+        if not isinstance(value, dict):
+            raise FormatError(f"{path}: expected an object, got {_kind(value)}")
+        self._d = value
+        self._path = path
+
+    def path(self, key: str) -> str:
+        return key if self._path == "template" else f"{self._path}.{key}"
+
+    def get(self, key: str) -> Any:
+        if key not in self._d:
+            raise FormatError(f"{self.path(key)}: missing")
+        return self._d[key]
+
+    def object(self, key: str) -> _Object:
+        return _Object(self.get(key), self.path(key))
+
+    def text(self, key: str, *, nullable: bool = False, allow_empty: bool = False) -> Any:
+        value = self.get(key)
+        if value is None and nullable:
+            return None
+        if not isinstance(value, str):
+            raise FormatError(f"{self.path(key)}: expected a string, got {_kind(value)}")
+        if not value and not allow_empty:
+            raise FormatError(f"{self.path(key)}: must not be empty")
+        return value
+
+    def integer(self, key: str, *, minimum: int | None = None, nullable: bool = False) -> Any:
+        value = self.get(key)
+        if value is None and nullable:
+            return None
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise FormatError(f"{self.path(key)}: expected an integer, got {_kind(value)}")
+        if minimum is not None and value < minimum:
+            raise FormatError(f"{self.path(key)}: must be >= {minimum}, got {value}")
+        return value
+
+    def timestamp(self, key: str) -> str:
+        value = self.text(key)
+        problem = _utc_problem(value)
+        if problem is not None:
+            raise FormatError(f"{self.path(key)}: {problem}")
+        return value
+
+    def numbers(self, key: str, count: int) -> np.ndarray:
+        value = self.get(key)
+        if not isinstance(value, list):
+            raise FormatError(f"{self.path(key)}: expected a list of {count} numbers, got {_kind(value)}")
+        if len(value) != count:
+            raise FormatError(f"{self.path(key)}: expected {count} numbers, got {len(value)}")
+        for i, v in enumerate(value):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise FormatError(f"{self.path(key)}[{i}]: expected a finite number, got {v!r}")
+        array = np.array(value, dtype=np.float32)
+        if not np.isfinite(array).all():
+            raise FormatError(f"{self.path(key)}: a value overflows float32")
+        return array
+
+    def no_extra(self, allowed: set[str]) -> None:
+        extra = sorted(set(self._d) - allowed)
+        if extra:
+            raise FormatError(f"{self.path(extra[0])}: unknown field (expected one of {', '.join(sorted(allowed))})")
