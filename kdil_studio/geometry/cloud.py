@@ -1,0 +1,249 @@
+"""The semantic point cloud: lifting RGB-D (+ features) into the robot base frame.
+
+A :class:`SemanticCloud` is the one currency between lifting, sampling, matching
+and the UI. Fields are parallel arrays over N points.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from kdil_studio.errors import InputError
+from kdil_studio.geometry.camera import Camera
+
+
+@dataclass(frozen=True)
+class Box:
+    """An axis-aligned box in the robot base frame (the workspace)."""
+
+    lower: np.ndarray
+    """(3,) float32 minimum corner, metres."""
+    upper: np.ndarray
+    """(3,) float32 maximum corner, metres."""
+
+    def contains(self, points: np.ndarray) -> np.ndarray:
+        """(N,) bool: which of the (N, 3) points lie inside (borders included)."""
+        return np.all((points >= self.lower) & (points <= self.upper), axis=1)
+
+
+@dataclass(frozen=True)
+class SemanticCloud:
+    """N points with color, optional semantic feature and the pixel each came from."""
+
+    points: np.ndarray
+    """(N, 3) float32 positions in the robot base frame, metres."""
+    colors: np.ndarray
+    """(N, 3) uint8 RGB."""
+    features: np.ndarray | None
+    """(N, D) float32 semantic features, or None for a geometry-only cloud."""
+    pixels: np.ndarray
+    """(N, 2) int32 source pixel (u = column, v = row); -1 where a point has no pixel."""
+    camera_index: np.ndarray
+    """(N,) int16 index of the source camera; -1 where a point has no camera."""
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+    def select(self, index: np.ndarray) -> SemanticCloud:
+        """The sub-cloud at ``index`` (a boolean mask (N,) or integer indices)."""
+        return SemanticCloud(
+            points=self.points[index],
+            colors=self.colors[index],
+            features=None if self.features is None else self.features[index],
+            pixels=self.pixels[index],
+            camera_index=self.camera_index[index],
+        )
+
+
+def empty_cloud(dim: int | None) -> SemanticCloud:
+    """A cloud with no points; ``dim`` is the feature dimension D, or None for no features."""
+    return SemanticCloud(
+        points=np.zeros((0, 3), dtype=np.float32),
+        colors=np.zeros((0, 3), dtype=np.uint8),
+        features=None if dim is None else np.zeros((0, dim), dtype=np.float32),
+        pixels=np.zeros((0, 2), dtype=np.int32),
+        camera_index=np.zeros((0,), dtype=np.int16),
+    )
+
+
+def sample_feature_map(fmap: np.ndarray, pixels: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
+    """Bilinearly sample a feature map that covers the image uniformly, at given pixels only.
+
+    A pixel centre (u, v) maps to feature-map coordinates
+    ``x_f = (u + 0.5) * w / W - 0.5`` and ``y_f = (v + 0.5) * h / H - 0.5``, clamped to
+    ``[0, w - 1]`` and ``[0, h - 1]`` (feature cells have their centres at integers, like
+    pixels). A full-resolution map (h, w) = (H, W) with integer pixels is gathered exactly.
+
+    Args:
+        fmap: (h, w, D) float32 or float16 feature map (channels last).
+        pixels: (N, 2) pixel coordinates (u = column, v = row) in the image.
+        image_size: (W, H) of the image the pixels index, pixels.
+
+    Returns:
+        (N, D) float32 features. Memory is O(N * D); no (H, W, D) map is built.
+    """
+    fmap = np.asarray(fmap)
+    pixels = np.asarray(pixels)
+    if fmap.ndim != 3 or fmap.dtype not in (np.float32, np.float16):
+        raise InputError(f"feature map must be (h, w, D) float32 or float16, got {fmap.shape} {fmap.dtype}")
+    if pixels.ndim != 2 or pixels.shape[1] != 2:
+        raise InputError(f"pixels must have shape (N, 2), got {pixels.shape}")
+    h, w, dim = fmap.shape
+    width, height = image_size
+    if (h, w) == (height, width) and np.issubdtype(pixels.dtype, np.integer):
+        return fmap[pixels[:, 1], pixels[:, 0]].astype(np.float32)
+    xf = np.clip((pixels[:, 0].astype(np.float32) + 0.5) * (w / width) - 0.5, 0, w - 1)
+    yf = np.clip((pixels[:, 1].astype(np.float32) + 0.5) * (h / height) - 0.5, 0, h - 1)
+    x0 = np.floor(xf).astype(np.intp)
+    y0 = np.floor(yf).astype(np.intp)
+    x1 = np.minimum(x0 + 1, w - 1)
+    y1 = np.minimum(y0 + 1, h - 1)
+    ax = (xf - x0).astype(np.float32)[:, None]
+    ay = (yf - y0).astype(np.float32)[:, None]
+    corners = [
+        (y0 * w + x0, (1 - ax) * (1 - ay)),
+        (y0 * w + x1, ax * (1 - ay)),
+        (y1 * w + x0, (1 - ax) * ay),
+        (y1 * w + x1, ax * ay),
+    ]
+    # Gather rows of the flattened map corner by corner (np.take without out= is the fast
+    # path); no (H, W, D) map is built. A float16 map with fewer cells than samples is
+    # widened once (smaller than the output); otherwise each gathered corner is widened.
+    flat = fmap.reshape(h * w, dim)
+    if flat.dtype != np.float32 and h * w <= len(pixels):
+        flat = flat.astype(np.float32)
+    out = np.empty((len(pixels), dim), dtype=np.float32)
+    for k, (index, weight) in enumerate(corners):
+        gathered = np.take(flat, index, axis=0)
+        if k == 0:
+            np.multiply(gathered, weight, out=out)
+        else:
+            out += np.multiply(gathered, weight, out=gathered if gathered.dtype == np.float32 else None)
+    return out
+
+
+def lift(
+    rgb: np.ndarray,
+    depth: np.ndarray,
+    camera: Camera,
+    features: np.ndarray | None = None,
+    mask: np.ndarray | None = None,
+    workspace: Box | None = None,
+    camera_index: int = 0,
+) -> SemanticCloud:
+    """Lift one RGB-D frame (+ a feature map) into a cloud in the robot base frame.
+
+    A pixel becomes a point when its depth is valid (see :meth:`Camera.depth_metres`),
+    ``mask`` is True there, and the point lies inside ``workspace``. Features are
+    sampled (:func:`sample_feature_map`) at the surviving pixels only.
+
+    Args:
+        rgb: (H, W, 3) uint8.
+        depth: (H, W) uint16 millimetres or float32/float64 metres.
+        camera: the camera that took the frame; (H, W) must match it.
+        features: (H, W, D) or lower-resolution (h, w, D) float32/float16 map, or None.
+        mask: (H, W) bool, or None for all pixels.
+        workspace: keep only points inside this box, or None for all.
+        camera_index: stored in :attr:`SemanticCloud.camera_index` for every point.
+
+    Returns:
+        The cloud; points in row-major pixel order, features (N, D) float32 or None.
+    """
+    z = camera.depth_metres(depth)
+    shape = (camera.height, camera.width)
+    rgb = np.asarray(rgb)
+    if rgb.shape != (*shape, 3) or rgb.dtype != np.uint8:
+        raise InputError(f"rgb must be ({shape[0]}, {shape[1]}, 3) uint8, got {rgb.shape} {rgb.dtype}")
+    valid = np.isfinite(z)
+    if mask is not None:
+        mask = np.asarray(mask)
+        if mask.shape != shape or mask.dtype != np.bool_:
+            raise InputError(f"mask must be ({shape[0]}, {shape[1]}) bool, got {mask.shape} {mask.dtype}")
+        valid &= mask
+    v, u = np.nonzero(valid)
+    pixels = np.stack([u, v], axis=1).astype(np.int32)
+    points = camera.unproject(pixels, z[v, u])
+    if workspace is not None:
+        keep = workspace.contains(points)
+        points, pixels = points[keep], pixels[keep]
+    return SemanticCloud(
+        points=points,
+        colors=rgb[pixels[:, 1], pixels[:, 0]],
+        features=None if features is None else sample_feature_map(features, pixels, (camera.width, camera.height)),
+        pixels=pixels,
+        camera_index=np.full(len(points), camera_index, dtype=np.int16),
+    )
+
+
+def fuse(clouds: Sequence[SemanticCloud]) -> SemanticCloud:
+    """Concatenate clouds (e.g. from several cameras) in the given order.
+
+    All clouds must have features of one dimension D, or all have none.
+    """
+    if len(clouds) == 0:
+        raise InputError("fuse needs at least one cloud")
+    dims = {None if c.features is None else c.features.shape[1] for c in clouds}
+    if len(dims) != 1:
+        raise InputError(f"cannot fuse clouds with different feature dimensions {sorted(dims, key=str)}")
+    return SemanticCloud(
+        points=np.concatenate([c.points for c in clouds]),
+        colors=np.concatenate([c.colors for c in clouds]),
+        features=None if dims == {None} else np.concatenate([c.features for c in clouds]),
+        pixels=np.concatenate([c.pixels for c in clouds]),
+        camera_index=np.concatenate([c.camera_index for c in clouds]),
+    )
+
+
+def crop(cloud: SemanticCloud, box: Box) -> SemanticCloud:
+    """The points of ``cloud`` inside ``box`` (borders included), order kept."""
+    return cloud.select(box.contains(cloud.points))
+
+
+def voxel_downsample(cloud: SemanticCloud, voxel_size: float) -> SemanticCloud:
+    """One point per occupied voxel of a grid aligned with the base-frame origin.
+
+    Each output point has the mean position, the mean color (rounded half up to uint8)
+    and the mean feature of its voxel; the mean feature is NOT renormalised (unit
+    features average to a shorter vector). Pixel and camera index are those of the
+    voxel's first input point. Output order is the lexicographic order of the voxel
+    indices (ix, iy, iz), so it is deterministic.
+
+    Args:
+        cloud: the input cloud.
+        voxel_size: voxel edge length, metres, > 0.
+    """
+    if not voxel_size > 0:
+        raise InputError(f"voxel_size must be > 0 metres, got {voxel_size}")
+    if len(cloud) == 0:
+        return cloud
+    keys = np.floor(cloud.points / np.float32(voxel_size)).astype(np.int64)
+    order = np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))  # stable: ties keep input order
+    sorted_keys = keys[order]
+    is_start = np.ones(len(order), dtype=bool)
+    is_start[1:] = np.any(sorted_keys[1:] != sorted_keys[:-1], axis=1)
+    inverse = np.empty(len(order), dtype=np.int64)
+    inverse[order] = np.cumsum(is_start) - 1
+    first = order[is_start]
+    counts = np.bincount(inverse)
+
+    def mean3(values: np.ndarray) -> np.ndarray:
+        return np.stack([np.bincount(inverse, weights=values[:, i]) for i in range(3)], axis=1) / counts[:, None]
+
+    features = None
+    if cloud.features is not None:
+        # torch's index_add_ (deterministic on CPU) is 5-10x faster than np.add.at or
+        # np.add.reduceat for (N, D) float32 rows.
+        sums = torch.zeros((len(first), cloud.features.shape[1]), dtype=torch.float32)
+        sums.index_add_(0, torch.from_numpy(inverse), torch.from_numpy(np.ascontiguousarray(cloud.features, np.float32)))
+        features = (sums / torch.from_numpy(counts.astype(np.float32))[:, None]).numpy()
+    return SemanticCloud(
+        points=mean3(cloud.points).astype(np.float32),
+        colors=np.clip(np.floor(mean3(cloud.colors) + 0.5), 0, 255).astype(np.uint8),
+        features=features,
+        pixels=cloud.pixels[first],
+        camera_index=cloud.camera_index[first],
+    )
