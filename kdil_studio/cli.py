@@ -17,7 +17,9 @@ app = typer.Typer(no_args_is_help=True, add_completion=False, help=__doc__.split
 template_app = typer.Typer(no_args_is_help=True, help="Inspect knowledge template files.")
 bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks that print tables and write JSON.")
 app.add_typer(template_app, name="template")
+sim_app = typer.Typer(no_args_is_help=True, help="The simulated world: tasks, instances, demonstrations.")
 app.add_typer(bench_app, name="bench")
+app.add_typer(sim_app, name="sim")
 
 
 def _write_json(path: Path | None, obj: object) -> None:
@@ -63,6 +65,77 @@ def bench_matching_speed(
     from kdil_studio.bench.matching_speed import format_table, run
 
     result = run(quick=quick, repeats=repeats)
+    typer.echo(format_table(result))
+    _write_json(json_path, result)
+
+
+@sim_app.command("list")
+def sim_list() -> None:
+    """Tasks and their seen / unseen object instances."""
+    from kdil_studio.sim.objects.registry import TASKS, list_instances
+
+    for task in TASKS:
+        split = list_instances(task)
+        typer.echo(f"{task}: seen {', '.join(split['seen'])}; unseen {', '.join(split['unseen'])}")
+
+
+@sim_app.command("generate")
+def sim_generate(
+    task: str = typer.Option(..., help="mug, tool or drawer."),
+    episodes: int = typer.Option(..., help="Number of demonstrations."),
+    instances: str = typer.Option("seen", help="seen, unseen (cycled) or one instance name."),
+    seed: int = typer.Option(0, help="Seed of the first episode (episode i uses seed + i)."),
+    out: Path = typer.Option(..., help="Dataset path (a .zarr folder)."),
+    depth_noise: bool = typer.Option(True, help="Apply the depth noise model."),
+    append: bool = typer.Option(False, help="Add to an existing dataset."),
+) -> None:
+    """Record scripted expert demonstrations with both cameras into a zarr dataset."""
+    from rich.progress import Progress
+
+    from kdil_studio.sim.generate import episode_plan, generate
+
+    plan = episode_plan(task, instances, episodes, seed)
+    with Progress() as progress:
+        bar = progress.add_task(f"{task} demonstrations", total=len(plan))
+        summary = generate(
+            task, episodes, instances, seed, out, depth_noise=depth_noise, append=append,
+            on_episode=lambda i, ep: progress.update(bar, advance=1),
+        )
+    ok = sum(row["success"] for row in summary)
+    typer.echo(f"wrote {len(summary)} episodes to {out} ({ok} successful)")
+
+
+@sim_app.command("render")
+def sim_render(
+    task: str = typer.Option(..., help="mug, tool or drawer."),
+    instance: str = typer.Option(None, help="Instance name (default: the seen one)."),
+    seed: int = typer.Option(0, help="Seed of the initial state."),
+    out: Path = typer.Option(Path("frame.png"), help="PNG to write (front | side)."),
+) -> None:
+    """Render the front and side cameras of a freshly reset world to one PNG."""
+    import cv2
+
+    from kdil_studio.errors import InputError
+    from kdil_studio.io import atomic_write_bytes
+    from kdil_studio.sim.generate import render_preview
+
+    if out.suffix.lower() != ".png":
+        raise InputError(f"--out must end in .png, got {out}")
+    ok, png = cv2.imencode(".png", render_preview(task, instance, seed)[..., ::-1])
+    atomic_write_bytes(out, png.tobytes())
+    typer.echo(f"wrote {out}")
+
+
+@bench_app.command("sim")
+def bench_sim(
+    json_path: Path = typer.Option(None, "--json", help="Write the results here as JSON."),
+    seeds: int = typer.Option(50, help="Expert seeds per instance."),
+    repeats: int = typer.Option(3, help="Rendered episodes timed (median reported)."),
+) -> None:
+    """Seconds per rendered demonstration, physics × real time, expert success."""
+    from kdil_studio.bench.sim import format_table, run
+
+    result = run(n_seeds=seeds, repeats=repeats, echo=typer.echo)
     typer.echo(format_table(result))
     _write_json(json_path, result)
 

@@ -91,7 +91,7 @@ def build_mjcf(task: Task, objects: list[ObjectInstance], cameras_xml: str = "")
   <option timestep="{TIMESTEP}" integrator="implicitfast" cone="elliptic" impratio="10"
           gravity="0 0 -9.81"/>
   <size memory="20M"/>
-  <visual><global offwidth="640" offheight="480"/><quality shadowsize="2048"/>
+  <visual><global offwidth="640" offheight="480"/>
     <headlight ambient="0.35 0.35 0.35" diffuse="0.5 0.5 0.5"/></visual>
   <default><geom friction="0.9 0.005 0.0001" solref="0.004 1"/></default>
   <asset>
@@ -100,7 +100,7 @@ def build_mjcf(task: Task, objects: list[ObjectInstance], cameras_xml: str = "")
     <material name="tablemat" texture="tabletex" texrepeat="8 8"/>
   </asset>
   <worldbody>
-    <light name="top" pos="0.5 0 1.5" dir="0 0 -1" diffuse="0.6 0.6 0.6" castshadow="true"/>
+    <light name="top" pos="0.5 0 1.5" dir="0 0 -1" diffuse="0.6 0.6 0.6" castshadow="false"/>
     <geom name="floor" type="plane" pos="0 0 -0.75" size="3 3 0.1" rgba="0.3 0.3 0.32 1"/>
     <geom name="table" type="box" pos="0.45 0 -0.02" size="0.6 0.7 0.02" material="tablemat"/>
     {cameras_xml}
