@@ -126,6 +126,20 @@ def sim_render(
     typer.echo(f"wrote {out}")
 
 
+@bench_app.command("features")
+def bench_features(
+    json_path: Path = typer.Option(None, "--json", help="Write the results here as JSON."),
+    repeats: int = typer.Option(10, help="Timed repeats (median reported)."),
+    threads: int = typer.Option(None, help="torch threads (default: torch's)."),
+) -> None:
+    """Median ms per frame: kdil-dense at 640x480 vs a ViT-S/14 (DINOv2's cost) at 448x448."""
+    from kdil_studio.bench.features_speed import format_table, run
+
+    result = run(repeats=repeats, threads=threads)
+    typer.echo(format_table(result))
+    _write_json(json_path, result)
+
+
 @bench_app.command("sim")
 def bench_sim(
     json_path: Path = typer.Option(None, "--json", help="Write the results here as JSON."),

@@ -96,7 +96,15 @@ def sample_feature_map(fmap: np.ndarray, pixels: np.ndarray, image_size: tuple[i
     width, height = image_size
     if (h, w) == (height, width) and np.issubdtype(pixels.dtype, np.integer):
         return fmap[pixels[:, 1], pixels[:, 0]].astype(np.float32)
-    xf = np.clip((pixels[:, 0].astype(np.float32) + 0.5) * (w / width) - 0.5, 0, w - 1)
+    # Separable: interpolate along x once per distinct column u, then along y per pixel,
+    # so each output row costs two gathers instead of four. Per pixel the arithmetic is
+    # the same whether or not columns are shared: row(y) = f[y, x0] (1 - a_x) + f[y, x1] a_x
+    # (float32), out = row(y0) + (row(y1) - row(y0)) a_y.
+    columns, column_of = np.unique(pixels[:, 0], return_inverse=True)
+    shared = h * len(columns) <= len(pixels)  # else (few or sub-pixel samples) x-interpolate per pixel
+    if not shared:
+        columns = pixels[:, 0]
+    xf = np.clip((columns.astype(np.float32) + 0.5) * (w / width) - 0.5, 0, w - 1)
     yf = np.clip((pixels[:, 1].astype(np.float32) + 0.5) * (h / height) - 0.5, 0, h - 1)
     x0 = np.floor(xf).astype(np.intp)
     y0 = np.floor(yf).astype(np.intp)
@@ -104,25 +112,23 @@ def sample_feature_map(fmap: np.ndarray, pixels: np.ndarray, image_size: tuple[i
     y1 = np.minimum(y0 + 1, h - 1)
     ax = (xf - x0).astype(np.float32)[:, None]
     ay = (yf - y0).astype(np.float32)[:, None]
-    corners = [
-        (y0 * w + x0, (1 - ax) * (1 - ay)),
-        (y0 * w + x1, ax * (1 - ay)),
-        (y1 * w + x0, (1 - ax) * ay),
-        (y1 * w + x1, ax * ay),
-    ]
-    # Gather rows of the flattened map corner by corner (np.take without out= is the fast
-    # path); no (H, W, D) map is built. A float16 map with fewer cells than samples is
-    # widened once (smaller than the output); otherwise each gathered corner is widened.
-    flat = fmap.reshape(h * w, dim)
-    if flat.dtype != np.float32 and h * w <= len(pixels):
-        flat = flat.astype(np.float32)
+    if shared:  # (h * U, D) float32 x-interpolated rows; at most N * D
+        rows = (fmap[:, x0] * (1 - ax) + fmap[:, x1] * ax).reshape(h * len(columns), dim)
+    # Chunks of 256 pixels (384 KiB at D = 384) keep the temporaries in cache.
     out = np.empty((len(pixels), dim), dtype=np.float32)
-    for k, (index, weight) in enumerate(corners):
-        gathered = np.take(flat, index, axis=0)
-        if k == 0:
-            np.multiply(gathered, weight, out=out)
+    chunk = 256
+    for start in range(0, len(pixels), chunk):
+        s = slice(start, start + chunk)
+        if shared:
+            top = np.take(rows, y0[s] * len(columns) + column_of[s], axis=0)
+            bottom = np.take(rows, y1[s] * len(columns) + column_of[s], axis=0)
         else:
-            out += np.multiply(gathered, weight, out=gathered if gathered.dtype == np.float32 else None)
+            a = ax[s]
+            top = fmap[y0[s], x0[s]] * (1 - a) + fmap[y0[s], x1[s]] * a
+            bottom = fmap[y1[s], x0[s]] * (1 - a) + fmap[y1[s], x1[s]] * a
+        bottom -= top
+        bottom *= ay[s]
+        np.add(top, bottom, out=out[s])
     return out
 
 

@@ -1,0 +1,237 @@
+"""Feature extractors: protocol, registry, dinov2 (tiny random model, offline), kdil-dense, similarity."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from kdil_studio.bench.features_speed import format_table
+from kdil_studio.errors import FormatError, InputError, NotFoundError
+from kdil_studio.features import dense
+from kdil_studio.features.base import IMAGENET_MEAN, IMAGENET_STD, FeatureExtractor, FeatureMap
+from kdil_studio.features.dense import DenseConfig, DenseNet, fused_for_inference, load_weights, save_weights
+from kdil_studio.features.registry import available, get_extractor
+from kdil_studio.features.similarity import colormap, similarity
+from kdil_studio.geometry.cloud import SemanticCloud, sample_feature_map
+
+H, W = 100, 130
+
+
+def image(batch: int | None = None, seed: int = 0) -> np.ndarray:
+    shape = (H, W, 3) if batch is None else (batch, H, W, 3)
+    return np.random.default_rng(seed).integers(0, 256, size=shape, dtype=np.uint8)
+
+
+def norms(features: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(features, axis=-1)
+
+
+# --------------------------------------------------------------------------- registry
+
+
+def test_registry_names_and_unknown_name() -> None:
+    assert available() == ["dinov2", "kdil-dense"]
+    with pytest.raises(InputError, match="unknown feature backend 'dino'; known: dinov2, kdil-dense") as info:
+        get_extractor("dino")
+    assert "\n" not in str(info.value)
+
+
+# --------------------------------------------------------------------------- dinov2
+
+
+@pytest.fixture(scope="module")
+def tiny_dinov2(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 2-layer, D = 32 random Dinov2Model saved like a downloaded one."""
+    from transformers import Dinov2Config, Dinov2Model
+
+    torch.manual_seed(0)
+    config = Dinov2Config(hidden_size=32, num_hidden_layers=2, num_attention_heads=2, mlp_ratio=2,
+                          image_size=28, patch_size=14)
+    model_dir = tmp_path_factory.mktemp("dinov2-tiny")
+    Dinov2Model(config).save_pretrained(model_dir)
+    return model_dir
+
+
+def test_dinov2_loads_offline_and_extracts_unit_patch_features(
+    tiny_dinov2: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    extractor = get_extractor("dinov2", weights=tiny_dinov2)
+    assert isinstance(extractor, FeatureExtractor)
+    weights_file = tiny_dinov2 / "model.safetensors"
+    expected_hash = hashlib.sha256(b"model.safetensors" + weights_file.read_bytes()).hexdigest()
+    assert extractor.backend().name == "dinov2" and extractor.backend().dim == 32
+    assert extractor.weights_hash == "sha256:" + expected_hash and extractor.stride == 14
+
+    fmap = extractor.extract(image())
+    # 130 x 100 -> resized to 126 x 98 -> 9 x 7 patches of 14.
+    assert fmap.features.shape == (7, 9, 32) and fmap.features.dtype == np.float32
+    assert fmap.stride == (130 / 9, 100 / 7) and fmap.image_size == (130, 100)
+    assert np.abs(norms(fmap.features) - 1).max() < 1e-5
+
+    # Same numbers as the model run by hand: ImageNet norm, CLS dropped, row-major patches.
+    x = torch.from_numpy(image()).permute(2, 0, 1)[None].float() / 255
+    x = F.interpolate(x, size=(98, 126), mode="bilinear", align_corners=False, antialias=True)
+    x = (x - torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)) / torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
+    with torch.no_grad():
+        tokens = extractor.model(pixel_values=x).last_hidden_state[0, 1:]
+    manual = F.normalize(tokens, dim=-1).reshape(7, 9, 32).numpy()
+    assert np.abs(fmap.features - manual).max() < 1e-5
+
+    batch = extractor.extract(np.stack([image(), image(seed=1)]))
+    assert batch.features.shape == (2, 7, 9, 32) and batch.batched
+    assert np.abs(batch.features[0] - fmap.features).max() < 1e-5
+
+
+def test_dinov2_missing_weights_say_where_and_how(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    missing = tmp_path / "no-such-model"
+    with pytest.raises(NotFoundError) as info:
+        get_extractor("dinov2", weights=missing)
+    message = str(info.value)
+    assert str(missing) in message and "huggingface-cli download facebook/dinov2-small" in message
+    assert "\n" not in message
+
+    import huggingface_hub.constants
+
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_CACHE", str(tmp_path / "hub"))
+    with pytest.raises(NotFoundError) as info:
+        get_extractor("dinov2")
+    assert str(tmp_path / "hub" / "models--facebook--dinov2-small") in str(info.value)
+    assert "\n" not in str(info.value)
+
+
+# --------------------------------------------------------------------------- kdil-dense
+
+
+def test_dense_net_size_stride_and_unit_features() -> None:
+    torch.manual_seed(0)
+    net = DenseNet(DenseConfig()).eval()
+    assert sum(p.numel() for p in net.parameters()) <= 5_000_000
+    assert 16 <= net.config.dim <= 64
+    with torch.no_grad():
+        out = net(torch.rand(2, 3, 64, 96))
+    assert out.shape == (2, net.config.dim, 16, 24)  # output stride 4
+    assert torch.allclose(out.norm(dim=1), torch.ones(2, 16, 24), atol=1e-5)
+    with pytest.raises(InputError, match="multiples of 32"):
+        net(torch.rand(1, 3, 60, 96))
+    with pytest.raises(InputError, match=r"\[16, 64\]"):
+        DenseConfig(dim=8)
+
+
+def test_fused_network_matches_batchnorm_network() -> None:
+    torch.manual_seed(1)
+    net = DenseNet(DenseConfig())
+    with torch.no_grad():
+        net.train()(torch.rand(4, 3, 64, 64) * 2)  # nontrivial running statistics
+    x = torch.rand(1, 3, 64, 96)
+    with torch.no_grad():
+        assert (net.eval()(x) - fused_for_inference(net)(x)).abs().max() < 1e-5
+
+
+def test_dense_weights_round_trip_and_hash_check(tmp_path: Path) -> None:
+    torch.manual_seed(2)
+    net = DenseNet(DenseConfig(dim=16))
+    path = tmp_path / "kdil-dense.pt"
+    digest = save_weights(net, path, training={"loss": "pixelwise-contrastive", "steps": 0})
+    assert digest == "sha256:" + hashlib.sha256(path.read_bytes()).hexdigest()
+    assert (tmp_path / "kdil-dense.pt.sha256").read_text().split() == [digest[7:], "kdil-dense.pt"]
+
+    loaded, training, loaded_digest = load_weights(path)
+    assert training == {"loss": "pixelwise-contrastive", "steps": 0} and loaded_digest == digest
+    x = torch.rand(1, 3, 32, 64)
+    with torch.no_grad():
+        assert torch.equal(loaded(x), net.eval()(x))
+
+    extractor = get_extractor("kdil-dense", weights=path)
+    assert extractor.backend().dim == 16 and extractor.weights_hash == digest
+    fmap = extractor.extract(image())
+    # 130 x 100 -> resized to 128 x 96 -> 32 x 24 cells.
+    assert fmap.features.shape == (24, 32, 16) and fmap.stride == (130 / 32, 100 / 24)
+    assert np.abs(norms(fmap.features) - 1).max() < 1e-5
+
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(FormatError, match="does not match its hash"):
+        load_weights(path)
+    (tmp_path / "kdil-dense.pt.sha256").unlink()
+    with pytest.raises(NotFoundError, match="hash file"):
+        load_weights(path)
+
+
+def test_dense_without_built_weights_says_how_to_build(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(dense, "SHIPPED_WEIGHTS", tmp_path / "kdil-dense.pt")
+    with pytest.raises(NotFoundError) as info:
+        get_extractor("kdil-dense")
+    message = str(info.value)
+    assert "not built yet" in message and str(tmp_path / "kdil-dense.pt") in message
+    assert "kdil-studio features train --out kdil_studio/features/weights/kdil-dense.pt" in message
+
+
+def test_extractor_input_and_device_errors() -> None:
+    extractor = dense.DenseExtractor(DenseNet(DenseConfig()), "sha256:test")
+    with pytest.raises(InputError, match="uint8"):
+        extractor.extract(image().astype(np.float32))
+    if not torch.cuda.is_available():
+        with pytest.raises(InputError, match="CUDA is not available"):
+            dense.DenseExtractor(DenseNet(DenseConfig()), "sha256:test", device="cuda")
+
+
+def test_feature_map_sample_matches_sample_feature_map() -> None:
+    features = np.random.default_rng(3).normal(size=(2, 6, 8, 4)).astype(np.float32)
+    fmap = FeatureMap(features=features, stride=(8.0, 8.0), image_size=(64, 48))
+    pixels = np.array([[0, 0], [10, 20], [63, 47]])
+    np.testing.assert_array_equal(fmap.sample(pixels, index=1), sample_feature_map(features[1], pixels, (64, 48)))
+    with pytest.raises(InputError, match="index"):
+        fmap.sample(pixels)
+
+
+# --------------------------------------------------------------------------- similarity
+
+
+def test_similarity_is_one_minus_half_unit_distance() -> None:
+    theta = np.linspace(0, np.pi, 9)
+    g = np.stack([np.cos(theta), np.sin(theta), np.zeros_like(theta)], axis=1).astype(np.float32) * 3.0
+    s = similarity(np.array([2.0, 0.0, 0.0]), g)
+    assert s.dtype == np.float32 and s.shape == (9,)
+    # Unit vectors at angle theta are 2 sin(theta / 2) apart.
+    np.testing.assert_allclose(s, 1 - np.sin(theta / 2), atol=1e-6)
+    assert s[0] == 1.0 and abs(s[4] - (1 - np.sqrt(0.5))) < 1e-6 and s[-1] < 1e-6
+    assert np.all(np.diff(s) < 0)  # monotone in distance
+
+    rng = np.random.default_rng(4)
+    features = rng.normal(size=(5000, 32)).astype(np.float32)
+    features[7] = 0
+    cloud = SemanticCloud(points=np.zeros((5000, 3), np.float32), colors=np.zeros((5000, 3), np.uint8),
+                          features=features, pixels=np.zeros((5000, 2), np.int32),
+                          camera_index=np.zeros(5000, np.int16))
+    s = similarity(features[11] * 0.3, cloud)
+    assert s.min() >= 0 and s.max() <= 1 and s[11] > 1 - 1e-6 and s[7] == 0.5
+    with pytest.raises(InputError, match="nonzero"):
+        similarity(np.zeros(32), features)
+
+
+def test_colormap_endpoints_and_clipping() -> None:
+    turbo = colormap(np.array([0.0, 1.0, -3.0, 7.0]))
+    assert turbo.dtype == np.uint8 and turbo.shape == (4, 3)
+    assert turbo.tolist() == [[48, 18, 59], [122, 4, 3], [48, 18, 59], [122, 4, 3]]
+    assert colormap(np.array([0.0, 1.0]), "viridis").tolist() == [[68, 1, 84], [253, 231, 37]]
+    assert colormap(np.zeros(0)).shape == (0, 3)
+    with pytest.raises(InputError, match="known: turbo, viridis"):
+        colormap(np.zeros(3), "jet")
+
+
+def test_bench_table_reports_both_backends() -> None:
+    result = {"threads": 2, "repeats": 5,
+              "kdil-dense": {"input": [640, 480], "ms_per_frame": 31.25, "network_ms": 28.5, "goal_ms": 40.0,
+                             "params": 733388, "dim": 32, "stride": 4},
+              "dinov2-vits14": {"input": [448, 448], "ms_per_frame": 812.0, "params": 21629184, "dim": 384,
+                                "stride": 14}}
+    table = format_table(result)
+    assert "640x480      31.2" in table and "448x448     812.0" in table and "goal <= 40 ms: met" in table
