@@ -121,16 +121,56 @@ class RenderedView:
     """(H, W) int32 MuJoCo geom id of the visible surface; -1 for background and non-geoms."""
 
 
+_SEGMENT = int(mujoco.mjtRndFlag.mjRND_SEGMENT)
+_IDCOLOR = int(mujoco.mjtRndFlag.mjRND_IDCOLOR)
+
+
+class _Target:
+    """One GL context and MuJoCo render context of one image size, with reusable read buffers."""
+
+    def __init__(self, model: mujoco.MjModel, width: int, height: int, samples: int) -> None:
+        self.gl = mujoco.GLContext(width, height)
+        self.gl.make_current()
+        quality = model.vis.quality
+        saved = quality.offsamples
+        quality.offsamples = samples  # MjrContext sizes its offscreen framebuffer from the model
+        try:
+            # The smallest font atlas: nothing is drawn with it, and it is built per context.
+            self.con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_50)
+        finally:
+            quality.offsamples = saved
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self.con)
+        self.con.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR  # reverse Z: near -> 1, far -> 0
+        self.rect = mujoco.MjrRect(0, 0, width, height)
+        self.color = np.empty((height, width, 3), dtype=np.uint8)
+        self.idcolor = np.empty((height, width, 3), dtype=np.uint8)
+        self.depth = np.empty((height, width), dtype=np.float32)
+        self.scratch = np.empty((height, width), dtype=np.float32)
+
+    def free(self) -> None:
+        self.gl.make_current()
+        self.con.free()
+        self.gl.free()
+
+
 class Renderer:
     """Offscreen renderer of rgb, depth and geom segmentation for named model cameras.
 
-    Each Camera renders at its own (width, height); one ``mujoco.Renderer`` (one GL
-    context) is kept per distinct size. Sites are hidden so only geoms are imaged.
-    Call :meth:`close` (or use ``with``) to release the GL contexts.
+    Each Camera renders at its own (width, height); one GL context is kept per distinct
+    size. Sites are hidden so only geoms are imaged. Call :meth:`close` (or use ``with``)
+    to release the GL contexts.
+
+    Per camera the scene is updated once and drawn twice: a lit pass read as RGB, and a
+    segmentation pass (geoms drawn in flat id colours) whose colour and depth buffers are
+    read together, giving the geom ids and the depth.
 
     Args:
         model: a compiled model holding a camera element per Camera (see :func:`camera_mjcf`).
         cameras: the cameras to render, matched to model cameras by name.
+        samples: multisample anti-aliasing samples of the RGB pass (MuJoCo's
+            ``offsamples``; the model's own value is ignored). 0, the default, renders
+            without MSAA: under software OpenGL (llvmpipe) 4 samples make every pass
+            about 4x slower, and the id colours and depths are then exact at pixel centres.
 
     Raises:
         NotFoundError: a camera name is not in the model.
@@ -138,7 +178,7 @@ class Renderer:
             offscreen framebuffer (``<visual><global offwidth offheight/>``) is too small.
     """
 
-    def __init__(self, model: mujoco.MjModel, cameras: list[Camera]) -> None:
+    def __init__(self, model: mujoco.MjModel, cameras: list[Camera], *, samples: int = 0) -> None:
         self._model = model
         self._cameras = list(cameras)
         self._ids = [self._camera_id(camera) for camera in self._cameras]
@@ -147,13 +187,21 @@ class Renderer:
         mujoco.mj_camlight(model, data)
         for camera, cam_id in zip(self._cameras, self._ids):
             self._check_model_camera(camera, cam_id, data)
+        if samples < 0:
+            raise InputError(f"samples must be >= 0, got {samples}")
         self._option = mujoco.MjvOption()
         self._option.sitegroup[:] = 0
-        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self._perturb = mujoco.MjvPerturb()
+        self._mjv_camera = mujoco.MjvCamera()
+        self._mjv_camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._scene = mujoco.MjvScene(model, maxgeom=10000)
+        self._targets: dict[tuple[int, int], _Target] = {}
         for camera in self._cameras:
             size = (camera.height, camera.width)
-            if size not in self._renderers:
-                self._renderers[size] = mujoco.Renderer(model, height=size[0], width=size[1])
+            if size not in self._targets:
+                self._targets[size] = _Target(model, camera.width, camera.height, samples)
+        self._lut = np.full(256, -1, dtype=np.int32)
+        """Id colour (segid + 1) -> geom id, -1 for background and non-geoms; grown on demand."""
 
     def _camera_id(self, camera: Camera) -> int:
         cam_id = mujoco.mj_name2id(self._model, mujoco.mjtObj.mjOBJ_CAMERA, camera.name)
@@ -184,33 +232,91 @@ class Renderer:
         """The rendered cameras, in the order given."""
         return list(self._cameras)
 
+    def _segment_lut(self) -> np.ndarray:
+        """(n,) int32 map from id colour (scene segid + 1; 0 = background) to geom id or -1."""
+        scene = self._scene
+        ngeom = scene.ngeom
+        if ngeom + 1 > self._lut.size:
+            self._lut = np.full(1 << int(ngeom).bit_length(), -1, dtype=np.int32)
+        lut = self._lut
+        lut.fill(-1)
+        for geom in scene.geoms[:ngeom]:
+            if geom.objtype == _GEOM and geom.segid >= 0:
+                lut[geom.segid + 1] = geom.objid
+        return lut
+
+    def _metric_depth(self, target: _Target, out: np.ndarray) -> None:
+        """Reverse-Z depth buffer of ``target`` -> metres along camera z in ``out`` (flipped upright).
+
+        With near n and far f, a perspective view depth D lands in the reverse-Z buffer at
+        d = n (f - D) / (D (f - n)) (d = 1 at D = n, 0 at D = f); inverting,
+        D = n f / (n + d (f - n)). Background (d = 0, i.e. D = f) and depths beyond
+        _FAR_FRACTION of f read 0. float32 is enough: D's relative error equals that of
+        n + d (f - n), about 1e-7.
+        """
+        glcam = self._scene.camera[0]
+        near = np.float32(glcam.frustum_near)
+        far = np.float32(glcam.frustum_far)
+        raw = target.depth[::-1]
+        if glcam.orthographic:
+            np.multiply(raw, near - far, out=out)
+            out += far
+        else:
+            np.multiply(raw, far - near, out=out)
+            out += near
+            np.divide(near * far, out, out=out)
+        out[out >= far * np.float32(_FAR_FRACTION)] = 0.0
+
     def render(self, data: mujoco.MjData) -> dict[str, RenderedView]:
         """Render every camera for the current state of ``data`` (kinematics must be up to date).
 
         Returns:
             Camera name → its :class:`RenderedView`, in camera order.
         """
-        far = np.float32(self._model.vis.map.zfar * self._model.stat.extent * _FAR_FRACTION)
+        scene, option, mjv_camera = self._scene, self._option, self._mjv_camera
         views = {}
         for camera, cam_id in zip(self._cameras, self._ids):
-            renderer = self._renderers[(camera.height, camera.width)]
-            renderer.update_scene(data, camera=cam_id, scene_option=self._option)
-            rgb = renderer.render()
-            renderer.enable_depth_rendering()
-            depth = renderer.render()
-            renderer.enable_segmentation_rendering()
-            seg = renderer.render()
-            renderer.disable_segmentation_rendering()
-            depth[depth >= far] = 0.0
-            geom_id = np.where(seg[..., 1] == _GEOM, seg[..., 0], -1).astype(np.int32)
-            views[camera.name] = RenderedView(rgb=rgb, depth_m=depth.astype(np.float32), geom_id=geom_id)
+            target = self._targets[(camera.height, camera.width)]
+            target.gl.make_current()
+            mjv_camera.fixedcamid = cam_id
+            mujoco.mjv_updateScene(
+                self._model, data, option, self._perturb, mjv_camera, mujoco.mjtCatBit.mjCAT_ALL, scene
+            )
+            # Lit pass: RGB only.
+            mujoco.mjr_render(target.rect, scene, target.con)
+            mujoco.mjr_readPixels(target.color, None, target.rect, target.con)
+            # Segmentation pass: id colours and depth in one read.
+            flags = scene.flags
+            flags[_SEGMENT] = 1
+            flags[_IDCOLOR] = 1
+            try:
+                mujoco.mjr_render(target.rect, scene, target.con)
+            finally:
+                flags[_SEGMENT] = 0
+                flags[_IDCOLOR] = 0
+            mujoco.mjr_readPixels(target.idcolor, target.depth, target.rect, target.con)
+            # GL rows run bottom-up: flip while copying into the returned arrays.
+            lut = self._segment_lut()
+            idc = target.idcolor[::-1]
+            if lut.size <= 256:  # every id colour fits in the red channel
+                geom_id = lut[idc[..., 0]]
+            else:
+                code = idc[..., 0].astype(np.int32)
+                code |= idc[..., 1].astype(np.int32) << 8
+                code |= idc[..., 2].astype(np.int32) << 16
+                np.clip(code, 0, lut.size - 1, out=code)
+                geom_id = lut[code]
+            depth = np.empty((camera.height, camera.width), dtype=np.float32)
+            self._metric_depth(target, depth)
+            rgb = target.color[::-1].copy()
+            views[camera.name] = RenderedView(rgb=rgb, depth_m=depth, geom_id=geom_id)
         return views
 
     def close(self) -> None:
         """Release the GL contexts; the renderer cannot render afterwards."""
-        for renderer in self._renderers.values():
-            renderer.close()
-        self._renderers.clear()
+        for target in self._targets.values():
+            target.free()
+        self._targets.clear()
 
     def __enter__(self) -> Renderer:
         return self

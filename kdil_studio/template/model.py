@@ -6,7 +6,7 @@ feature backend that produced the features, and where the keypoints came from.
 File format (one JSON object, ``schema_version`` 1)::
 
     {"schema_version": 1, "name": "mug-v1", "category": "mug",
-     "backend": {"name": "dense", "dim": 384, "weights_hash": "sha256:..."},
+     "backend": {"name": "dinov2", "dim": 384, "weights_hash": "sha256:..."},
      "keypoints": [{"name": "kp00", "position": [x, y, z], "feature": [f_1, ..., f_D],
                     "pixel": [u, v] | null, "camera": 0 | null}, ...],
      "provenance": {"session": "demo" | null, "episode": 3 | null, "frame": 0 | null,
@@ -45,7 +45,7 @@ class FeatureBackend:
     """The feature extractor a template's features come from; matching requires the same one."""
 
     name: str
-    """Registry name of the extractor, e.g. ``"dense"`` or ``"dinov2-vits14"``."""
+    """Registry name of the extractor, e.g. ``"kdil-dense"`` or ``"dinov2"``."""
     dim: int
     """Feature dimension D."""
     weights_hash: str
