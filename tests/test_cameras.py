@@ -226,3 +226,28 @@ def test_invalid_depth_reads_zero_and_exact_mode_rounds() -> None:
     )
     a = add_depth_noise(exact, np.random.default_rng(5))
     np.testing.assert_array_equal(a, add_depth_noise(exact, np.random.default_rng(5)))
+
+
+def test_segmentation_decodes_more_than_255_geoms() -> None:
+    """Id colours past the red channel (scene index ≥ 255) map to the right geoms."""
+    camera = Camera.look_at("top", eye=(0.0, 0.0, 2.0), target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), width=320, height=240, fx=300.0, fy=300.0)
+    boxes = "".join(
+        f'<geom type="box" size="0.024 0.024 0.01" pos="{0.05 * (i - 9.5):.3f} {0.05 * (j - 7.5):.3f} 0"/>'
+        for i in range(20) for j in range(16)
+    )
+    xml = f"""<mujoco><visual><global offwidth="320" offheight="240"/></visual>
+      <worldbody>{boxes}{camera_mjcf(camera)}</worldbody></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    try:
+        renderer = Renderer(model, [camera])
+    except Exception as exc:  # no GL backend
+        pytest.skip(f"no OpenGL backend: {exc}")
+    with renderer:
+        view = renderer.render(data)["top"]
+    tops = (model.geom_pos + [0.0, 0.0, 0.01]).astype(np.float32)
+    uv, _ = camera.project(tops)
+    u, v = np.rint(uv).astype(int).T
+    np.testing.assert_array_equal(view.geom_id[v, u], np.arange(model.ngeom))
+    assert model.ngeom == 320 and view.depth_m[v, u] == pytest.approx(1.99, abs=1e-4)

@@ -135,7 +135,7 @@ class _Target:
         saved = quality.offsamples
         quality.offsamples = samples  # MjrContext sizes its offscreen framebuffer from the model
         try:
-            # The smallest font atlas: nothing is drawn with it, and it is built per context.
+            # Nothing is drawn with fonts; the scale did not change creation or render time.
             self.con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_50)
         finally:
             quality.offsamples = saved
@@ -299,13 +299,13 @@ class Renderer:
             lut = self._segment_lut()
             idc = target.idcolor[::-1]
             if lut.size <= 256:  # every id colour fits in the red channel
-                geom_id = lut[idc[..., 0]]
+                geom_id = lut.take(idc[..., 0])  # take: ~1.5x faster than lut[...] here
             else:
                 code = idc[..., 0].astype(np.int32)
                 code |= idc[..., 1].astype(np.int32) << 8
                 code |= idc[..., 2].astype(np.int32) << 16
                 np.clip(code, 0, lut.size - 1, out=code)
-                geom_id = lut[code]
+                geom_id = lut.take(code)
             depth = np.empty((camera.height, camera.width), dtype=np.float32)
             self._metric_depth(target, depth)
             rgb = target.color[::-1].copy()
