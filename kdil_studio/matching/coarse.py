@@ -1,0 +1,304 @@
+"""Coarse template matching: feature-thresholded candidates, then RANSAC + Umeyama with scale.
+
+Paper, "Coarse Template Matching": a cloud point may correspond to keypoint k only if
+its feature distance is at most δ_f; among those correspondences RANSAC finds the
+similarity transform ``p ≈ s R p̂_k + t`` that the most keypoints agree with, so a few
+well-matched keypoints place the occluded and ambiguous ones.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from kdil_studio.geometry.transforms import Sim3, umeyama_batched
+from kdil_studio.matching.params import MatchParams
+from kdil_studio.matching.top1 import feature_distance
+
+Fit = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+"""B similarity transforms: scale (B,), rotation (B, 3, 3), translation (B, 3)."""
+_SETTLED = 1e-4
+"""Metres: refits stop once no keypoint prediction moves more than this (and pairs hold)."""
+
+
+@dataclass(frozen=True)
+class Candidates:
+    """Per keypoint up to M candidate cloud points, best feature distance first."""
+
+    index: torch.Tensor
+    """(K, M) int64 cloud index; -1 in unused slots."""
+    distance: torch.Tensor
+    """(K, M) float32 feature distance; inf in unused slots."""
+    positions: torch.Tensor
+    """(K, M, 3) float32 positions, metres; 0 in unused slots."""
+    counts: torch.Tensor
+    """(K,) int64 number of used slots; the used slots come first."""
+
+
+@dataclass(frozen=True)
+class CoarseFit:
+    """The outcome of RANSAC: a transform and which keypoints agree with it."""
+
+    ok: bool
+    """A valid transform was found (>= 3 keypoints with candidates and a valid hypothesis)."""
+    transform: Sim3 | None
+    """Template frame -> cloud frame, or None when not ok."""
+    positions: np.ndarray | None
+    """(K, 3) float32 transformed template positions (all keypoints), metres; None when not ok."""
+    inliers: np.ndarray
+    """(K,) bool: a candidate lies within ε of the keypoint's transformed position."""
+    index: np.ndarray
+    """(K,) int64 cloud index of each inlier's paired candidate (see :func:`ransac`); -1 otherwise."""
+    feature_distance: np.ndarray
+    """(K,) float32 feature distance at that candidate; NaN for non-inliers."""
+
+
+def find_candidates(sim: torch.Tensor, points: torch.Tensor, params: MatchParams) -> Candidates:
+    """Candidates per keypoint: feature distance <= δ_f, greedy NMS, the best M kept.
+
+    Only the ``params.candidate_pool`` most similar points per keypoint are considered
+    (torch.topk). Greedy NMS in feature order: a candidate within ``params.nms_radius``
+    of an already kept one is dropped; one round per kept slot, batched over keypoints.
+
+    Args:
+        sim: (K, N) cosine similarity (see :func:`kdil_studio.matching.top1.similarity`).
+        points: (N, 3) float32 cloud positions, metres, on the device of ``sim``.
+        params: thresholds (feature_threshold, nms_radius, max_candidates, candidate_pool).
+
+    Returns:
+        The :class:`Candidates`, M = min(max_candidates, N).
+    """
+    k = sim.shape[0]
+    pool = min(params.candidate_pool, sim.shape[1])
+    n_slots = min(params.max_candidates, pool)
+    top_sim, top_index = torch.topk(sim, pool, dim=1)
+    top_distance = feature_distance(top_sim)
+    alive = (top_distance <= params.feature_threshold).to(torch.uint8)
+    pos = points[top_index]
+    local = pos - pos[:, :1]
+    near = torch.cdist(local, local) <= params.nms_radius
+    rows = torch.arange(k, device=sim.device)
+    slots = torch.zeros((k, n_slots), dtype=torch.int64, device=sim.device)
+    used = torch.zeros((k, n_slots), dtype=torch.bool, device=sim.device)
+    for m in range(n_slots):
+        has, first = alive.max(dim=1)
+        if not bool(has.any()):
+            break
+        slots[:, m] = first
+        used[:, m] = has.bool()
+        alive.masked_fill_(near[rows, first], 0)
+    return Candidates(
+        index=torch.where(used, top_index.gather(1, slots), -1),
+        distance=torch.where(used, top_distance.gather(1, slots), torch.inf),
+        positions=torch.where(used[..., None], pos[rows[:, None], slots], 0.0),
+        counts=used.sum(dim=1),
+    )
+
+
+def ransac(
+    template_positions: torch.Tensor, candidates: Candidates, params: MatchParams, generator: torch.Generator
+) -> CoarseFit:
+    """Fit the template to the candidates: batched triplet RANSAC, then inlier refits.
+
+    Hypotheses come from :func:`_hypotheses`. Score: the soft inlier count, the summed
+    biweight ``(1 - (gap/ε)²)²`` over inliers (MSAC-like: it counts inliers and prefers
+    tight ones over loose ones; see :func:`_pair` for how a keypoint is paired). The best
+    is refined by :func:`_refit`.
+
+    Args:
+        template_positions: (K, 3) float32 template keypoint positions, metres.
+        candidates: from :func:`find_candidates`, same device.
+        params: inlier_threshold, beta, scale_bounds, n_hypotheses, max_refits, min_triangle_ratio.
+        generator: torch generator on that device (the only randomness).
+
+    Returns:
+        The :class:`CoarseFit`; ``ok`` is False (never an exception) when fewer than 3
+        keypoints have candidates or no hypothesis survives.
+    """
+    k = template_positions.shape[0]
+    hypotheses = _hypotheses(template_positions, candidates, params, generator)
+    if hypotheses is None:
+        return CoarseFit(
+            ok=False,
+            transform=None,
+            positions=None,
+            inliers=np.zeros(k, dtype=bool),
+            index=np.full(k, -1, dtype=np.int64),
+            feature_distance=np.full(k, np.nan, dtype=np.float32),
+        )
+    eps = params.inlier_threshold
+    inliers, gap, slot = _pair(*hypotheses, template_positions, candidates, eps, params.beta)
+    top = torch.topk(_support(gap, inliers, eps), min(params.refine_top, gap.shape[0])).indices
+    fit, inliers, slot, support = _refit(
+        tuple(x[top] for x in hypotheses), inliers[top], gap[top], slot[top], template_positions, candidates, params
+    )
+    best = int(torch.argmax(support))
+    fit, inliers, slot = tuple(x[best : best + 1] for x in fit), inliers[best], slot[best]
+
+    transform = Sim3(float(fit[0][0]), fit[1][0].cpu().numpy(), fit[2][0].cpu().numpy())
+    index = torch.where(inliers, candidates.index.gather(1, slot[:, None])[:, 0], -1)
+    distance = torch.where(inliers, candidates.distance.gather(1, slot[:, None])[:, 0], torch.nan)
+    return CoarseFit(
+        ok=True,
+        transform=transform,
+        positions=transform.apply(template_positions.cpu().numpy()),
+        inliers=inliers.cpu().numpy(),
+        index=index.cpu().numpy(),
+        feature_distance=distance.cpu().numpy().astype(np.float32),
+    )
+
+
+def _hypotheses(
+    template_positions: torch.Tensor, candidates: Candidates, params: MatchParams, generator: torch.Generator
+) -> Fit | None:
+    """The surviving hypotheses of one batch of ``params.n_hypotheses``, or None if none survive.
+
+    A hypothesis: 3 distinct keypoints that have candidates, one random candidate each,
+    fit by Umeyama with scale. Dropped before the SVD when the template triangle is
+    degenerate (2·area/longest² < ``min_triangle_ratio``) or its side lengths disagree
+    with the candidates' (by more than 2ε after the mean side ratio, or that ratio
+    outside ``scale_bounds``); after it, when the scale is out of bounds or a sampled
+    pair is off by more than ε.
+    """
+    usable = torch.nonzero(candidates.counts > 0)[:, 0]
+    if usable.numel() < 3:
+        return None
+    device = template_positions.device
+    eps = params.inlier_threshold
+    low, high = params.scale_bounds
+    order = torch.rand((params.n_hypotheses, usable.numel()), generator=generator, device=device).argsort(dim=1)
+    keys = usable[order[:, :3]]
+    counts = candidates.counts[keys]
+    slot = torch.minimum((torch.rand(keys.shape, generator=generator, device=device) * counts).long(), counts - 1)
+    src = template_positions[keys]
+    dst = candidates.positions[keys, slot]
+
+    side_src, side_dst = _sides(src), _sides(dst)
+    longest = side_src.max(dim=1).values
+    area2 = torch.linalg.vector_norm(torch.linalg.cross(src[:, 1] - src[:, 0], src[:, 2] - src[:, 0]), dim=1)
+    ratio = side_dst.sum(dim=1) / side_src.sum(dim=1).clamp_min(1e-12)
+    good = (area2 >= params.min_triangle_ratio * longest**2) & (longest > 0) & (ratio >= low) & (ratio <= high)
+    good &= (side_dst - ratio[:, None] * side_src).abs().max(dim=1).values <= 2 * eps
+    if not bool(good.any()):
+        return None
+    src, dst = src[good], dst[good]
+    scale, rotation, translation = umeyama_batched(src, dst, None, with_scale=True)
+    fitted = _apply(scale, rotation, translation, src)
+    good = torch.isfinite(scale) & (scale >= low) & (scale <= high)
+    good &= torch.linalg.vector_norm(fitted - dst, dim=2).max(dim=1).values <= eps
+    if not bool(good.any()):
+        return None
+    return scale[good], rotation[good], translation[good]
+
+
+def _refit(
+    fit: Fit,
+    inliers: torch.Tensor,
+    gap: torch.Tensor,
+    slot: torch.Tensor,
+    template_positions: torch.Tensor,
+    candidates: Candidates,
+    params: MatchParams,
+) -> tuple[Fit, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Refit B transforms at once on their inliers until each settles (local optimisation).
+
+    Each round fits Umeyama to every transform's inlier pairs weighted by their
+    biweight (a wrong pair near ε barely pulls), then re-pairs. A transform stops when
+    its inlier set and pairs hold and no prediction moves more than 0.1 mm; a round that
+    lowers its soft inlier count or leaves ``scale_bounds`` is discarded and stops it.
+    At most ``params.max_refits`` rounds.
+
+    Args:
+        fit: B starting transforms.
+        inliers, gap, slot: (B, K) their pairs, as from :func:`_pair`.
+        template_positions, candidates, params: as in :func:`ransac`.
+
+    Returns:
+        The B final transforms, inliers (B, K) bool, slots (B, K) int64 and soft inlier
+        counts (B,).
+    """
+    eps = params.inlier_threshold
+    low, high = params.scale_bounds
+    src = template_positions.expand(gap.shape[0], -1, -1)
+    rows = torch.arange(template_positions.shape[0], device=template_positions.device)
+    support = _support(gap, inliers, eps)
+    active = torch.ones_like(support, dtype=torch.bool)
+    for _ in range(params.max_refits):
+        weights = torch.where(inliers, _tukey(gap, eps), 0.0)
+        refit = umeyama_batched(src, candidates.positions[rows, slot], weights, with_scale=True)
+        new_inliers, new_gap, new_slot = _pair(*refit, template_positions, candidates, eps, params.beta)
+        new_support = _support(new_gap, new_inliers, eps)
+        scale = refit[0]
+        better = active & torch.isfinite(scale) & (scale >= low) & (scale <= high) & (new_support >= support)
+        moved = torch.linalg.vector_norm(_apply(*refit, template_positions) - _apply(*fit, template_positions), dim=2)
+        settled = (new_inliers == inliers).all(dim=1) & ((new_slot == slot) | ~inliers).all(dim=1)
+        settled &= moved.max(dim=1).values < _SETTLED
+        fit = tuple(torch.where(better.view(-1, *[1] * (a.dim() - 1)), a, b) for a, b in zip(refit, fit))
+        inliers = torch.where(better[:, None], new_inliers, inliers)
+        gap = torch.where(better[:, None], new_gap, gap)
+        slot = torch.where(better[:, None], new_slot, slot)
+        support = torch.where(better, new_support, support)
+        active = better & ~settled
+        if not bool(active.any()):
+            break
+    return fit, inliers, slot, support
+
+
+def _tukey(gap: torch.Tensor, eps: float) -> torch.Tensor:
+    """Tukey's biweight ``(1 - (gap/ε)²)²`` of pair gaps (metres), 0 beyond ε."""
+    return (1.0 - (gap / eps) ** 2).clamp_min(0.0) ** 2
+
+
+def _support(gap: torch.Tensor, inliers: torch.Tensor, eps: float) -> torch.Tensor:
+    """(B,) soft inlier counts: the summed biweight of the (B, K) inlier gaps."""
+    return torch.where(inliers, _tukey(gap, eps), 0.0).sum(dim=1)
+
+
+def _apply(scale: torch.Tensor, rotation: torch.Tensor, translation: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """(B, K, 3) = ``s R x + t`` for B transforms ((B,), (B, 3, 3), (B, 3)); x is (K, 3) or (B, K, 3)."""
+    return scale[:, None, None] * x @ rotation.transpose(1, 2) + translation[:, None]
+
+
+def _sides(triangles: torch.Tensor) -> torch.Tensor:
+    """(B, 3) side lengths |v1-v0|, |v2-v1|, |v0-v2| of (B, 3, 3) triangles."""
+    return torch.linalg.vector_norm(triangles - triangles.roll(-1, dims=1), dim=2)
+
+
+def _pair(
+    scale: torch.Tensor,
+    rotation: torch.Tensor,
+    translation: torch.Tensor,
+    template_positions: torch.Tensor,
+    candidates: Candidates,
+    eps: float,
+    beta: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Pair each keypoint with a candidate under each of B transforms.
+
+    The pair is the candidate within ``eps`` of the transformed keypoint of least
+    ``feature distance + beta * gap`` (the fine-matching cost), so a refit is pulled
+    towards the best features rather than towards the current estimate; without one in
+    reach, the nearest candidate.
+
+    Args:
+        scale, rotation, translation: (B,), (B, 3, 3), (B, 3) similarity transforms.
+        template_positions: (K, 3) template positions, metres.
+        candidates: the (K, M) candidates; unused slots count as infinitely far.
+        eps: inlier threshold, metres.
+        beta: weight of the gap, per metre.
+
+    Returns:
+        inlier (B, K) bool, gap (B, K) distance to the paired candidate (metres) and
+        slot (B, K) int64 its slot.
+    """
+    predicted = _apply(scale, rotation, translation, template_positions)
+    gap = torch.linalg.vector_norm(predicted[:, :, None] - candidates.positions[None], dim=3)
+    used = torch.arange(candidates.positions.shape[1], device=gap.device) < candidates.counts[:, None]
+    gap = torch.where(used, gap, torch.inf)
+    cost = torch.where(gap <= eps, candidates.distance[None] + beta * gap, torch.inf)
+    best_cost, best_slot = cost.min(dim=2)
+    inlier = torch.isfinite(best_cost)
+    slot = torch.where(inlier, best_slot, gap.argmin(dim=2))
+    return inlier, gap.gather(2, slot[..., None])[..., 0], slot

@@ -1,0 +1,60 @@
+"""Fine template matching: refine each coarse prediction within its neighbourhood.
+
+Paper, "Fine Template Matching": per keypoint k with coarse prediction q_k, pick the
+cloud point minimising ``dis(f_i, f̂_k) + β ‖p_i - q_k‖`` among the points within δ_p of
+q_k. Like a coarse candidate, a point qualifies only within feature distance δ_f of the
+keypoint, so an occluded keypoint is not pulled onto an unrelated visible surface. The
+radius query is a (K, N) distance matrix from the K predictions to all
+points (K·N·3 flops, cheaper than building a KD-tree per call).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from kdil_studio.matching.params import MatchParams
+
+
+@dataclass(frozen=True)
+class FineFit:
+    """Refined keypoints; keypoints with no qualifying point keep their coarse prediction."""
+
+    positions: np.ndarray
+    """(K, 3) float32 refined positions, metres (the coarse prediction where nothing was found)."""
+    index: np.ndarray
+    """(K,) int64 cloud index of the chosen point; -1 where no point qualifies."""
+    feature_distance: np.ndarray
+    """(K,) float32 feature distance at the chosen point; NaN where none was found."""
+
+
+def refine(
+    predictions: torch.Tensor, points: torch.Tensor, distance: torch.Tensor, params: MatchParams
+) -> FineFit:
+    """Per keypoint, the point within ``params.fine_radius`` (and δ_f in feature) of minimal
+    feature + β·distance cost.
+
+    Args:
+        predictions: (K, 3) float32 coarse predictions, metres.
+        points: (N, 3) float32 cloud positions, metres, same device.
+        distance: (K, N) float32 feature distances keypoint-to-point (in [0, 2]).
+        params: fine_radius (δ_p, metres), feature_threshold (δ_f) and beta (per metre).
+
+    Returns:
+        The :class:`FineFit`.
+    """
+    centre = predictions.mean(dim=0)
+    gap = torch.cdist(predictions - centre, points - centre)
+    near = (gap <= params.fine_radius) & (distance <= params.feature_threshold)
+    cost = torch.where(near, distance + params.beta * gap, torch.inf)
+    best_cost, best = cost.min(dim=1)
+    found = torch.isfinite(best_cost)
+    positions = torch.where(found[:, None], points[best], predictions)
+    chosen_distance = torch.where(found, distance.gather(1, best[:, None])[:, 0], torch.nan)
+    return FineFit(
+        positions=positions.cpu().numpy().astype(np.float32),
+        index=torch.where(found, best, -1).cpu().numpy().astype(np.int64),
+        feature_distance=chosen_distance.cpu().numpy().astype(np.float32),
+    )

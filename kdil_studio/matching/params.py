@@ -1,0 +1,78 @@
+"""Parameters of template matching (paper, "Knowledge Template Matching").
+
+Defaults start from the paper's code and were checked on the synthetic mug scenes of
+:mod:`kdil_studio.data.synthetic` (20 seeds, N = 50k, K = 12); the reason for each
+is written next to it. Distances in feature space are between L2-normalised features,
+so they lie in [0, 2].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from kdil_studio.errors import InputError
+
+
+@dataclass(frozen=True)
+class MatchParams:
+    """Thresholds and budgets of coarse (RANSAC + Umeyama) and fine matching."""
+
+    feature_threshold: float = 1.2
+    """δ_f: a cloud point is a candidate for a keypoint within this feature distance.
+    The paper's value; it only excludes clearly different parts (≈1.4 apart), the
+    candidate ranking and RANSAC do the rest."""
+    nms_radius: float = 0.005
+    """Metres; a candidate closer than this to a better one is suppressed. 5 mm keeps one
+    candidate per blob of near-identical points without merging distinct places."""
+    max_candidates: int = 30
+    """M: candidates kept per keypoint after NMS (the paper's code). On the synthetic
+    scenes keypoints keep 12-30; RANSAC cost grows only linearly with M."""
+    candidate_pool: int = 256
+    """Best-feature points per keypoint that NMS looks at (torch.topk), so NMS costs
+    O(K·pool²) instead of O(K·N²): 256 give 12-30 NMS survivors per keypoint on the
+    synthetic scenes, and the (K, 256, 256) suppression matrix is ~1 ms."""
+    inlier_threshold: float = 0.01
+    """ε, metres: a keypoint is an inlier when one of its candidates lies this close to its
+    transformed template position. 1 cm is the paper's Mug tolerance; tighter drops true
+    inliers under 1 mm noise plus a template-to-instance shape difference."""
+    fine_radius: float = 0.03
+    """δ_p, metres: fine matching searches this far around a coarse prediction. 3 cm
+    absorbs the coarse error and the keypoint shift between instances of a category."""
+    beta: float = 10.0
+    """β, per metre: weight of the distance to the coarse prediction in fine matching;
+    10/m makes 1 cm cost as much as 0.1 feature distance, so the feature decides within
+    a few mm and position breaks ties on symmetric parts. Measured fine error (visible
+    keypoints, 20 scenes): median 1.4 mm for β = 3 and 10; β = 30 lets position
+    outweigh features (max 12 mm)."""
+    scale_bounds: tuple[float, float] = (1.0 / 1.5, 1.5)
+    """Allowed scale of a hypothesis relative to the template; category instances
+    differ by less than 1.5x, and the bound rejects collapsed fits."""
+    n_hypotheses: int = 2048
+    """Triplet hypotheses sampled per call (one torch batch). 512 already gave the same
+    errors on 20 synthetic scenes; 2048 keeps a 4x margin for real clouds with more
+    look-alike candidates. ~85 % are rejected by the side-length test before the SVD."""
+    refine_top: int = 8
+    """The best hypotheses refit together in one batch (local optimisation); the best
+    refit wins. On 20 synthetic scenes the worst coarse error was 21 mm refitting 1 or 2,
+    6.5 mm with 4 and 5.9 mm with 8; batched, 8 cost little more than 1."""
+    max_refits: int = 10
+    """Most refit rounds after RANSAC; on the synthetic scenes fits settle in 2-5."""
+    min_triangle_ratio: float = 0.1
+    """A template triplet is degenerate when 2·area / (longest side)² is below this
+    (a needle-like triangle leaves the rotation about its long side undetermined)."""
+
+    def __post_init__(self) -> None:
+        positive = ("feature_threshold", "nms_radius", "inlier_threshold", "fine_radius", "min_triangle_ratio")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise InputError(f"MatchParams.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("max_candidates", "candidate_pool", "n_hypotheses", "refine_top"):
+            if getattr(self, name) < 1:
+                raise InputError(f"MatchParams.{name} must be >= 1, got {getattr(self, name)}")
+        if self.candidate_pool < self.max_candidates:
+            raise InputError(f"MatchParams.candidate_pool ({self.candidate_pool}) must be >= max_candidates")
+        if self.beta < 0 or self.max_refits < 0:
+            raise InputError("MatchParams.beta and max_refits must be >= 0")
+        low, high = self.scale_bounds
+        if not 0 < low <= 1 <= high:
+            raise InputError(f"MatchParams.scale_bounds must satisfy 0 < low <= 1 <= high, got {self.scale_bounds}")

@@ -1,0 +1,162 @@
+"""Template matching (top-1, coarse, fine) on synthetic mug scenes with known answers.
+
+Each scene: a 12-keypoint template from the canonical mug, a stretched instance under a
+random Sim3 (scale 0.8-1.25, tilt, any yaw), 1 mm noise, 30 % occluded, two clutter
+copies and a stain carrying the mug's features. Errors are in millimetres.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from kdil_studio.data.synthetic import SyntheticScene, keypoint_indices, make_object, make_scene, make_template
+from kdil_studio.errors import BackendMismatchError, InputError
+from kdil_studio.matching.params import MatchParams
+from kdil_studio.matching.pipeline import KeypointStatus, MatchResult, match
+from kdil_studio.template.model import FeatureBackend, KnowledgeTemplate
+
+SEEDS = (100, 101, 102)
+
+
+@dataclasses.dataclass(frozen=True)
+class Case:
+    template: KnowledgeTemplate
+    scene: SyntheticScene
+    truth: np.ndarray
+    """(K, 3) true keypoint positions in the scene, metres."""
+    visible: np.ndarray
+    """(K,) bool: the keypoint's mug point survived the occlusion."""
+
+
+def _case(seed: int, n_points: int = 30_000) -> Case:
+    rng = np.random.default_rng(seed)
+    obj = make_object(rng, 20_000, 384)
+    idx = keypoint_indices(obj, 12, rng)
+    template = make_template(obj, idx)
+    scene = make_scene(rng, obj, n_points)
+    return Case(template, scene, scene.true_positions(template.positions), scene.visible[idx])
+
+
+@pytest.fixture(scope="module")
+def cases() -> list[Case]:
+    return [_case(seed) for seed in SEEDS]
+
+
+@pytest.fixture(scope="module")
+def results(cases: list[Case]) -> dict[str, list[MatchResult]]:
+    return {m: [match(c.template, c.scene.cloud, m) for c in cases] for m in ("top1", "coarse", "fine")}
+
+
+def _errors_mm(results: list[MatchResult], cases: list[Case], mask: str | None = None) -> np.ndarray:
+    errors = []
+    for r, c in zip(results, cases):
+        e = 1000.0 * np.linalg.norm(r.positions - c.truth, axis=1)
+        if mask == "visible":
+            e = e[c.visible]
+        elif mask == "occluded":
+            e = e[~c.visible]
+        errors.append(e)
+    return np.concatenate(errors)
+
+
+def test_fine_recovers_visible_keypoints_where_top1_fails(cases, results):
+    fine = _errors_mm(results["fine"], cases, "visible")
+    top1 = _errors_mm(results["top1"], cases, "visible")
+    assert all(r.ok for r in results["fine"])
+    assert np.median(fine) < 2.5 and fine.max() < 6.0
+    # repeated features (symmetric rim/handle, clutter copies) send top-1 far away
+    assert (top1 > 20.0).sum() >= 2 and top1.max() > 100.0
+    assert _errors_mm(results["top1"], cases).mean() > 10 * fine.mean()
+
+
+def test_coarse_infers_occluded_keypoints(cases, results):
+    occluded_status = [s for r, c in zip(results["coarse"], cases) for s, v in zip(r.status, c.visible) if not v]
+    assert len(occluded_status) >= 6
+    assert all(s is KeypointStatus.INFERRED for s in occluded_status)
+    occluded = _errors_mm(results["coarse"], cases, "occluded")
+    assert occluded.max() < 8.0 and np.median(occluded) < 4.0
+    for r in results["coarse"]:
+        inferred = np.array([s is KeypointStatus.INFERRED for s in r.status])
+        assert np.array_equal(r.point_index < 0, inferred) and np.isnan(r.feature_distance[inferred]).all()
+        assert np.array_equal(r.positions, r.coarse_positions)
+
+
+def test_fine_improves_on_coarse_for_a_stretched_instance(cases, results):
+    coarse = _errors_mm(results["coarse"], cases, "visible")
+    fine = _errors_mm(results["fine"], cases, "visible")
+    assert fine.mean() < coarse.mean()
+    for r in results["fine"]:
+        moved = 1000.0 * r.displacement()
+        assert np.all(moved <= 1000.0 * MatchParams().fine_radius + 1e-3)
+        assert all(s in (KeypointStatus.MATCHED, KeypointStatus.INFERRED) for s in r.status)
+
+
+def test_coarse_transform_recovers_the_similarity(cases, results):
+    for r, c in zip(results["coarse"], cases):
+        assert abs(r.transform.scale / c.scene.transform.scale - 1.0) < 0.1
+        assert r.inliers.sum() >= 6 and (r.candidate_counts > 0).all()
+
+
+def test_too_few_candidates_falls_back_to_top1(cases):
+    c = cases[0]
+    for method in ("coarse", "fine"):
+        r = match(c.template, c.scene.cloud, method, params=MatchParams(feature_threshold=1e-4))
+        assert not r.ok and r.transform is None and r.coarse_positions is None
+        assert all(s is KeypointStatus.FALLBACK for s in r.status)
+        assert np.array_equal(r.positions, r.top1_positions)
+        assert (r.candidate_counts < 3).sum() >= 10
+    two_points = c.scene.cloud.select(np.arange(2))
+    r = match(c.template, two_points, "fine")
+    assert not r.ok and np.array_equal(r.positions, two_points.points[r.point_index])
+
+
+def test_input_errors(cases):
+    c = cases[0]
+    other = FeatureBackend("dinov2-vits14", 384, "sha256:abc")
+    with pytest.raises(BackendMismatchError, match="synthetic.*dinov2-vits14"):
+        match(c.template, c.scene.cloud, backend=other)
+    narrow = dataclasses.replace(c.scene.cloud, features=c.scene.cloud.features[:, :100])
+    with pytest.raises(BackendMismatchError, match="dimension 100"):
+        match(c.template, narrow)
+    with pytest.raises(InputError, match="no features"):
+        match(c.template, dataclasses.replace(c.scene.cloud, features=None))
+    with pytest.raises(InputError, match="unknown matching method"):
+        match(c.template, c.scene.cloud, method="icp")
+    with pytest.raises(InputError, match="scale_bounds"):
+        MatchParams(scale_bounds=(1.2, 1.5))
+    assert match(c.template, c.scene.cloud, "top1", backend=c.template.backend).method == "top1"
+
+
+def test_reproducible_for_a_seed(cases):
+    c = cases[1]
+    a, b = (match(c.template, c.scene.cloud, "fine", seed=7) for _ in range(2))
+    assert np.array_equal(a.positions, b.positions) and a.status == b.status
+    assert np.array_equal(a.transform.matrix(), b.transform.matrix())
+    other_seed = match(c.template, c.scene.cloud, "fine", seed=8)
+    assert 1000.0 * np.abs(other_seed.coarse_positions - a.coarse_positions).max() < 2.0
+    again = _case(SEEDS[1])
+    assert np.array_equal(again.scene.cloud.features, c.scene.cloud.features)
+
+
+def test_result_to_dict_is_strict_json(results):
+    for method in ("top1", "coarse", "fine"):
+        r = results[method][0]
+        d = json.loads(json.dumps(r.to_dict(), allow_nan=False))
+        assert d["method"] == method and len(d["status"]) == 12
+        assert np.allclose(d["positions"], r.positions)
+        assert set(d["timings_ms"]) == {"normalise", "top1", "candidates", "ransac", "fine", "total"}
+    coarse = results["coarse"][0].to_dict()
+    assert None in coarse["feature_distance"] and coarse["transform"]["scale"] > 0
+
+
+def test_synthetic_scene_answer_is_in_the_cloud(cases):
+    for c in cases:
+        cloud = c.scene.cloud
+        assert cloud.points.dtype == np.float32 and cloud.features.dtype == np.float32
+        assert len(cloud) == 30_000 and abs(1.0 - c.scene.visible.mean() - 0.3) < 0.01
+        gaps = [1000.0 * np.linalg.norm(cloud.points - p, axis=1).min() for p in c.truth[c.visible]]
+        assert max(gaps) < 5.0
