@@ -49,10 +49,13 @@ def template_show(file: Path) -> None:
 
 @app.command("demo")
 def demo(seed: int = typer.Option(0, help="Seed of the generated scenes.")) -> None:
-    """End-to-end matching on generated scenes: build a template, match it, print errors."""
-    from kdil_studio.demo import run_demo
+    """Build the demo session (when missing), then match a template on generated scenes."""
+    from kdil_studio.demo import ensure_demo_session, run_demo
 
-    run_demo(seed=seed, echo=typer.echo)
+    root = Path("sessions/demo")
+    for path in ensure_demo_session(root, echo=typer.echo):
+        typer.echo(f"dataset: {path}")
+    run_demo(seed=seed, out_dir=root, echo=typer.echo)
 
 
 @bench_app.command("matching-speed")

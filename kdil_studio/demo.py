@@ -1,6 +1,8 @@
-"""The built-in demo: the KDIL matching core end to end on generated scenes.
+"""The built-in demo: a small demo session of simulated demonstrations, and the KDIL
+matching core end to end on generated scenes.
 
-A knowledge template is sampled (farthest point sampling over position + color +
+The demo session (``sessions/demo/``) holds a few expert demonstrations per task, seen
+and unseen instances, recorded by both cameras; it is generated once when missing. A knowledge template is sampled (farthest point sampling over position + color +
 feature) on one canonical procedural mug, saved and validated like a user's template,
 then matched onto scenes where the mug is scaled, rotated, tilted, 30 % occluded and
 surrounded by look-alike clutter. The error of every method against the known answer
@@ -9,18 +11,22 @@ is printed.
 
 from __future__ import annotations
 
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
 from kdil_studio.data import synthetic
+from kdil_studio.data.dataset import EpisodeDataset
 from kdil_studio.geometry.cloud import SemanticCloud
 from kdil_studio.matching.pipeline import match
 from kdil_studio.template.model import KnowledgeTemplate
 from kdil_studio.template.sampling import sample_keypoints
 
 METHODS = ("top1", "coarse", "fine")
+DEMO_EPISODES = {"seen": 2, "unseen": 2}
+"""Demonstrations per split and task in the demo session (a few, so it builds in minutes)."""
 MATCHED_CM = 3.0
 """A keypoint counts as matched when it lies within this distance of the truth (the paper's Table IV)."""
 
@@ -35,6 +41,32 @@ def object_cloud(obj: synthetic.SyntheticObject) -> SemanticCloud:
         pixels=np.full((n, 2), -1, dtype=np.int32),
         camera_index=np.full(n, -1, dtype=np.int16),
     )
+
+
+def ensure_demo_session(root: Path, echo: Callable[[str], None] = print) -> list[Path]:
+    """Create ``root/<task>_<split>.zarr`` for every task and split when missing.
+
+    Generation writes to a temporary name and renames it when complete, so an
+    interrupted run leaves no half dataset that later looks finished.
+    """
+    from kdil_studio.sim.generate import generate
+    from kdil_studio.sim.objects.registry import TASKS
+
+    paths = []
+    for task in TASKS:
+        for split, episodes in DEMO_EPISODES.items():
+            path = root / f"{task}_{split}.zarr"
+            paths.append(path)
+            if path.exists():
+                EpisodeDataset.open(path)  # a broken store is reported, not silently reused
+                continue
+            partial = path.with_name(path.name + ".partial")
+            if partial.exists():
+                shutil.rmtree(partial)
+            echo(f"generating {episodes} {split} {task} demonstrations -> {path}")
+            generate(task, episodes, split, seed=0, out=partial)
+            partial.rename(path)
+    return paths
 
 
 def run_demo(
