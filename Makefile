@@ -7,7 +7,7 @@ VENV    := .venv
 PY      := $(VENV)/bin/python
 PIP     := $(VENV)/bin/pip
 TORCH   := torch==2.13.0
-APT_PKGS := libusb-1.0-0 libegl1 libgl1 libosmesa6
+APT_PKGS := libusb-1.0-0 libegl1 libgl1 libosmesa6 chromium
 STAMP   := $(VENV)/.installed
 
 .PHONY: demo test venv apt clean

@@ -51,19 +51,34 @@ def rotation_about_z(angle: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=np.float32)
 
 
-def random_rotation(rng: np.random.Generator) -> np.ndarray:
-    """(3, 3) float32 rotation drawn uniformly from SO(3)."""
-    q = rng.normal(size=4)
-    q /= np.linalg.norm(q)
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """(3, 3) float64 rotation of the unit quaternion ``q`` = (w, x, y, z) (MuJoCo's order)."""
     w, x, y, z = q
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
             [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
             [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ],
-        dtype=np.float32,
+        ]
     )
+
+
+def quat_slerp(q0: np.ndarray, q1: np.ndarray, t: float) -> np.ndarray:
+    """(4,) unit quaternion a fraction ``t`` in [0, 1] along the shortest arc from ``q0`` to ``q1``."""
+    d = float(np.dot(q0, q1))
+    if d < 0:
+        q1, d = -q1, -d
+    if d > 0.9995:  # nearly parallel: normalised lerp avoids dividing by sin(~0)
+        q = q0 + t * (q1 - q0)
+        return q / np.linalg.norm(q)
+    angle = np.arccos(d)
+    return (np.sin((1 - t) * angle) * q0 + np.sin(t * angle) * q1) / np.sin(angle)
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """(3, 3) float32 rotation drawn uniformly from SO(3)."""
+    q = rng.normal(size=4)
+    return quat_to_matrix(q / np.linalg.norm(q)).astype(np.float32)
 
 
 @dataclass(frozen=True)

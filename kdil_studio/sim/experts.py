@@ -11,7 +11,7 @@ from typing import Iterator
 
 import numpy as np
 
-from kdil_studio.geometry.transforms import rotation_from_6d, rotation_to_6d
+from kdil_studio.geometry.transforms import quat_slerp, quat_to_matrix, rotation_from_6d, rotation_to_6d
 from kdil_studio.sim.objects.base import quat_from_matrix
 from kdil_studio.sim.world import MAX_WIDTH, SimEnv
 
@@ -20,26 +20,6 @@ PAD_CENTRE_BEHIND_TCP = 0.012  # finger pad centre lies 12 mm behind the TCP alo
 
 def _min_jerk(t: np.ndarray) -> np.ndarray:
     return 10 * t**3 - 15 * t**4 + 6 * t**5
-
-
-def _quat_to_mat(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-def _slerp(q0, q1, t):
-    d = float(np.dot(q0, q1))
-    if d < 0:
-        q1, d = -q1, -d
-    if d > 0.9995:
-        q = q0 + t * (q1 - q0)
-        return q / np.linalg.norm(q)
-    th = np.arccos(d)
-    return (np.sin((1 - t) * th) * q0 + np.sin(t * th) * q1) / np.sin(th)
 
 
 def _axis_angle(axis, angle) -> np.ndarray:
@@ -81,7 +61,7 @@ class _Cmd:
         q0, q1 = quat_from_matrix(r0), quat_from_matrix(r1)
         for t in _min_jerk(np.arange(1, n + 1) / n):
             self.pos = p0 + t * (p1 - p0)
-            self.rot = _quat_to_mat(_slerp(q0, q1, t))
+            self.rot = quat_to_matrix(quat_slerp(q0, q1, t))
             self.width = w0 + t * (w1 - w0)
             yield self.action()
 

@@ -22,7 +22,7 @@ import numpy as np
 import mujoco
 
 from kdil_studio.errors import InputError
-from kdil_studio.geometry.transforms import rotation_from_6d, rotation_to_6d
+from kdil_studio.geometry.transforms import quat_slerp, rotation_from_6d, rotation_to_6d
 from kdil_studio.sim.objects.base import ObjectInstance, fmt, quat_about_z, quat_from_matrix
 from kdil_studio.sim.objects.registry import get_instance, list_instances
 from kdil_studio.sim.tasks import Task, make_task
@@ -120,17 +120,6 @@ def build_mjcf(task: Task, objects: list[ObjectInstance], cameras_xml: str = "")
   </actuator>
 </mujoco>
 """
-
-
-def _quat_slerp(q0: np.ndarray, q1: np.ndarray, t: float) -> np.ndarray:
-    d = float(np.dot(q0, q1))
-    if d < 0:
-        q1, d = -q1, -d
-    if d > 0.9995:
-        q = q0 + t * (q1 - q0)
-        return q / np.linalg.norm(q)
-    th = np.arccos(d)
-    return (np.sin((1 - t) * th) * q0 + np.sin(t * th) * q1) / np.sin(th)
 
 
 def _quat_angle(q0: np.ndarray, q1: np.ndarray) -> float:
@@ -258,7 +247,7 @@ class SimEnv:
             q1 = -q1
         ang = _quat_angle(q0, q1)
         if ang > MAX_ROT_STEP:
-            q1 = _quat_slerp(q0, q1, MAX_ROT_STEP / ang)
+            q1 = quat_slerp(q0, q1, MAX_ROT_STEP / ang)
         w0 = self._width_cmd
         w1 = float(np.clip(action[9], 0.0, MAX_WIDTH))
         w1 = w0 + float(np.clip(w1 - w0, -MAX_WIDTH_STEP, MAX_WIDTH_STEP))
@@ -266,7 +255,7 @@ class SimEnv:
         for k in range(1, N_INTERP + 1):
             t = k / N_INTERP
             d.mocap_pos[self._mocap_id] = p0 + t * (p1 - p0)
-            d.mocap_quat[self._mocap_id] = _quat_slerp(q0, q1, t)
+            d.mocap_quat[self._mocap_id] = quat_slerp(q0, q1, t)
             d.ctrl[:] = (w0 + t * (w1 - w0)) / 2
             mujoco.mj_step(m, d, nstep=per)
         self._width_cmd = w1
