@@ -1,0 +1,84 @@
+"""The command line: bad input gives one line `error: ...` and exit 2; good input works."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kdil_studio.data import synthetic
+from kdil_studio.template.model import KnowledgeTemplate
+
+
+def kdil(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "kdil_studio.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=300
+    )
+
+
+@pytest.fixture(scope="module")
+def template_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    rng = np.random.default_rng(0)
+    obj = synthetic.make_object(rng, n_points=2000, dim=64)
+    path = tmp_path_factory.mktemp("templates") / "mug.json"
+    synthetic.make_template(obj, synthetic.keypoint_indices(obj, 6, rng)).save(path)
+    return path
+
+
+def assert_one_line_error(result: subprocess.CompletedProcess, *needles: str) -> None:
+    assert result.returncode == 2, result
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
+    assert "Traceback" not in result.stderr + result.stdout
+    for needle in needles:
+        assert needle in lines[0]
+
+
+def test_template_validate_and_show(template_file: Path) -> None:
+    ok = kdil("template", "validate", str(template_file))
+    assert ok.returncode == 0 and "6 keypoints" in ok.stdout
+    shown = kdil("template", "show", str(template_file))
+    assert shown.returncode == 0
+    template = KnowledgeTemplate.load(template_file)
+    for name in template.names:
+        assert name in shown.stdout
+
+
+def test_template_validate_names_the_wrong_field(template_file: Path, tmp_path: Path) -> None:
+    data = json.loads(template_file.read_text())
+    data["keypoints"][2]["feature"] = data["keypoints"][2]["feature"][:5]
+    broken = tmp_path / "broken.json"
+    broken.write_text(json.dumps(data))
+    assert_one_line_error(kdil("template", "validate", str(broken)), "keypoints[2].feature")
+    assert_one_line_error(kdil("template", "validate", str(tmp_path / "missing.json")), "does not exist")
+    (tmp_path / "junk.json").write_text("{not json")
+    assert_one_line_error(kdil("template", "show", str(tmp_path / "junk.json")), "junk.json")
+
+
+def test_sim_commands_reject_bad_input(tmp_path: Path) -> None:
+    listed = kdil("sim", "list")
+    assert listed.returncode == 0 and "mug: seen mug_classic" in listed.stdout
+    out = str(tmp_path / "x.zarr")
+    assert_one_line_error(kdil("sim", "generate", "--task", "cup", "--episodes", "1", "--out", out), "unknown task")
+    assert_one_line_error(
+        kdil("sim", "generate", "--task", "mug", "--episodes", "1", "--instances", "tool_fork_blue", "--out", out),
+        "does not belong to task 'mug'",
+    )
+    assert_one_line_error(kdil("sim", "generate", "--task", "mug", "--episodes", "0", "--out", out), "--episodes")
+    assert not Path(out).exists()
+
+
+def test_sim_render_writes_a_png(tmp_path: Path) -> None:
+    out = tmp_path / "frame.png"
+    result = kdil("sim", "render", "--task", "drawer", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    import cv2
+
+    image = cv2.imread(str(out))
+    assert image.shape == (480, 1280, 3)
+    assert image.std() > 10  # a rendered scene, not a blank frame
+    assert_one_line_error(kdil("sim", "render", "--task", "drawer", "--out", str(tmp_path / "f.jpg")), ".png")
