@@ -72,6 +72,48 @@ def bench_matching_speed(
     _write_json(json_path, result)
 
 
+@app.command("serve")
+def serve_cmd(
+    session: str = typer.Argument("demo", help="Session name: sessions/<name>/ (created when missing)."),
+    host: str = typer.Option("127.0.0.1", help="Address to bind; anything but localhost warns (no authentication)."),
+    port: int = typer.Option(8080, help="Port."),
+    root: Path = typer.Option(Path("sessions"), help="Folder holding the sessions."),
+) -> None:
+    """Serve the studio (viser) on a session; every change is saved to session.json."""
+    from kdil_studio.studio.app import serve
+
+    serve(session, host=host, port=port, root=root, block=True)
+
+
+@app.command("export-template")
+def export_template_cmd(
+    session: str,
+    name: str = typer.Option(..., help="Template name or object role (mug, coaster, tool, holder, drawer)."),
+    out: Path = typer.Option(Path("templates"), help="Folder (writes NAME.json inside) or a .json path."),
+    root: Path = typer.Option(Path("sessions"), help="Folder holding the sessions."),
+) -> None:
+    """Write a session's template as a validated template file."""
+    from kdil_studio.studio.app import export_template
+
+    typer.echo(f"wrote {export_template(session, name, out, root=root)}")
+
+
+@bench_app.command("studio")
+def bench_studio(
+    json_path: Path = typer.Option(None, "--json", help="Write the results here as JSON."),
+    session: str = typer.Option("demo", help="Session whose dataset is used (never modified)."),
+    dataset: str = typer.Option(None, help="Dataset of the session (default: its first)."),
+    repeats: int = typer.Option(10, help="Timed repeats (median reported)."),
+    weights: Path = typer.Option(None, help="kdil-dense weights (default: the shipped ones)."),
+) -> None:
+    """Server-side latencies: click -> marker, heatmap repaint (100k points), frame switch."""
+    from kdil_studio.bench.studio import format_table, run
+
+    result = run(session=session, repeats=repeats, weights=weights, dataset=dataset)
+    typer.echo(format_table(result))
+    _write_json(json_path, result)
+
+
 @sim_app.command("list")
 def sim_list() -> None:
     """Tasks and their seen / unseen object instances."""

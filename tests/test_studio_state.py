@@ -1,0 +1,350 @@
+"""The studio without a browser: picking, undo/redo, path confinement, autosave, multi-client
+writes, FPS in the mask, heatmaps, matching, and an exported template that matches back
+onto its own frame.
+
+A one-episode mug dataset is simulated once per test session (shared with
+test_studio_browser.py); features come from a kdil-dense network with random weights
+saved in a temp folder, so no test depends on the shipped weights.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from kdil_studio.errors import FormatError, InputError, NotFoundError
+from kdil_studio.geometry.cloud import SemanticCloud
+from kdil_studio.studio import session as fmt
+from kdil_studio.studio.scene import FrameKey, cluster_labels, nearest_point, pick
+from kdil_studio.studio.state import SessionStore, Studio, confine, open_or_create
+from kdil_studio.template.model import KnowledgeTemplate
+
+
+# --------------------------------------------------------------------------- shared fixtures
+
+
+@pytest.fixture(scope="session")
+def studio_data(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A simulated mug episode (both cameras) and random kdil-dense weights, built once."""
+    from kdil_studio.features.dense import DenseConfig, DenseNet, save_weights
+    from kdil_studio.sim.generate import generate
+
+    base = tmp_path_factory.getbasetemp() / "studio-data"
+    dataset = base / "mug_seen.zarr"
+    weights = base / "w.pt"
+    if not weights.exists():
+        torch.manual_seed(0)
+        save_weights(DenseNet(DenseConfig()), weights, training={})
+    if not dataset.exists():
+        generate("mug", 1, "seen", 0, base / "partial.zarr")
+        (base / "partial.zarr").rename(dataset)
+    return {"dataset": dataset, "weights": weights}
+
+
+@pytest.fixture(scope="session")
+def extractor(studio_data):
+    from kdil_studio.features.registry import get_extractor
+
+    return get_extractor("kdil-dense", weights=studio_data["weights"])
+
+
+def make_session(root: Path, name: str, studio_data: dict[str, Path]) -> Path:
+    """``root/name/`` with the shared dataset linked in (a listed dataset may be a link)."""
+    folder = root / name
+    folder.mkdir(parents=True)
+    (folder / "mug_seen.zarr").symlink_to(studio_data["dataset"], target_is_directory=True)
+    open_or_create(name, root, backend={"name": "kdil-dense", "weights": str(studio_data["weights"]), "device": "cpu"})
+    return folder
+
+
+@pytest.fixture
+def studio(tmp_path, studio_data, extractor) -> Studio:
+    make_session(tmp_path, "s", studio_data)
+    return Studio(SessionStore(tmp_path / "s"), extractor=extractor)
+
+
+def ray_to(point: np.ndarray, eye=(1.2, -0.4, 0.7)) -> tuple[np.ndarray, np.ndarray]:
+    eye = np.asarray(eye, np.float32)
+    return eye, np.asarray(point, np.float32) - eye
+
+
+def visible_object_point(studio: Studio, eye=(1.2, -0.4, 0.7)) -> int:
+    """Index of a mask point that the ray from ``eye`` picks itself (not occluded)."""
+    scene = studio.scene()
+    pts = scene.cloud.points
+    for i in np.flatnonzero(studio.object_mask())[::7]:
+        o, d = ray_to(pts[i], eye)
+        if pick(pts, o, d) == i:
+            return int(i)
+    raise AssertionError("no visible object point")
+
+
+# --------------------------------------------------------------------------- pure helpers
+
+
+def test_pick_returns_the_front_point_nearest_the_ray():
+    pts = np.array([[0, 0, 1.0], [0, 0, 2.0], [0.003, 0, 0.5], [0.05, 0, 0.3]], np.float32)
+    # The ray along +z passes 0, 1 (on it) and 2 (3 mm off): the front one within 6 mm is 2.
+    assert pick(pts, (0, 0, 0), (0, 0, 1)) == 2
+    assert pick(pts, (0, 0, 0), (0, 0, 1), radius=0.001) == 0
+    assert pick(pts, (0, 0, 0), (0, 0, -1)) is None  # behind the origin
+    assert pick(pts, (0, 0, 0), (1, 0, 0)) is None
+    assert pick(pts[:0], (0, 0, 0), (0, 0, 1)) is None
+    assert nearest_point(pts, (0.04, 0, 0.31)) == 3
+
+
+def test_confine_refuses_paths_out_of_the_session(tmp_path):
+    base = tmp_path / "s"
+    (base / "templates").mkdir(parents=True)
+    outside = tmp_path / "elsewhere"
+    outside.mkdir()
+    (base / "out").symlink_to(outside, target_is_directory=True)
+    assert confine(base, "templates/x.json") == base / "templates" / "x.json"
+    for bad, word in (("/etc/passwd", "absolute"), ("../x.json", "'..'"), ("templates/../../x", "'..'"),
+                      ("~/x", "absolute"), ("out/x.json", "outside"), ("", "empty")):
+        with pytest.raises(InputError, match=word):
+            confine(base, bad)
+    # A dataset folder of the session (linked from elsewhere) is an allowed root.
+    assert confine(base, "out/x.json", roots=[outside]) == base / "out" / "x.json"
+
+
+def test_session_file_validation_names_the_field(tmp_path):
+    good = fmt.new_session("s", ["a.zarr"])
+    assert fmt.validate(good)["view"]["color_mode"] == "rgb"
+    cases = [
+        ({"schema_version": 9}, "schema_version"),
+        ({"workspace": {"lower": [0, 0], "upper": [1, 1, 1]}}, "workspace.lower"),
+        ({"workspace": {"lower": [1, 0, 0], "upper": [0, 1, 1]}}, "workspace"),
+        ({"view": {**good["view"], "color_mode": "rainbow"}}, "view.color_mode"),
+        ({"templates": {"mug": {"name": "m", "keypoints": [{"name": "a", "position": [0, 0], "feature": [1.0]}]}}},
+         r"templates.mug.keypoints\[0\].position"),
+        ({"typo": 1}, "typo: unknown field"),
+        ({"voxel_size": 0}, "voxel_size"),
+    ]
+    for patch, field in cases:
+        with pytest.raises(FormatError, match=field):
+            fmt.validate({**good, **patch})
+    path = tmp_path / "session.json"
+    path.write_text("{ not json")
+    with pytest.raises(FormatError, match="line 1"):
+        fmt.load_session(path)
+    with pytest.raises(NotFoundError):
+        fmt.load_session(tmp_path / "missing.json")
+
+
+def test_cluster_labels_without_segmentation_finds_objects_on_a_table():
+    rng = np.random.default_rng(0)
+    table = np.c_[rng.uniform(0, 0.6, (6000, 2)), rng.normal(0, 0.001, 6000)]
+    box_a = rng.uniform([0.1, 0.1, 0.01], [0.16, 0.16, 0.10], (1500, 3))
+    box_b = rng.uniform([0.4, 0.4, 0.01], [0.44, 0.44, 0.05], (600, 3))
+    pts = np.concatenate([table, box_a, box_b]).astype(np.float32)
+    n = len(pts)
+    cloud = SemanticCloud(pts, np.zeros((n, 3), np.uint8), None, np.full((n, 2), -1, np.int32),
+                          np.full(n, -1, np.int16))
+    labels = cluster_labels(cloud)
+    assert (labels[:6000] == -1).mean() > 0.95
+    assert (labels[6000:7500] == 0).mean() > 0.95  # the larger box is cluster 0
+    assert (labels[7500:] == 1).mean() > 0.95
+
+
+# --------------------------------------------------------------------------- the studio
+
+
+def test_scene_is_float32_with_features_and_object_masks(studio):
+    scene = studio.scene()
+    c = scene.cloud
+    assert c.points.dtype == np.float32 and c.features.dtype == np.float32
+    assert c.features.shape == (len(c), studio.extractor.dim)
+    assert 5_000 < len(c) < 150_000
+    assert scene.roles == ["coaster", "mug"] and scene.from_segmentation
+    assert studio.role == "mug"  # the manipulated object is selected first
+    assert set(studio.data["templates"]) == {"coaster", "mug"}  # one template per object of the task
+    mug = scene.object_mask("mug")
+    assert 300 < mug.sum() < 20_000
+    # The mug stands on the table: its points lie above z = 0 and inside a ~0.2 m box.
+    extent = c.points[mug].max(0) - c.points[mug].min(0)
+    assert np.all(extent < 0.25) and c.points[mug][:, 2].min() > -0.01
+    assert scene.pca_colors().shape == (len(c), 3)
+
+
+def test_click_adds_keypoint_at_the_picked_point_and_undo_redo(studio):
+    scene = studio.scene()
+    i = visible_object_point(studio)
+    o, d = ray_to(scene.cloud.points[i])
+    k = studio.add_keypoint_at(o, d)
+    assert k == 0
+    kp = studio.draft()["keypoints"][0]
+    np.testing.assert_allclose(kp["position"], scene.cloud.points[i], atol=1e-6)
+    np.testing.assert_allclose(kp["feature"], scene.cloud.features[i], atol=1e-6)
+    assert kp["pixel"] is not None and kp["camera"] in (0, 1)
+    assert studio.add_keypoint_at(o, -d) is None  # a ray pointing away hits nothing
+    # More keypoints, rename, reorder, delete; then undo everything step by step.
+    mask_idx = np.flatnonzero(studio.object_mask())
+    studio.add_keypoint(int(mask_idx[10]))
+    studio.add_keypoint(int(mask_idx[20]), name="rim")
+    studio.rename_keypoint(0, "handle")
+    with pytest.raises(InputError, match="already used"):
+        studio.rename_keypoint(1, "rim")
+    studio.reorder_keypoint(2, 0)
+    assert [k["name"] for k in studio.draft()["keypoints"]] == ["rim", "handle", "kp01"]
+    studio.delete_keypoint(1)
+    states = [[k["name"] for k in studio.draft()["keypoints"]]]
+    assert states[0] == ["rim", "kp01"]
+    expected_back = [["rim", "handle", "kp01"], ["handle", "kp01", "rim"], ["kp00", "kp01", "rim"], ["kp00", "kp01"],
+                     ["kp00"], []]
+    for names in expected_back:
+        assert studio.undo()
+        assert [k["name"] for k in studio.draft()["keypoints"]] == names
+    assert not studio.undo()
+    for names in reversed([states[0], *expected_back[:-1]]):
+        assert studio.redo()
+        assert [k["name"] for k in studio.draft()["keypoints"]] == names
+    assert not studio.redo()
+
+
+def test_move_snaps_to_the_nearest_cloud_point_and_source_frame_is_enforced(studio):
+    pts = studio.scene().cloud.points
+    idx = np.flatnonzero(studio.object_mask())
+    studio.add_keypoint(int(idx[0]))
+    target = pts[idx[50]] + np.float32(0.0004)
+    p = studio.move_keypoint(0, target)
+    assert p == nearest_point(pts, target)
+    np.testing.assert_allclose(studio.draft()["keypoints"][0]["position"], pts[p], atol=1e-7)
+    studio.set_frame(frame=3)
+    with pytest.raises(InputError, match="frame 0"):
+        studio.add_keypoint(0)
+    studio.set_frame(frame=0)
+    studio.add_keypoint(int(idx[5]))
+    assert len(studio.draft()["keypoints"]) == 2
+
+
+def test_fps_samples_only_inside_the_mask(studio):
+    picked = studio.sample(k=10, weights=(1.0, 0.5, 1.0), seed=3)
+    mask = studio.object_mask()
+    assert len(picked) == 10 and len(set(picked)) == 10 and mask[picked].all()
+    studio.set_object("coaster")
+    picked = studio.sample(k=5, weights=(1.0, 0.0, 0.0), seed=0)
+    assert studio.object_mask()[picked].all() and studio.scene().labels[picked].tolist() == [0] * 5
+    assert studio.data["view"]["fps_k"] == 5
+    assert len(studio.draft("mug")["keypoints"]) == 10  # each object has its own template
+
+
+def test_autosave_restart_resumes_exactly(tmp_path, studio_data, extractor):
+    make_session(tmp_path, "s", studio_data)
+    a = Studio(SessionStore(tmp_path / "s"), extractor=extractor)
+    a.set_frame(frame=2)
+    a.sample(k=6)
+    a.rename_keypoint(1, "rim_front")
+    a.set_view(color_mode="pca", point_size=0.006, selected_keypoint=1)
+    saved = json.loads((tmp_path / "s" / "session.json").read_text())
+    assert saved["current"]["frame"] == 2 and saved["view"]["color_mode"] == "pca"
+    # A "killed" server: a new Studio on the same folder sees exactly the same state.
+    b = Studio(SessionStore(tmp_path / "s"), extractor=extractor)
+    assert b.key == FrameKey("mug_seen.zarr", 0, 2)
+    assert b.draft("mug") == a.draft("mug") and b.data["view"] == a.data["view"]
+    assert [k["name"] for k in b.draft()["keypoints"]][1] == "rim_front"
+    assert not list((tmp_path / "s").glob(".session.json.*.tmp"))  # no temp files left behind
+
+
+def _hammer(folder: str, tag: str, n: int) -> None:
+    store = SessionStore(Path(folder))
+    for i in range(n):
+        store.update(lambda d: d["matches"].__setitem__(f"{tag}{i}", "x"))
+
+
+def test_concurrent_writers_never_corrupt_or_lose_edits(tmp_path):
+    store = SessionStore.create(tmp_path / "s", fmt.new_session("s", []))
+    start_rev = store.data["revision"]
+    ctx = multiprocessing.get_context("spawn")
+    procs = [ctx.Process(target=_hammer, args=(str(tmp_path / "s"), f"p{j}-", 25)) for j in range(2)]
+    threads = [threading.Thread(target=_hammer, args=(str(tmp_path / "s"), f"t{j}-", 25)) for j in range(2)]
+    for w in (*procs, *threads):
+        w.start()
+    for w in (*procs, *threads):
+        w.join(60)
+    assert all(p.exitcode == 0 for p in procs)
+    final = fmt.load_session(tmp_path / "s" / "session.json")
+    assert len(final["matches"]) == 100  # every edit of every writer is there
+    assert final["revision"] == start_rev + 100
+    # Two clients of one server share one Studio; a second Studio (another server) sees the edits.
+    assert store.refresh() and len(store.data["matches"]) == 100
+
+
+def test_heatmap_match_and_export_matches_back_onto_its_frame(studio, tmp_path):
+    studio.sample(k=8, seed=1)
+    tpl = studio.draft()
+    sim = studio.heatmap(0)
+    assert sim.shape == (len(studio.scene().cloud),) and sim.dtype == np.float32
+    own = tpl["keypoints"][0]["point"]
+    assert sim[own] == pytest.approx(1.0, abs=1e-5) and sim.max() <= 1.0
+    with pytest.raises(InputError, match="select a template keypoint"):
+        studio.heatmap(99)
+    result = studio.run_match()
+    assert result.ok and result.inliers.all()
+    assert np.abs(result.positions - studio.template().positions).max() < 1e-6
+    # Export (UI: confined to the session) and read back.
+    path = studio.export(out="templates")
+    assert path == studio.folder / "templates" / "mug.json"
+    template = KnowledgeTemplate.load(path)
+    assert template.category == "mug" and len(template.keypoints) == 8
+    assert template.backend == studio.extractor.backend()
+    assert template.provenance.session == "s" and template.provenance.frame == 0
+    with pytest.raises(InputError):
+        studio.export(out="../escape")
+    with pytest.raises(InputError):
+        studio.export(out=str(tmp_path / "abs"))
+    # The exported file matches onto a freshly built cloud of its own frame with ~zero error.
+    from kdil_studio.matching.pipeline import match
+
+    fresh = Studio(SessionStore(studio.folder), extractor=studio.extractor).scene().cloud
+    again = match(template, fresh, method="fine", backend=studio.extractor.backend())
+    errors_mm = 1000 * np.linalg.norm(again.positions - template.positions, axis=1)
+    assert again.ok and errors_mm.max() < 1e-3
+
+
+def test_export_template_function_for_the_cli(studio, tmp_path):
+    from kdil_studio.studio.app import export_template
+
+    studio.sample(k=5)
+    studio.rename_template("mug-v2")
+    out = export_template("s", "mug-v2", tmp_path / "out", root=studio.folder.parent)
+    assert out == tmp_path / "out" / "mug-v2.json" and len(KnowledgeTemplate.load(out).keypoints) == 5
+    assert export_template("s", "mug", tmp_path / "x.json", root=studio.folder.parent) == tmp_path / "x.json"
+    with pytest.raises(InputError, match="2 keypoints|0 keypoints"):
+        export_template("s", "coaster", tmp_path, root=studio.folder.parent)
+    with pytest.raises(NotFoundError, match="no template"):
+        export_template("s", "teapot", tmp_path, root=studio.folder.parent)
+    with pytest.raises(NotFoundError, match="does not exist"):
+        export_template("nope", "mug", tmp_path, root=studio.folder.parent)
+
+
+def test_match_all_stores_results_and_flags_failures(studio):
+    studio.sample(k=6)
+    seen = []
+    out = studio.match_all(progress=lambda i, n: seen.append((i, n)))
+    assert seen == [(1, 1)] and out["count"] == 1
+    row = out["rows"][0]
+    assert row["ok"] and row["failure"] is None and row["inliers"] == 6
+    stored = studio.load_matches()
+    assert stored["rows"][0]["result"]["status"] == ["matched"] * 6
+    assert studio.data["matches"]["mug"] == "matches/mug.json"
+
+
+def test_bad_input_is_an_error_not_a_crash(studio):
+    with pytest.raises(InputError, match="frame 9999"):
+        studio.set_frame(frame=9999)
+    with pytest.raises(InputError, match="not in this session"):
+        studio.set_frame(dataset="../other.zarr")
+    with pytest.raises(InputError, match="at least 3"):
+        studio.run_match()
+    with pytest.raises(InputError, match="object 'teapot'"):
+        studio.set_object("teapot")
+    with pytest.raises(InputError, match="color mode"):
+        studio.set_view(color_mode="rainbow")
