@@ -13,7 +13,11 @@ import typer
 
 from kdil_studio.errors import KdilError
 
-app = typer.Typer(no_args_is_help=True, add_completion=False, help=__doc__.splitlines()[0])
+app = typer.Typer(
+    no_args_is_help=True,
+    add_completion=False,
+    help="kdil-studio: knowledge templates, template matching and the simulated world of KDIL.",
+)
 template_app = typer.Typer(no_args_is_help=True, help="Inspect knowledge template files.")
 bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks that print tables and write JSON.")
 app.add_typer(template_app, name="template")
