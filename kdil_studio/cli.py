@@ -62,6 +62,36 @@ def demo(seed: int = typer.Option(0, help="Seed of the generated scenes.")) -> N
     run_demo(seed=seed, out_dir=root, echo=typer.echo)
 
 
+@bench_app.command("matching")
+def bench_matching(
+    json_path: Path = typer.Option(None, "--json", help="Write the results here as JSON."),
+    quick: bool = typer.Option(False, help="6 scenes per category, 6 poses per scan."),
+    features: str = typer.Option("kdil-dense", "--features", help="Feature backend."),
+    weights: Path = typer.Option(None, "--weights", help="Backend weights (default: shipped)."),
+    scenes: int = typer.Option(None, help="Scenes per category (default 100, quick 6)."),
+) -> None:
+    """Matching accuracy on unseen instances and real scans (paper Table IV): error cm, <3 cm rate, ms."""
+    from kdil_studio.bench.matching_accuracy import format_table, run
+
+    result = run(quick=quick, backend=features, weights=weights, n_scenes=scenes, echo=typer.echo)
+    typer.echo(format_table(result))
+    _write_json(json_path, result)
+
+
+@template_app.command("build-shipped")
+def template_build_shipped(
+    out: Path = typer.Option(Path("templates"), help="Folder of the template files."),
+    features: str = typer.Option("kdil-dense", "--features", help="Feature backend."),
+    weights: Path = typer.Option(None, "--weights", help="Backend weights (default: shipped)."),
+    seed: int = typer.Option(0, help="Reset seed of the seen instances' scenes."),
+) -> None:
+    """Build templates/<object>.json for every task object on the seen instances."""
+    from kdil_studio.template.shipped import build_shipped_templates
+
+    for info in build_shipped_templates(out, backend=features, weights=weights, seed=seed).values():
+        typer.echo(f"{info['path']}: {info['kind']} ({len(info['keypoints'])} keypoints)")
+
+
 @bench_app.command("matching-speed")
 def bench_matching_speed(
     json_path: Path = typer.Option(None, "--json", help="Write the results here as JSON."),

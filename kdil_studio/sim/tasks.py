@@ -212,9 +212,10 @@ class DrawerTask(Task):
         return [instance]
 
     def sample_layout(self, rng, objects):
-        xy = np.array([rng.uniform(0.50, 0.60), rng.uniform(-0.12, 0.12)])
-        # the drawer front (+x of the object) faces the robot at the origin, +-20 deg
-        yaw = float(np.pi + np.arctan2(xy[1], xy[0]) + rng.uniform(-0.35, 0.35))
+        xy = np.array([rng.uniform(0.42, 0.52), rng.uniform(0.0, 0.12)])
+        # the drawer front (+x of the object) faces between the front camera (+x) and the
+        # side camera (-y), +-20 deg, so both cameras see the handle the policy must find
+        yaw = float(-np.pi / 4 + rng.uniform(-0.35, 0.35))
         return Layout({"drawer": (np.array([*xy, 0.0]), yaw)})
 
     def success(self, env):

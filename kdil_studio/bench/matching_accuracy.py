@@ -1,0 +1,283 @@
+"""``kdil-studio bench matching``: matching accuracy on unseen instances (paper, Table IV).
+
+Per category (mug, tool, drawer) two templates are built once on the *seen* instance in
+the layout of :data:`~kdil_studio.template.shipped.TEMPLATE_SEED` (the shipped templates'
+scene): a hand-named one (the instance's visible semantic keypoints) and an FPS one
+(K = 12), both with :func:`kdil_studio.template.shipped.build_template`. They are matched on
+``n_scenes`` scenes of the *unseen* instances (cycled), each a random reset layout (full yaw
+for mug and tool, the drawer facing the robot ±20° and opened 0-5 cm), both cameras fused,
+depth noise on, once with the table left in the cloud and once with it removed
+(:mod:`kdil_studio.bench.scenes`).
+
+Ground truth: a template keypoint's part coordinate is read on the seen instance at the
+keypoint's source pixel (noise-free render); its position on a target instance is the
+nearest part coordinate on the target's surface atlas, moved by the scene's pose of its
+body (:class:`~kdil_studio.bench.scenes.SurfaceAtlas`). Error: L2 distance of the matched to
+the true keypoint; "matched": error < 3 cm (the paper's definition).
+
+Backends: the named feature backend (kdil-dense by default) and ``oracle`` (part coordinates
+as features, :func:`~kdil_studio.bench.scenes.oracle_features`): the upper bound that the
+matching itself allows. Methods: top1, coarse, coarse+fine (the paper's method).
+The real-scan protocol of :mod:`kdil_studio.bench.scans` adds rows ``scan:<folder>``.
+"""
+
+from __future__ import annotations
+
+import resource
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from kdil_studio.bench.scenes import EvalScene, SurfaceAtlas, build_atlas, oracle_features, render_scene, reset_scene
+from kdil_studio.errors import InputError
+from kdil_studio.matching.params import MatchParams
+from kdil_studio.matching.pipeline import match
+from kdil_studio.template.model import FeatureBackend, KnowledgeTemplate, Keypoint
+from kdil_studio.template.shipped import TEMPLATE_SEED, build_template
+
+CATEGORIES = ("mug", "tool", "drawer")
+"""Categories with unseen instances (coaster and holder have one instance each)."""
+N_SCENES = 100
+"""Scenes per category in a full run (issue: ≥ 100)."""
+N_SCENES_QUICK = 6
+"""Scenes per category with ``--quick``."""
+METHODS = (("top1", "top1"), ("coarse", "coarse"), ("fine", "coarse+fine"))
+"""(pipeline method, row label)."""
+MATCHED_CM = 3.0
+"""A keypoint is matched when its error is below this (paper, Table IV)."""
+GOAL = {"mean_error_cm": 1.5, "matched_rate": 0.9}
+"""Issue goal for kdil-dense coarse+fine, unseen instances, table in, every category."""
+ORACLE = "oracle"
+"""Backend label of the oracle-feature rows."""
+SCENE_SEED0 = 1000
+"""Reset seed of the first evaluation scene (template scenes use TEMPLATE_SEED)."""
+
+
+def keypoint_parts(template: KnowledgeTemplate, env, scene: EvalScene, role_index: int) -> np.ndarray:
+    """(K, C) float32 part coordinates of the template's keypoints on the scene's object.
+
+    Read at each keypoint's source pixel in the noise-free render, so the template must
+    have been made on ``scene`` (checked: the keypoint lies within 2 cm of that point).
+    """
+    obj = env.objects[role_index]
+    out = []
+    for kp in template.keypoints:
+        if kp.pixel is None:
+            raise InputError(f"template keypoint {kp.name} has no source pixel; ground truth needs one")
+        p, geom = scene.exact_at(kp.camera, kp.pixel)
+        if geom < 0 or env.geom_object[geom] != role_index:
+            raise InputError(f"template keypoint {kp.name}: its pixel does not see {env.roles[role_index]}")
+        if np.linalg.norm(p - kp.position) > 0.02:
+            raise InputError(f"template keypoint {kp.name} is not on this scene (2 cm check); wrong template scene")
+        body = int(env.model.geom_bodyid[geom])
+        T = scene.body_poses[body]
+        out.append(T[:3, :3].T @ (p - T[:3, 3]))
+    return obj.part_coordinates(np.array(out))
+
+
+def oracle_template(template: KnowledgeTemplate, parts: np.ndarray) -> KnowledgeTemplate:
+    """The template with its features replaced by oracle features ``[0, part coordinates]``."""
+    feats = np.concatenate([np.zeros((len(parts), 1), np.float32), parts], axis=1)
+    backend = FeatureBackend(ORACLE, feats.shape[1], "")
+    kps = tuple(Keypoint(name=k.name, position=k.position, feature=f, pixel=k.pixel, camera=k.camera)
+                for k, f in zip(template.keypoints, feats))
+    return KnowledgeTemplate(name=template.name + "-oracle", category=template.category, backend=backend,
+                             keypoints=kps, provenance=template.provenance)
+
+
+class _Tally:
+    """Errors (m) and times (ms) per row key."""
+
+    def __init__(self) -> None:
+        self.errors: dict[tuple, list[np.ndarray]] = {}
+        self.times: dict[tuple, list[float]] = {}
+        self.scenes: dict[tuple, int] = {}
+
+    def add(self, key: tuple, errors: np.ndarray, ms: float) -> None:
+        self.errors.setdefault(key, []).append(np.asarray(errors, dtype=np.float64))
+        self.times.setdefault(key, []).append(float(ms))
+        self.scenes[key] = self.scenes.get(key, 0) + 1
+
+    def rows(self, fields: tuple[str, ...]) -> list[dict]:
+        out = []
+        for key, errs in self.errors.items():
+            e = np.concatenate(errs) * 100.0
+            out.append({
+                **dict(zip(fields, key)),
+                "mean_error_cm": float(e.mean()),
+                "median_error_cm": float(np.median(e)),
+                "matched_rate": float(np.mean(e < MATCHED_CM)),
+                "median_ms": float(np.median(self.times[key])),
+                "n_scenes": self.scenes[key],
+                "n_keypoints": int(e.size),
+            })
+        return out
+
+
+ROW_FIELDS = ("category", "backend", "template", "method", "table")
+
+
+def match_all(tally: _Tally, category: str, backend_name: str, templates: dict[str, KnowledgeTemplate],
+              truths: dict[str, np.ndarray], scene: EvalScene, params: MatchParams, seed: int,
+              tables: tuple[str, ...] = ("in", "removed")) -> None:
+    """Match every template by every method on ``scene`` with the table in and/or removed; tally errors."""
+    for table in tables:
+        s = scene if table == "in" else scene.without_table()
+        for tname, template in templates.items():
+            for method, label in METHODS:
+                result = match(template, s.cloud, method=method, params=params, seed=seed)
+                err = np.linalg.norm(result.positions - truths[tname], axis=1)
+                tally.add((category, backend_name, tname, label, table), err, result.timings_ms["total"])
+
+
+def run_category(
+    category: str, extractor, n_scenes: int, seed: int = 0, params: MatchParams = MatchParams(),
+    tally: _Tally | None = None, echo: Callable[[str], None] = lambda s: None,
+    templates_dir: Path | None = None,
+) -> tuple[_Tally, dict]:
+    """All scenes of one category; returns the tally and the templates' description."""
+    from kdil_studio.sim.objects.registry import list_instances
+    from kdil_studio.sim.world import SimEnv
+    from kdil_studio.template.shipped import template_scene
+
+    tally = tally or _Tally()
+    backend = extractor.backend()
+    env_seen, tscene = template_scene(category, extractor, TEMPLATE_SEED, rng_seed=seed)
+    role = env_seen.roles.index(category)
+    templates: dict[str, KnowledgeTemplate] = {}
+    for kind in ("named", "fps"):
+        try:
+            templates[kind] = build_template(env_seen, tscene, role, backend, kind=kind, seed=seed).template
+        except InputError as exc:
+            echo(f"{category}: no {kind} template ({exc})")
+    if templates_dir is not None:
+        path = Path(templates_dir) / f"{category}.json"
+        if path.is_file():
+            shipped = KnowledgeTemplate.load(path)
+            if shipped.backend == backend:
+                templates["shipped"] = shipped
+            else:
+                echo(f"{path}: made with another backend ({shipped.backend.weights_hash[:15]}…); not used")
+    parts = {k: keypoint_parts(t, env_seen, tscene, role) for k, t in templates.items()}
+    oracles = {k: oracle_template(t, parts[k]) for k, t in templates.items()}
+    env_seen.close()
+    info = {k: {"name": t.name, "k": len(t.keypoints), "keypoints": t.names} for k, t in templates.items()}
+
+    unseen = list_instances(category)["unseen"]
+    envs: dict[str, tuple[SimEnv, SurfaceAtlas]] = {}
+    for j in range(n_scenes):
+        inst = unseen[j % len(unseen)]
+        if inst not in envs:
+            env = SimEnv(category, inst, render=True)
+            envs[inst] = (env, build_atlas(env, env.roles.index(category)))
+        env, atlas = envs[inst]
+        scene_seed = SCENE_SEED0 + j
+        reset_scene(env, scene_seed)
+        scene = render_scene(env, extractor, np.random.default_rng([seed, scene_seed]), seed=scene_seed)
+        truths = {k: atlas.world(q, scene.body_poses) for k, q in parts.items()}
+        match_all(tally, category, backend.name, templates, truths, scene, params, seed=scene_seed)
+        oscene = scene.with_features(oracle_features(env, scene, env.roles.index(category)))
+        # oracle features put the table at distance √2 from every keypoint: removing it changes nothing
+        match_all(tally, category, ORACLE, oracles, truths, oscene, params, seed=scene_seed, tables=("in",))
+        echo(f"{category}: scene {j + 1}/{n_scenes} ({inst})")
+    for env, _ in envs.values():
+        env.close()
+    return tally, info
+
+
+def run(
+    quick: bool = False,
+    backend: str = "kdil-dense",
+    weights: Path | None = None,
+    n_scenes: int | None = None,
+    seed: int = 0,
+    categories: tuple[str, ...] = CATEGORIES,
+    scans: bool = True,
+    templates_dir: Path | None = Path("templates"),
+    echo: Callable[[str], None] = lambda s: None,
+) -> dict:
+    """The whole benchmark: ``{"rows": [...], "goal": {...}, "settings": {...}, "notes": [...]}``.
+
+    Rows have ``category, backend, template, method, table, mean_error_cm,
+    median_error_cm, matched_rate, median_ms, n_scenes, n_keypoints``.
+    """
+    from kdil_studio.features.registry import get_extractor
+
+    extractor = get_extractor(backend, weights=weights)
+    n = n_scenes if n_scenes is not None else (N_SCENES_QUICK if quick else N_SCENES)
+    start = time.perf_counter()
+    tally = _Tally()
+    templates = {}
+    for category in categories:
+        _, templates[category] = run_category(category, extractor, n, seed=seed, tally=tally, echo=echo,
+                                              templates_dir=templates_dir)
+    rows = tally.rows(ROW_FIELDS)
+    notes = []
+    scan_info = None
+    if scans:
+        from kdil_studio.bench import scans as scan_bench
+
+        if scan_bench.meshes_root() is None:
+            msg = f"scan rows skipped: no meshes at {scan_bench.MESHES_DIR}"
+            echo(msg)
+            notes.append(msg)
+        else:
+            scan_rows, scan_info = scan_bench.run(extractor, quick=quick, seed=seed, echo=echo)
+            rows += scan_rows
+    goal = {}
+    for category in categories:
+        for tname in templates[category]:
+            r = _find(rows, category=category, backend=extractor.backend().name, template=tname,
+                      method="coarse+fine", table="in")
+            if r is not None:
+                goal[f"{category}/{tname}"] = bool(r["mean_error_cm"] <= GOAL["mean_error_cm"]
+                                                   and r["matched_rate"] >= GOAL["matched_rate"])
+    return {
+        "rows": rows,
+        "goal": {"target": GOAL, "met": goal},
+        "templates": templates,
+        "scans": scan_info,
+        "settings": {"backend": extractor.backend().name, "weights_hash": extractor.backend().weights_hash,
+                     "n_scenes": n, "quick": quick, "seed": seed, "template_seed": TEMPLATE_SEED,
+                     "matched_cm": MATCHED_CM},
+        "notes": notes,
+        "wall_s": time.perf_counter() - start,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "threads": torch.get_num_threads(),
+    }
+
+
+def _find(rows: list[dict], **key) -> dict | None:
+    for r in rows:
+        if all(r.get(k) == v for k, v in key.items()):
+            return r
+    return None
+
+
+def format_table(result: dict) -> str:
+    """A markdown table: one line per (category, backend, template, table), methods side by side."""
+    labels = [label for _, label in METHODS]
+    header = "| category | backend | template | table | " + " | ".join(f"{m} cm / <3cm / ms" for m in labels) + " |"
+    lines = [header, "|" + "---|" * (4 + len(labels))]
+    groups: dict[tuple, dict[str, dict]] = {}
+    for r in result["rows"]:
+        groups.setdefault((r["category"], r["backend"], r["template"], r["table"]), {})[r["method"]] = r
+    for (cat, backend, tname, table), by in groups.items():
+        cells = []
+        for m in labels:
+            r = by.get(m)
+            cells.append("-" if r is None else f"{r['mean_error_cm']:.2f} / {r['matched_rate']:.0%} / {r['median_ms']:.0f}")
+        lines.append(f"| {cat} | {backend} | {tname} | {table} | " + " | ".join(cells) + " |")
+    met = result["goal"]["met"]
+    if met:
+        t = result["goal"]["target"]
+        lines.append(f"\ngoal (coarse+fine, table in: mean ≤ {t['mean_error_cm']} cm, matched ≥ {t['matched_rate']:.0%}): "
+                     + ", ".join(f"{k} {'met' if v else 'NOT met'}" for k, v in met.items()))
+    for note in result.get("notes", []):
+        lines.append(note)
+    lines.append(f"{result['settings']['n_scenes']} scenes per category; wall {result['wall_s']:.0f} s; "
+                 f"peak RSS {result['peak_rss_mb']:.0f} MB; torch threads {result['threads']}")
+    return "\n".join(lines)

@@ -1,0 +1,290 @@
+"""The paper's matching protocol on real scans (Table IV): one object, many table poses, known answer.
+
+The meshes are evaluation data in ``../shared/meshes`` relative to the repository root
+(:data:`MESHES_DIR`; see its README for sources and units): textured YCB / Google Scanned
+Objects mugs, YCB fork, spoon and spatula, and LIBERO's wooden cabinet (base, three
+drawers and handles, kept closed). kdil-dense never trains on them.
+
+Per object (:data:`SCANS`): a MuJoCo world with the table and the two default cameras and
+the object as one mocap body of textured mesh geoms (MuJoCo loads OBJ with texture
+coordinates; ``<texture type="2d" file=...png>`` + ``<material>``). The mesh is scaled to
+metres (``mug_ycb_025`` is in centimetres; the cabinet is scaled to :data:`CABINET_WIDTH_M`
+wide), centred on its footprint and set on the table. It is rendered in ``n_poses``
+random table poses (yaw + position; the cabinet's front turned toward the cameras ±30°),
+both cameras fused, depth noise on. A template (FPS, K = 12) is built on pose 0 and
+matched on all the others. Ground truth: each keypoint's noise-free surface point at its
+source pixel, in the object frame, moved by the known pose. The oracle row uses the
+object-frame coordinates (divided by the half extent) as features.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from kdil_studio.bench.scenes import VOXEL_M, EvalScene, render_scene
+from kdil_studio.errors import NotFoundError
+from kdil_studio.geometry.cloud import Box
+from kdil_studio.sim.cameras import Renderer, camera_mjcf, default_cameras
+from kdil_studio.sim.objects.base import fmt, quat_about_z
+from kdil_studio.template.model import FeatureBackend, Keypoint, KnowledgeTemplate
+
+MESHES_DIR = Path(__file__).resolve().parents[2].parent / "shared" / "meshes"
+"""``../shared/meshes`` relative to the repository root."""
+CABINET_WIDTH_M = 0.40
+"""The LIBERO cabinet is in its own units; scaled to this width (README: about 0.4 m)."""
+N_POSES = 31
+"""Poses per object in a full run: pose 0 makes the template, the other 30 are matched (issue: ≥ 30)."""
+N_POSES_QUICK = 6
+"""Poses per object with ``--quick``."""
+SCAN_WORKSPACE = Box(np.array([0.25, -0.36, -0.01], dtype=np.float32), np.array([0.95, 0.36, 0.42], dtype=np.float32))
+"""Crop box of the scan clouds: the evaluation box, taller for the 0.34 m cabinet."""
+_CABINET_PARTS = ("base", "top", "middle", "bottom", "top_handle", "middle_handle", "bottom_handle")
+_CABINET_TEXTURES = {"top_handle": "metal", "middle_handle": "metal"}
+"""The texture shipped beside each part (the bottom handle's folder holds the wood texture)."""
+
+
+@dataclass(frozen=True)
+class ScanSpec:
+    """One scanned object: its mesh files (each with its texture) and the unit scale."""
+
+    folder: str
+    parts: tuple[tuple[str, str], ...]
+    """(obj file, png texture) relative to the folder."""
+    scale: float | None
+    """Metres per file unit; None = fit the width to CABINET_WIDTH_M."""
+    kind: str
+    """"mug", "tool" or "cabinet" (sets the pose distribution)."""
+
+
+SCANS: tuple[ScanSpec, ...] = (
+    ScanSpec("mug_ycb_025", (("textured.obj", "MI_025_mug_MI_025_mug_D.png"),), 0.01, "mug"),
+    ScanSpec("mug_gso_cole_blue", (("model_0.obj", "texture.png"),), 1.0, "mug"),
+    ScanSpec("tool_ycb_030_fork", (("textured.obj", "texture_map.png"),), 1.0, "tool"),
+    ScanSpec("tool_ycb_031_spoon", (("textured.obj", "texture_map.png"),), 1.0, "tool"),
+    ScanSpec("tool_ycb_033_spatula", (("textured.obj", "texture_map.png"),), 1.0, "tool"),
+    ScanSpec(
+        "drawer_libero_wooden_cabinet",
+        tuple((f"wooden_cabinet_{p}/wooden_cabinet_{p}.obj", f"wooden_cabinet_{p}/{_CABINET_TEXTURES.get(p, 'dark_fine_wood')}.png")
+              for p in _CABINET_PARTS),
+        None, "cabinet",
+    ),
+)
+
+
+def meshes_root(root: Path | None = None) -> Path | None:
+    """The meshes folder if it exists (``root`` or :data:`MESHES_DIR`), else None."""
+    root = Path(root) if root is not None else MESHES_DIR
+    return root if root.is_dir() else None
+
+
+def load_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices (V, 3) float64 and triangles (F, 3) int64 of an OBJ file (polygons fanned)."""
+    verts, faces = [], []
+    with open(path, encoding="utf-8", errors="replace") as f:
+        for line in f:
+            if line.startswith("v "):
+                verts.append([float(x) for x in line.split()[1:4]])
+            elif line.startswith("f "):
+                idx = [int(tok.split("/")[0]) for tok in line.split()[1:]]
+                idx = [i - 1 if i > 0 else len(verts) + i for i in idx]
+                faces += [[idx[0], idx[j], idx[j + 1]] for j in range(1, len(idx) - 1)]
+    return np.asarray(verts, dtype=np.float64), np.asarray(faces, dtype=np.int64)
+
+
+def _placement(spec: ScanSpec, root: Path) -> tuple[float, np.ndarray]:
+    """(scale, offset): body-frame point = scale * file point + offset (footprint centred, bottom at z = 0)."""
+    verts = np.concatenate([load_obj(root / spec.folder / obj)[0] for obj, _ in spec.parts])
+    lo, hi = verts.min(0), verts.max(0)
+    scale = spec.scale if spec.scale is not None else CABINET_WIDTH_M / float(hi[0] - lo[0])
+    offset = -scale * np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])
+    return scale, offset
+
+
+def surface_points(spec: ScanSpec, root: Path | None = None, spacing: float = 0.0015, seed: int = 0) -> np.ndarray:
+    """(M, 3) float32 points on the object's triangles, body frame, metres, ~one per ``spacing``² (area-weighted)."""
+    root = meshes_root(root)
+    scale, offset = _placement(spec, root)
+    rng = np.random.default_rng(seed)
+    tris = []
+    for obj, _ in spec.parts:
+        v, f = load_obj(root / spec.folder / obj)
+        tris.append(v[f] * scale + offset)
+    tri = np.concatenate(tris)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    n = int(np.clip(area.sum() / spacing**2, 10_000, 2_000_000))
+    pick = rng.choice(len(tri), size=n, p=area / area.sum())
+    a, b = rng.random((2, n, 1))
+    flip = a + b > 1
+    a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
+    t = tri[pick]
+    pts = t[:, 0] + a * (t[:, 1] - t[:, 0]) + b * (t[:, 2] - t[:, 0])
+    return np.concatenate([tri.reshape(-1, 3), pts]).astype(np.float32)
+
+
+def scan_mjcf(spec: ScanSpec, root: Path | None = None) -> str:
+    """The MJCF of the table, the default cameras and the object as mocap body ``scan``."""
+    root = meshes_root(root)
+    if root is None or not (root / spec.folder).is_dir():
+        raise NotFoundError(f"scan folder {spec.folder} not found under {MESHES_DIR}")
+    scale, offset = _placement(spec, root)
+    assets, geoms = [], []
+    for i, (obj, png) in enumerate(spec.parts):
+        assets.append(f'<texture name="tex{i}" type="2d" file="{root / spec.folder / png}"/>'
+                      f'<material name="mat{i}" texture="tex{i}" specular="0.2" shininess="0.2"/>'
+                      f'<mesh name="mesh{i}" file="{root / spec.folder / obj}" scale="{scale:.9g} {scale:.9g} {scale:.9g}" '
+                      'inertia="shell"/>')
+        geoms.append(f'<geom name="scan/part{i}" type="mesh" mesh="mesh{i}" material="mat{i}" pos="{fmt(offset)}" '
+                     'contype="0" conaffinity="0" group="0"/>')
+    cams = "".join(camera_mjcf(c) for c in default_cameras())
+    return f"""
+<mujoco model="scan_{spec.folder}">
+  <compiler angle="radian"/>
+  <visual><global offwidth="640" offheight="480"/>
+    <headlight ambient="0.35 0.35 0.35" diffuse="0.5 0.5 0.5"/></visual>
+  <asset>
+    <texture name="tabletex" type="2d" builtin="checker" rgb1="0.62 0.60 0.56" rgb2="0.58 0.56 0.52"
+             width="256" height="256"/>
+    <material name="tablemat" texture="tabletex" texrepeat="8 8"/>
+    {''.join(assets)}
+  </asset>
+  <worldbody>
+    <light name="top" pos="0.5 0 1.5" dir="0 0 -1" diffuse="0.6 0.6 0.6" castshadow="false"/>
+    <geom name="floor" type="plane" pos="0 0 -0.75" size="3 3 0.1" rgba="0.3 0.3 0.32 1"/>
+    <geom name="table" type="box" pos="0.45 0 -0.02" size="0.6 0.7 0.02" material="tablemat"/>
+    {cams}
+    <body name="scan" mocap="true" pos="0.5 0 0">{''.join(geoms)}</body>
+  </worldbody>
+</mujoco>
+"""
+
+
+class ScanWorld:
+    """A scanned object on the table, posed by :meth:`set_pose`, rendered by the default cameras.
+
+    Duck-types the parts of :class:`~kdil_studio.sim.world.SimEnv` that
+    :func:`~kdil_studio.bench.scenes.render_scene` reads (``model``, ``data``, ``cameras``,
+    ``geom_object``, ``render_views``); the object is task object 0.
+    """
+
+    def __init__(self, spec: ScanSpec, root: Path | None = None) -> None:
+        self.spec = spec
+        self.model = mujoco.MjModel.from_xml_string(scan_mjcf(spec, root))
+        self.data = mujoco.MjData(self.model)
+        self.cameras = default_cameras()
+        self.body = int(mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "scan"))
+        self.geom_object = np.where(self.model.geom_bodyid == self.body, 0, -1).astype(np.int16)
+        self._renderer: Renderer | None = None
+        mujoco.mj_forward(self.model, self.data)
+
+    def set_pose(self, position: np.ndarray, yaw: float) -> None:
+        """Put the object's footprint centre at ``position`` (3,) with yaw ``yaw`` rad."""
+        mocap = int(self.model.body_mocapid[self.body])
+        self.data.mocap_pos[mocap] = position
+        self.data.mocap_quat[mocap] = quat_about_z(yaw)
+        mujoco.mj_forward(self.model, self.data)
+
+    def pose(self) -> np.ndarray:
+        """(4, 4) float64 object pose in the base frame."""
+        T = np.eye(4)
+        T[:3, :3] = self.data.xmat[self.body].reshape(3, 3)
+        T[:3, 3] = self.data.xpos[self.body]
+        return T
+
+    def render_views(self) -> dict:
+        if self._renderer is None:
+            self._renderer = Renderer(self.model, self.cameras)
+        return self._renderer.render(self.data)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+        self._renderer = None
+
+
+def random_pose(kind: str, rng: np.random.Generator) -> tuple[np.ndarray, float]:
+    """A random table pose (position (3,), yaw) for an object of ``kind``."""
+    if kind == "cabinet":
+        xy = np.array([rng.uniform(0.52, 0.60), rng.uniform(-0.08, 0.08)])
+        # the front (-y of the mesh) faces between the front (+x) and side (-y) cameras, ±30°
+        yaw = np.pi / 4 + rng.uniform(-np.pi / 6, np.pi / 6)
+    else:
+        xy = np.array([rng.uniform(0.42, 0.64), rng.uniform(-0.18, 0.18)])
+        yaw = rng.uniform(-np.pi, np.pi)
+    return np.array([*xy, 0.0005]), float(yaw)
+
+
+def body_points_at(scene: EvalScene, world: ScanWorld, template: KnowledgeTemplate) -> np.ndarray:
+    """(K, 3) object-frame noise-free points at the template keypoints' source pixels."""
+    T = scene.body_poses[world.body]
+    out = []
+    for kp in template.keypoints:
+        p, _ = scene.exact_at(kp.camera, kp.pixel)
+        out.append(T[:3, :3].T @ (p - T[:3, 3]))
+    return np.array(out)
+
+
+def _oracle(points_obj: np.ndarray, on_object: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """(N, 5) oracle features ``[background, 1, x/hx, y/hy, z/hz]`` (background rows ``[1, 0, ...]``)."""
+    f = np.zeros((len(points_obj), 5), dtype=np.float32)
+    f[on_object, 1] = 1.0
+    f[on_object, 2:] = points_obj[on_object] / half
+    f[~on_object, 0] = 1.0
+    return f
+
+
+def run(extractor, quick: bool = False, seed: int = 0, n_poses: int | None = None, root: Path | None = None,
+        echo: Callable[[str], None] = lambda s: None) -> tuple[list[dict], dict]:
+    """Rows ``category = "scan:<folder>"`` for every scan (see the module docstring) and per-scan info."""
+    from kdil_studio.bench.matching_accuracy import ORACLE, ROW_FIELDS, _Tally, match_all
+    from kdil_studio.matching.params import MatchParams
+    from kdil_studio.template.sampling import sample_keypoints
+    from kdil_studio.template.model import Provenance, template_from_cloud
+
+    root = meshes_root(root)
+    n = n_poses if n_poses is not None else (N_POSES_QUICK if quick else N_POSES)
+    tally, info = _Tally(), {}
+    params = MatchParams()
+    backend = extractor.backend()
+    for spec in SCANS:
+        if not (root / spec.folder).is_dir():
+            echo(f"scan {spec.folder}: folder missing, skipped")
+            continue
+        category = f"scan:{spec.folder}"
+        world = ScanWorld(spec, root)
+        rng = np.random.default_rng([seed, len(spec.folder)])
+        half = None
+        template = otemplate = None
+        for j in range(n):
+            world.set_pose(*random_pose(spec.kind, rng))
+            scene = render_scene(world, extractor, np.random.default_rng([seed, j]), voxel=VOXEL_M,
+                                 workspace=SCAN_WORKSPACE, seed=j)
+            on = scene.object_index == 0
+            pts_obj = scene.body_frame_points()
+            if j == 0:
+                half = np.maximum(np.abs(pts_obj[on]).max(0), 0.01).astype(np.float32)
+                idx = sample_keypoints(scene.cloud, 12, mask=on, seed=seed)
+                template = template_from_cloud(scene.cloud, idx, name=f"{spec.folder}-fps", category=category,
+                                               backend=backend, provenance=Provenance.now())
+                kp_obj = body_points_at(scene, world, template)
+                of = _oracle(kp_obj, np.ones(len(kp_obj), bool), half)
+                otemplate = KnowledgeTemplate(
+                    name=template.name + "-oracle", category=category, backend=FeatureBackend(ORACLE, 5, ""),
+                    keypoints=tuple(Keypoint(k.name, k.position, f, k.pixel, k.camera)
+                                    for k, f in zip(template.keypoints, of)),
+                    provenance=template.provenance)
+                info[category] = {"n_points_object": int(on.sum()), "extent_m": (2 * half).tolist()}
+                continue
+            T = world.pose()
+            truth = (kp_obj @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+            match_all(tally, category, backend.name, {"fps": template}, {"fps": truth}, scene, params, seed=j)
+            oscene = scene.with_features(_oracle(np.nan_to_num(pts_obj), on, half))
+            match_all(tally, category, ORACLE, {"fps": otemplate}, {"fps": truth}, oscene, params, seed=j,
+                      tables=("in",))
+            echo(f"{category}: pose {j}/{n - 1}")
+        world.close()
+    return tally.rows(ROW_FIELDS), info

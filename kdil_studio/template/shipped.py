@@ -1,0 +1,151 @@
+"""The shipped knowledge templates (``templates/<object>.json``), one per task object.
+
+Each is built on the *seen* instance of its task, in the layout of reset seed
+:data:`TEMPLATE_SEED`, from the fused cloud of both cameras (depth noise on, features of
+the named backend; :func:`kdil_studio.bench.scenes.render_scene`):
+
+- **named** (used where at least :data:`NAMED_MIN_VISIBLE` of the instance's semantic
+  keypoints are visible): every ground-truth keypoint of the object that has a cloud
+  point of the object within :data:`VISIBLE_RADIUS_M` becomes a template keypoint at
+  its nearest such point, keeping the keypoint's name (``handle_top``, ``rim_left`` ...).
+  The ground truth is used only to *name and place* the clicks a user would make; the
+  features come from the cloud like any hand-picked template.
+- **fps** otherwise: :data:`FPS_K` keypoints by farthest point sampling over position +
+  color + feature inside the object's segmentation mask
+  (:func:`kdil_studio.template.sampling.sample_keypoints`).
+
+:func:`build_shipped_templates` writes the files and says which rule each one used.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from kdil_studio.errors import InputError
+from kdil_studio.template.model import FeatureBackend, KnowledgeTemplate, Provenance, template_from_cloud
+from kdil_studio.template.sampling import sample_keypoints
+
+TEMPLATE_SEED = 0
+"""Reset seed of the seen-instance scene every shipped and benchmark template is built on."""
+FPS_K = 12
+"""Keypoints of an FPS template (issue: K = 12)."""
+NAMED_MIN_VISIBLE = 3
+"""A named template needs this many visible semantic keypoints (a similarity needs 3)."""
+VISIBLE_RADIUS_M = 0.008
+"""A semantic keypoint is visible when a cloud point of its object lies this close (metres)."""
+OBJECTS: dict[str, tuple[str, str]] = {
+    "mug": ("mug", "mug"),
+    "coaster": ("mug", "coaster"),
+    "tool": ("tool", "tool"),
+    "holder": ("tool", "holder"),
+    "drawer": ("drawer", "drawer"),
+}
+"""Shipped template (file stem) -> (task, role of the object in that task)."""
+
+
+@dataclass(frozen=True)
+class BuiltTemplate:
+    """A template built on a rendered scene, with where its keypoints came from."""
+
+    template: KnowledgeTemplate
+    kind: str
+    """"named" or "fps" (see the module docstring)."""
+    indices: np.ndarray
+    """(K,) int64 indices of the keypoints in the scene's cloud."""
+
+
+def template_scene(task: str, extractor, seed: int = TEMPLATE_SEED, rng_seed: int = 0):
+    """(env, scene): the seen instance of ``task`` reset to ``seed``, rendered and lifted with ``extractor``."""
+    from kdil_studio.bench.scenes import render_scene, reset_scene
+    from kdil_studio.sim.world import SimEnv
+
+    env = SimEnv(task, render=True)
+    reset_scene(env, seed)
+    scene = render_scene(env, extractor, np.random.default_rng([rng_seed, seed]), seed=seed)
+    return env, scene
+
+
+def named_indices(env, scene, role_index: int) -> tuple[np.ndarray, list[str]]:
+    """Cloud indices and names of the visible semantic keypoints of object ``role_index``."""
+    role = env.roles[role_index]
+    kp, names = env.keypoints_gt()
+    obj_idx = np.flatnonzero(scene.object_index == role_index)
+    picked, picked_names = [], []
+    if obj_idx.size == 0:
+        return np.zeros(0, dtype=np.int64), []
+    pts = scene.exact_points[obj_idx]
+    for p, name in zip(kp, names):
+        if not name.startswith(role + "/"):
+            continue
+        d = np.linalg.norm(pts - p, axis=1)
+        j = int(np.argmin(d))
+        if d[j] <= VISIBLE_RADIUS_M and int(obj_idx[j]) not in picked:
+            picked.append(int(obj_idx[j]))
+            picked_names.append(name.split("/", 1)[1])
+    return np.array(picked, dtype=np.int64), picked_names
+
+
+def build_template(
+    env, scene, role_index: int, backend: FeatureBackend, kind: str = "auto", k: int = FPS_K, seed: int = 0,
+    name: str | None = None,
+) -> BuiltTemplate:
+    """A template of object ``role_index`` of ``scene``: ``kind`` "named", "fps" or "auto".
+
+    "auto" is "named" where at least :data:`NAMED_MIN_VISIBLE` semantic keypoints are
+    visible, else "fps". "named" with too few visible keypoints raises InputError.
+    """
+    category = env.objects[role_index].category
+    if kind not in ("auto", "named", "fps"):
+        raise InputError(f"template kind must be auto, named or fps, got {kind!r}")
+    idx, names = named_indices(env, scene, role_index) if kind in ("auto", "named") else (None, None)
+    if kind == "named" and len(idx) < NAMED_MIN_VISIBLE:
+        raise InputError(f"only {len(idx)} semantic keypoints of {category} are visible; need {NAMED_MIN_VISIBLE}")
+    if kind == "fps" or (kind == "auto" and len(idx) < NAMED_MIN_VISIBLE):
+        kind = "fps"
+        idx = sample_keypoints(scene.cloud, k, mask=scene.object_index == role_index, seed=seed)
+        names = None
+    else:
+        kind = "named"
+    template = template_from_cloud(
+        scene.cloud, idx, name=name or f"{category}-{kind}", category=category, backend=backend,
+        provenance=Provenance.now(), names=names,
+    )
+    return BuiltTemplate(template=template, kind=kind, indices=np.asarray(idx, dtype=np.int64))
+
+
+def build_shipped_templates(
+    out_dir: Path = Path("templates"), backend: str = "kdil-dense", weights: Path | None = None, seed: int = 0,
+) -> dict[str, dict]:
+    """Build and write ``<out_dir>/<object>.json`` for every object of :data:`OBJECTS`.
+
+    Args:
+        out_dir: folder of the template files (created).
+        backend: feature backend registry name.
+        weights: the backend's weights, or None for its shipped ones.
+        seed: seed of the FPS first pick and of the depth noise.
+
+    Returns:
+        object -> {"path", "kind" ("named" | "fps"), "keypoints" (names)}.
+    """
+    from kdil_studio.features.registry import get_extractor
+
+    extractor = get_extractor(backend, weights=weights)
+    out_dir = Path(out_dir)
+    report: dict[str, dict] = {}
+    scenes: dict[str, tuple] = {}
+    for stem, (task, role) in OBJECTS.items():
+        if task not in scenes:
+            scenes[task] = template_scene(task, extractor, TEMPLATE_SEED, rng_seed=seed)
+        env, scene = scenes[task]
+        built = build_template(env, scene, env.roles.index(role), extractor.backend(), kind="auto", seed=seed)
+        template = built.template  # named "<category>-<kind>"; the category is the stem
+        path = out_dir / f"{stem}.json"
+        template.save(path)
+        KnowledgeTemplate.load(path)  # what we ship must read back
+        report[stem] = {"path": str(path), "kind": built.kind, "keypoints": template.names}
+    for env, _ in scenes.values():
+        env.close()
+    return report

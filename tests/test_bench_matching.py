@@ -1,0 +1,150 @@
+"""bench matching: evaluation scenes, ground truth through part coordinates, oracle matching, scans."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from kdil_studio.bench import matching_accuracy as ma
+from kdil_studio.bench import scans
+from kdil_studio.bench.scenes import build_atlas, oracle_features, part_coordinates, render_scene, reset_scene
+from kdil_studio.matching.pipeline import match
+from kdil_studio.sim.objects.registry import list_instances
+from kdil_studio.sim.world import SimEnv
+from kdil_studio.template.model import FeatureBackend
+from kdil_studio.template.shipped import build_template
+
+
+@pytest.fixture(scope="module")
+def envs():
+    made = {}
+
+    def get(task: str, instance: str | None = None) -> SimEnv:
+        key = (task, instance)
+        if key not in made:
+            made[key] = SimEnv(task, instance, render=True)
+        return made[key]
+
+    yield get
+    for env in made.values():
+        env.close()
+
+
+@pytest.mark.parametrize("task", ["mug", "drawer"])
+def test_ground_truth_is_exact_on_the_seen_instance(envs, task):
+    """A keypoint's GT on the same instance in a new pose is its rigidly moved position (≤ 2 mm)."""
+    env = envs(task)
+    role = env.roles.index(task)
+    reset_scene(env, 0)
+    scene = render_scene(env, None, np.random.default_rng(0))
+    obj = np.flatnonzero(scene.object_index == role)
+    idx = obj[np.random.default_rng(1).choice(len(obj), 40, replace=False)]
+    parts = part_coordinates(env, scene, role)[idx]
+    local = scene.body_frame_points()[idx]
+    bodies = scene.body[idx]
+    atlas = build_atlas(env, role)
+    reset_scene(env, 3)  # new pose (and, for the drawer, a new opening)
+    scene2 = render_scene(env, None, np.random.default_rng(1))
+    truth = atlas.world(parts, scene2.body_poses)
+    T = scene2.body_poses[bodies]
+    moved = np.einsum("kij,kj->ki", T[:, :3, :3], local) + T[:, :3, 3]
+    err = np.linalg.norm(truth - moved, axis=1)
+    assert err.max() < 0.002, f"max {err.max() * 1000:.2f} mm"
+    if task == "drawer":
+        assert not np.allclose(scene.body_poses[bodies], T)  # the tray moved with its slide
+
+
+def test_oracle_feature_matching_is_within_a_centimetre(envs):
+    """Oracle features (part coordinates), one scene each: error < 1 cm.
+
+    Top-1 on an unseen instance (features alone find the corresponding point); coarse+fine
+    on the seen instance in a new pose (the template's structure fits exactly). Across
+    instances coarse+fine is bounded by the similarity fit and fine's β pull instead
+    (about 1.4 cm on this spatula-to-spoon scene), which the benchmark's oracle rows report.
+    """
+    env = envs("tool")
+    role = env.roles.index("tool")
+    reset_scene(env, 0)
+    scene = render_scene(env, None, np.random.default_rng(0))
+    feats = oracle_features(env, scene, role)
+    oscene = scene.with_features(feats)
+    backend = FeatureBackend(ma.ORACLE, feats.shape[1], "")
+    template = build_template(env, oscene, role, backend, kind="fps").template
+    parts = ma.keypoint_parts(template, env, oscene, role)
+    oracle = ma.oracle_template(template, parts)
+    for target, method in ((envs("tool", list_instances("tool")["unseen"][0]), "top1"), (env, "fine")):
+        reset_scene(target, ma.SCENE_SEED0)
+        tscene = render_scene(target, None, np.random.default_rng(2))
+        tscene = tscene.with_features(oracle_features(target, tscene, role))
+        truth = build_atlas(target, role).world(parts, tscene.body_poses)
+        result = match(oracle, tscene.cloud, method=method)
+        err = np.linalg.norm(result.positions - truth, axis=1)
+        assert err.mean() < 0.01, f"{method}: mean {err.mean() * 100:.2f} cm"
+
+
+def test_table_removal_drops_exactly_the_table(envs):
+    env = envs("mug")
+    reset_scene(env, 4)
+    scene = render_scene(env, None, np.random.default_rng(0))
+    table_geom = env._geom_names.index("table")
+    assert (scene.geom == table_geom).sum() > 5000
+    removed = scene.without_table()
+    assert not (removed.geom == table_geom).any()
+    assert len(removed.cloud) == int((scene.geom != table_geom).sum())
+    for i in range(len(env.roles)):
+        assert (removed.object_index == i).sum() == (scene.object_index == i).sum() > 100
+
+
+def test_row_schema_and_table():
+    tally = ma._Tally()
+    tally.add(("mug", "kdil-dense", "fps", "coarse+fine", "in"), np.array([0.01, 0.02, 0.05]), 12.0)
+    tally.add(("mug", "kdil-dense", "fps", "coarse+fine", "in"), np.array([0.0, 0.01, 0.01]), 14.0)
+    rows = tally.rows(ma.ROW_FIELDS)
+    assert len(rows) == 1
+    row = rows[0]
+    for key in ("category", "backend", "method", "table", "mean_error_cm", "matched_rate", "median_ms"):
+        assert key in row
+    assert row["mean_error_cm"] == pytest.approx(100 * 0.1 / 6)
+    assert row["matched_rate"] == pytest.approx(5 / 6)
+    assert row["median_ms"] == pytest.approx(13.0)
+    result = {"rows": rows, "goal": {"target": ma.GOAL, "met": {"mug/fps": True}}, "notes": [],
+              "settings": {"n_scenes": 2}, "wall_s": 1.0, "peak_rss_mb": 1.0, "threads": 1}
+    json.dumps(result)
+    table = ma.format_table(result)
+    assert "| mug | kdil-dense | fps | in | - | - | 1.67 / 83% / 13 |" in table
+
+
+@pytest.mark.skipif(scans.meshes_root() is None, reason=f"no meshes at {scans.MESHES_DIR}")
+def test_scan_loader_renders_onto_the_mesh_surface():
+    spec = next(s for s in scans.SCANS if s.folder == "mug_gso_cole_blue")
+    world = scans.ScanWorld(spec)
+    try:
+        world.set_pose(np.array([0.55, 0.05, 0.0005]), 0.7)
+        scene = render_scene(world, None, np.random.default_rng(0), depth_noise=False, voxel=None,
+                             workspace=scans.SCAN_WORKSPACE)
+    finally:
+        world.close()
+    on = scene.object_index == 0
+    assert on.sum() > 2000
+    dist, _ = cKDTree(scans.surface_points(spec)).query(scene.body_frame_points()[on])
+    assert np.percentile(dist, 99) < 0.003 and np.median(dist) < 0.0015
+
+
+def test_shipped_templates_build_and_validate(tmp_path):
+    """build_shipped_templates writes one valid template per task object (random weights, a temp folder)."""
+    from kdil_studio.features.dense import DenseConfig, DenseNet, save_weights
+    from kdil_studio.template.model import KnowledgeTemplate
+    from kdil_studio.template.shipped import OBJECTS, build_shipped_templates
+
+    weights = tmp_path / "random.pt"
+    save_weights(DenseNet(DenseConfig()), weights, training={})
+    report = build_shipped_templates(tmp_path / "templates", weights=weights)
+    assert set(report) == set(OBJECTS)
+    for stem, info in report.items():
+        template = KnowledgeTemplate.load(info["path"])
+        assert template.category == stem and template.name == f"{stem}-{info['kind']}"
+        assert len(template.keypoints) >= 3
+    assert report["mug"]["kind"] == "named" and "handle_outer" in report["mug"]["keypoints"]
