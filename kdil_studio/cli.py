@@ -24,6 +24,8 @@ app.add_typer(template_app, name="template")
 sim_app = typer.Typer(no_args_is_help=True, help="The simulated world: tasks, instances, demonstrations.")
 app.add_typer(bench_app, name="bench")
 app.add_typer(sim_app, name="sim")
+features_app = typer.Typer(no_args_is_help=True, help="Semantic feature backends.")
+app.add_typer(features_app, name="features")
 
 
 def _write_json(path: Path | None, obj: object) -> None:
@@ -60,6 +62,28 @@ def demo(seed: int = typer.Option(0, help="Seed of the generated scenes.")) -> N
     for path in ensure_demo_session(root, echo=typer.echo):
         typer.echo(f"dataset: {path}")
     run_demo(seed=seed, out_dir=root, echo=typer.echo)
+
+
+@features_app.command("train")
+def features_train(
+    out: Path = typer.Option(..., help="Weights file to write (a .sha256 file is written beside it)."),
+    seed: int = typer.Option(0, help="Seed of the rendered data and the training."),
+    minutes: float = typer.Option(55.0, help="Wall-clock budget; training stops early when it runs out."),
+) -> None:
+    """Train kdil-dense on renders of freshly randomised instances (reproduces the shipped weights)."""
+    from kdil_studio.features.train import train
+
+    record = train(out, seed=seed, minutes=minutes, progress=typer.echo)
+    typer.echo(f"wrote {out} ({record['hash']})")
+
+
+@features_app.command("list")
+def features_list() -> None:
+    """The feature backends the registry knows."""
+    from kdil_studio.features.registry import DEFAULT, available
+
+    for name in available():
+        typer.echo(f"{name}{' (default)' if name == DEFAULT else ''}")
 
 
 @bench_app.command("matching")

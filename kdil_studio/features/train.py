@@ -1,0 +1,340 @@
+"""Train kdil-dense: pixelwise contrastive learning on cross-instance ground-truth correspondences.
+
+Dense Object Nets style, with the correspondences across *different* instances of a
+category given by the normalised part coordinates (:mod:`kdil_studio.features.train_data`).
+
+Per step, ``pairs_per_step`` pairs of views of one category each (different random
+instances, or with probability ``same_instance_prob`` two views of one instance) are
+sub-cropped, photometrically augmented, and run through :class:`DenseNet`. For each of
+``queries`` object cells of view A, the target over all cells of view B is a Gaussian
+(``sigma_m``, in the roughly metric part coordinates of
+:func:`~kdil_studio.features.train_data.metric_coords`) over B's cells of the same part;
+the loss is the cross-entropy between that target and the softmax of feature
+similarities / ``temperature`` over *every* cell of B (other parts, far positions of the
+same part, background and distractors are the negatives), in both directions, plus the
+same loss within view A (weight ``within_weight``) for fine position discrimination.
+Queries with no cell of B within 2 sigma (not visible in B) are skipped.
+
+Data: freshly randomised instances only (never the named seen/unseen instances or
+scans): ``scenes_per_category`` scenes x ``views_per_scene`` views, rendered once into
+memory, then many epochs. Validation on separately seeded random instances: the mean 3D
+error of nearest-feature matching of ground-truth keypoint pixels from one instance's
+full frame to another's, per category, against the same untrained network.
+
+``train(out, seed)`` is deterministic for a seed, a step count and a thread count
+(training runs on ``threads`` CPU threads; the time cap ``minutes`` only shortens the run
+if it is hit, and the checkpoint records the steps done).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from kdil_studio.errors import InputError
+from kdil_studio.features.dense import DenseConfig, DenseNet, save_weights
+from kdil_studio.features.train_data import CATEGORIES, STRIDE, ViewSet, metric_coords, render_views
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that determines the trained weights (saved in the checkpoint)."""
+
+    seed: int = 0
+    steps: int = 2800
+    scenes_per_category: int = 200
+    views_per_scene: int = 3
+    store_crop: int = 256
+    train_crop: int = 192
+    pairs_per_step: int = 8
+    queries: int = 64
+    candidates: int = 1024
+    object_candidate_fraction: float = 0.75
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    warmup_steps: int = 100
+    temperature: float = 0.07
+    sigma_m: float = 0.01
+    within_weight: float = 0.5
+    same_instance_prob: float = 0.15
+    val_scenes: int = 12
+    val_views: int = 2
+    threads: int = 1
+    dim: int = 32
+
+
+def _crop_labels(vs: ViewSet, i: int, x0: int, y0: int, size: int):
+    c0, r0, n = x0 // STRIDE, y0 // STRIDE, size // STRIDE
+    return (vs.rgb[i, y0:y0 + size, x0:x0 + size], vs.part[i, r0:r0 + n, c0:c0 + n],
+            vs.coords[i, r0:r0 + n, c0:c0 + n])
+
+
+def _augment(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+    """Photometric augmentation of (B, 3, H, W) [0, 1] images (per image random)."""
+    b = x.shape[0]
+
+    def u(lo, hi, *shape):
+        return lo + (hi - lo) * torch.rand(b, *shape, generator=gen)
+
+    # hue rotation about the grey axis (any angle), channel permutation, saturation
+    angle = u(-math.pi, math.pi)
+    cos, sin = torch.cos(angle), torch.sin(angle)
+    k = torch.full((b,), 1 / math.sqrt(3))
+    # Rodrigues rotation matrix about (1, 1, 1)/sqrt(3)
+    kx = k
+    eye = torch.eye(3).expand(b, 3, 3)
+    kmat = torch.zeros(b, 3, 3)
+    kmat[:, 0, 1], kmat[:, 0, 2], kmat[:, 1, 2] = -kx, kx, -kx
+    kmat[:, 1, 0], kmat[:, 2, 0], kmat[:, 2, 1] = kx, -kx, kx
+    rot = eye + sin.view(b, 1, 1) * kmat + (1 - cos).view(b, 1, 1) * (kmat @ kmat)
+    rot = torch.where((torch.rand(b, generator=gen) < 0.7).view(b, 1, 1), rot, eye)
+    perm = torch.stack([torch.randperm(3, generator=gen) for _ in range(b)])
+    use_perm = torch.rand(b, generator=gen) < 0.3
+    pmat = torch.where(use_perm.view(b, 1, 1), eye[:, :, :] .gather(1, perm[:, :, None].expand(b, 3, 3)), eye)
+    shape = x.shape
+    x = torch.bmm(pmat @ rot, x.reshape(b, 3, -1)).reshape(shape)
+    grey = x.mean(1, keepdim=True)
+    sat = u(0.3, 1.5, 1, 1, 1)
+    sat = torch.where((torch.rand(b, generator=gen) < 0.15).view(b, 1, 1, 1), torch.zeros_like(sat), sat)
+    x = grey + sat * (x - grey)
+    # brightness, contrast, gamma
+    mean = x.mean((1, 2, 3), keepdim=True)
+    x = (x - mean) * u(0.6, 1.4, 1, 1, 1) + mean * u(0.6, 1.4, 1, 1, 1)
+    x = x.clamp(0, 1) ** u(0.7, 1.4, 1, 1, 1)
+    # blur (some images) and noise
+    blur = torch.rand(b, generator=gen) < 0.3
+    if bool(blur.any()):  # separable [1, 2, 1] / 4 blur of the chosen images
+        xb = F.pad(x[blur], (1, 1, 1, 1), mode="replicate")
+        xb = 0.25 * xb[..., :-2, :] + 0.5 * xb[..., 1:-1, :] + 0.25 * xb[..., 2:, :]
+        xb = 0.25 * xb[..., :-2] + 0.5 * xb[..., 1:-1] + 0.25 * xb[..., 2:]
+        x = x.clone()
+        x[blur] = xb
+    x = x + u(0.0, 0.03, 1, 1, 1) * torch.randn(x.shape, generator=gen)
+    return x.clamp(0, 1)
+
+
+def _sample_batch(sets: dict[str, ViewSet], cfg: TrainConfig, rng: np.random.Generator):
+    """Images (2P, 3, S, S), and per pair: category, part (2, n, n), metric coords (2, n, n, 3)."""
+    images, labels = [], []
+    size = cfg.train_crop
+    for _ in range(cfg.pairs_per_step):
+        cat = CATEGORIES[int(rng.integers(len(CATEGORIES)))]
+        vs = sets[cat]
+        while True:
+            a = int(rng.integers(len(vs)))
+            if (vs.part[a] >= 0).sum() >= 8:
+                break
+        same = np.flatnonzero((vs.instance == vs.instance[a]) & (np.arange(len(vs)) != a))
+        if rng.uniform() < cfg.same_instance_prob and same.size:
+            b = int(rng.choice(same))
+        else:
+            while True:
+                b = int(rng.integers(len(vs)))
+                if vs.instance[b] != vs.instance[a] and (vs.part[b] >= 0).sum() >= 8:
+                    break
+        pair_parts, pair_coords = [], []
+        for i in (a, b):
+            h, w = vs.rgb.shape[1:3]
+            x0 = int(rng.integers(0, (w - size) // STRIDE + 1)) * STRIDE
+            y0 = int(rng.integers(0, (h - size) // STRIDE + 1)) * STRIDE
+            rgb, part, coords = _crop_labels(vs, i, x0, y0, size)
+            images.append(rgb)
+            pair_parts.append(part)
+            pair_coords.append(metric_coords(cat, part, coords))
+        labels.append((cat, np.stack(pair_parts), np.stack(pair_coords)))
+    x = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float() / 255.0
+    return x, labels
+
+
+def _soft_ce(fq: torch.Tensor, fall: torch.Tensor, cq: torch.Tensor, call: torch.Tensor, qmask: torch.Tensor,
+             cfg: TrainConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """Summed cross-entropy of softmax(fq . fall / T) against Gaussian targets from metric coords.
+
+    Batched: fq (B, M, D), fall (B, N, D), cq (B, M, 3), call (B, N, 3) (large off the
+    object), qmask (B, M) valid queries. Queries without a target cell within 2 sigma are
+    skipped. Returns (sum of losses, number of queries used).
+    """
+    d2 = torch.cdist(cq, call).square()  # (B, M, N)
+    keep = qmask & (d2.min(2).values < (2 * cfg.sigma_m) ** 2)
+    target = torch.exp(-d2 / (2 * cfg.sigma_m ** 2)) * (d2 < (3 * cfg.sigma_m) ** 2)
+    target = target / target.sum(2, keepdim=True).clamp_min(1e-12)
+    logits = torch.bmm(fq, fall.transpose(1, 2)) / cfg.temperature
+    ce = -(target * F.log_softmax(logits, 2)).sum(2)
+    return (ce * keep).sum(), keep.sum()
+
+
+def _pair_loss(feats: torch.Tensor, labels, cfg: TrainConfig, rng: np.random.Generator) -> torch.Tensor:
+    """Cross-view (both directions) + within-view loss of a batch of pairs (images 2p, 2p+1)."""
+    b, dim = feats.shape[:2]
+    fall = feats.reshape(b, dim, -1).transpose(1, 2)  # (B, N, D)
+    parts = np.concatenate([lab[1] for lab in labels]).reshape(b, -1)  # (B, N)
+    coords = np.concatenate([lab[2] for lab in labels]).reshape(b, parts.shape[1], 3)
+    call = torch.from_numpy(np.nan_to_num(coords, posinf=1e3))
+    m, k = cfg.queries, cfg.candidates
+    q = np.zeros((b, m), dtype=np.int64)
+    qmask = np.zeros((b, m), dtype=bool)
+    cand = np.zeros((b, k), dtype=np.int64)
+    for i in range(b):
+        obj, bg = np.flatnonzero(parts[i] >= 0), np.flatnonzero(parts[i] < 0)
+        if obj.size:
+            q[i] = rng.choice(obj, size=m, replace=obj.size < m)
+            qmask[i] = True
+        n_obj = max(min(obj.size, int(k * cfg.object_candidate_fraction)), k - bg.size)
+        sel_obj = rng.choice(obj, size=n_obj, replace=False) if n_obj else obj[:0]
+        sel_bg = rng.choice(bg, size=k - n_obj, replace=False) if k > n_obj else bg[:0]
+        cand[i] = np.concatenate([sel_obj, sel_bg])
+    qt, ct = torch.from_numpy(q), torch.from_numpy(cand)
+    fq = torch.gather(fall, 1, qt[..., None].expand(b, m, dim))
+    cq = torch.gather(call, 1, qt[..., None].expand(b, m, 3))
+    fc = torch.gather(fall, 1, ct[..., None].expand(b, k, dim))
+    cc = torch.gather(call, 1, ct[..., None].expand(b, k, 3))
+    qmask_t = torch.from_numpy(qmask)
+    partner = torch.arange(b) ^ 1
+    cross, n_cross = _soft_ce(fq, fc[partner], cq, cc[partner], qmask_t, cfg)
+    within, n_within = _soft_ce(fq, fc, cq, cc, qmask_t, cfg)
+    return cross / n_cross.clamp_min(1) + cfg.within_weight * within / n_within.clamp_min(1)
+
+
+def _features(net: DenseNet, rgb: np.ndarray) -> np.ndarray:
+    """(N, H, W, 3) uint8 -> (N, h, w, D) float32 features, eval mode, one at a time."""
+    out = []
+    with torch.inference_mode():
+        for img in rgb:
+            x = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)[None].float() / 255.0
+            out.append(net(x)[0].permute(1, 2, 0).numpy())
+    return np.stack(out)
+
+
+def keypoint_transfer_error(net: DenseNet, vs: ViewSet) -> dict[str, float]:
+    """Mean/median 3D error (cm) of nearest-feature transfer of GT keypoints between instances.
+
+    For each ordered pair of views of different instances and each keypoint visible in
+    both, the feature at the keypoint's cell in view A is matched to its most similar cell
+    (with depth) anywhere in view B; the error is the distance of that cell's 3D point to
+    B's ground-truth keypoint.
+    """
+    was_training = net.training
+    net.eval()
+    feats = _features(net, vs.rgb)
+    net.train(was_training)
+    n, h, w, _ = feats.shape
+    errors = []
+    for a in range(n):
+        for b in range(n):
+            if vs.instance[a] == vs.instance[b]:
+                continue
+            both = np.flatnonzero(vs.kp_visible[a] & vs.kp_visible[b])
+            if both.size == 0:
+                continue
+            valid_b = np.isfinite(vs.xyz[b, ..., 0]).reshape(-1)
+            fb = feats[b].reshape(-1, feats.shape[-1])[valid_b]
+            xyz_b = vs.xyz[b].reshape(-1, 3)[valid_b]
+            cols = np.clip((vs.kp_pixels[a, both, 0] // STRIDE).astype(int), 0, w - 1)
+            rows = np.clip((vs.kp_pixels[a, both, 1] // STRIDE).astype(int), 0, h - 1)
+            fq = feats[a, rows, cols]
+            best = np.argmax(fq @ fb.T, 1)
+            errors.append(np.linalg.norm(xyz_b[best] - vs.keypoints[b, both], axis=1))
+    e = np.concatenate(errors) * 100 if errors else np.array([np.nan])
+    return {"mean_cm": float(e.mean()), "median_cm": float(np.median(e)), "n": int(e.size)}
+
+
+def render_training_data(cfg: TrainConfig, log: Callable[[str], None]) -> tuple[dict[str, ViewSet], dict[str, ViewSet]]:
+    """(training sets, validation sets) per category; validation uses other seeds, full frames."""
+    train_sets, val_sets = {}, {}
+    for cat in CATEGORIES:
+        t = time.time()
+        train_sets[cat] = render_views(cat, cfg.scenes_per_category, cfg.views_per_scene, seed=cfg.seed,
+                                       crop=(cfg.store_crop, cfg.store_crop))
+        val_sets[cat] = render_views(cat, cfg.val_scenes, cfg.val_views, seed=cfg.seed + 1_000_003, crop=None)
+        log(f"rendered {cat}: {len(train_sets[cat])} training + {len(val_sets[cat])} validation views "
+            f"in {time.time() - t:.0f} s")
+    return train_sets, val_sets
+
+
+def train(out: Path, seed: int = 0, minutes: float | None = 55.0, steps: int | None = None,
+          progress: Callable[[str], None] | None = None, config: TrainConfig | None = None,
+          data: tuple[dict[str, ViewSet], dict[str, ViewSet]] | None = None) -> dict:
+    """Render data, train kdil-dense, validate, and write ``out`` (+ ``out.sha256``).
+
+    Args:
+        out: checkpoint path (e.g. ``kdil_studio/features/weights/kdil-dense.pt``).
+        seed: seeds data, initialisation and batch sampling.
+        minutes: wall-clock cap on the whole run (data + training); training stops early
+            (and records the steps done) when the cap would be exceeded. None = no cap.
+        steps: training steps (default :class:`TrainConfig` ``steps``).
+        progress: called with one human-readable line per event.
+        config: full training config (``seed``/``steps`` arguments override its fields).
+        data: pre-rendered (training, validation) sets, e.g. for tests.
+
+    Returns:
+        The training record saved in the checkpoint: config, steps done, seconds, final
+        loss, validation errors (trained and untrained) per category, and ``"hash"``.
+    """
+    t_start = time.time()
+    cfg = config or TrainConfig()
+    cfg = replace(cfg, seed=seed, steps=cfg.steps if steps is None else steps)
+    if cfg.steps < 1 or cfg.train_crop % 32 or cfg.train_crop > cfg.store_crop:
+        raise InputError("need steps >= 1 and a train_crop that is a multiple of 32 and <= store_crop")
+    log = progress or (lambda line: None)
+    threads_before = torch.get_num_threads()
+    torch.set_num_threads(cfg.threads)
+    try:
+        train_sets, val_sets = data if data is not None else render_training_data(cfg, log)
+        t_data = time.time() - t_start
+        torch.manual_seed(cfg.seed)
+        net = DenseNet(DenseConfig(dim=cfg.dim))
+        log(f"kdil-dense: {sum(p.numel() for p in net.parameters())} parameters")
+        untrained = {c: keypoint_transfer_error(net, v) for c, v in val_sets.items()}
+        log("untrained keypoint transfer error: " + ", ".join(f"{c} {r['mean_cm']:.2f} cm" for c, r in untrained.items()))
+        opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        sched = torch.optim.lr_scheduler.LambdaLR(
+            opt, lambda s: min(1.0, (s + 1) / cfg.warmup_steps) * 0.5 * (1 + math.cos(math.pi * min(s, cfg.steps) / cfg.steps)))
+        rng = np.random.default_rng([cfg.seed, 7])
+        gen = torch.Generator().manual_seed(cfg.seed)
+        net.train()
+        t_train = time.time()
+        losses, step = [], 0
+        budget = None if minutes is None else minutes * 60 - (time.time() - t_start) - 60  # leave 1 min to validate
+        for step in range(1, cfg.steps + 1):
+            x, labels = _sample_batch(train_sets, cfg, rng)
+            feats = net(_augment(x, gen))
+            loss = _pair_loss(feats, labels, cfg, rng)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            losses.append(float(loss.detach()))
+            elapsed = time.time() - t_train
+            if step % 50 == 0 or step == cfg.steps:
+                log(f"step {step}/{cfg.steps} loss {np.mean(losses[-50:]):.3f} lr {sched.get_last_lr()[0]:.2e} "
+                    f"{elapsed / step:.2f} s/step")
+            if budget is not None and elapsed * (step + 1) / step > budget:
+                log(f"time cap reached after {step} steps")
+                break
+        t_train = time.time() - t_train
+        net.eval()
+        trained = {c: keypoint_transfer_error(net, v) for c, v in val_sets.items()}
+        log("trained keypoint transfer error: " + ", ".join(f"{c} {r['mean_cm']:.2f} cm" for c, r in trained.items()))
+        record = {
+            "config": asdict(cfg),
+            "steps_done": step,
+            "final_loss": float(np.mean(losses[-100:])),
+            "data_seconds": round(t_data, 1),
+            "train_seconds": round(t_train, 1),
+            "validation_cm": {c: {"trained": trained[c], "untrained": untrained[c]} for c in CATEGORIES},
+            "torch": str(torch.__version__),
+            "data": "freshly randomised instances of " + ", ".join(CATEGORIES)
+                    + " (kdil_studio.features.train_data); never the named seen/unseen instances or scans",
+        }
+        digest = save_weights(net, Path(out), training=record)
+        log(f"wrote {out} ({digest})")
+        return {**record, "hash": digest}
+    finally:
+        torch.set_num_threads(threads_before)

@@ -1,0 +1,126 @@
+"""kdil-dense training: data generator correspondences, determinism, an end-to-end tiny run."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+import pytest
+import torch
+
+from kdil_studio.features.dense import SHIPPED_WEIGHTS, DenseNet, load_weights
+from kdil_studio.features.train import TrainConfig, _augment, _pair_loss, _sample_batch, train
+from kdil_studio.features.train_data import (
+    CATEGORIES,
+    STRIDE,
+    metric_coords,
+    random_training_instance,
+    render_views,
+)
+from kdil_studio.sim.objects.registry import list_instances
+
+
+@pytest.fixture(scope="module")
+def views():
+    return {c: render_views(c, n_scenes=3, views_per_scene=2, seed=5, crop=(256, 256)) for c in CATEGORIES}
+
+
+def _cell(vs, i, k):
+    u, v = vs.kp_pixels[i, k]
+    n_r, n_c = vs.part.shape[1:]
+    return min(int(v // STRIDE), n_r - 1), min(int(u // STRIDE), n_c - 1)
+
+
+@pytest.mark.parametrize("category", CATEGORIES)
+def test_keypoint_cells_correspond_across_instances(views, category):
+    """Cells at the same keypoint of different instances carry the same part and coordinates."""
+    vs = views[category]
+    agree, total, on_object, near = 0, 0, 0, 0
+    for a in range(len(vs)):
+        for b in range(len(vs)):
+            if vs.instance[a] == vs.instance[b]:
+                continue
+            for k in np.flatnonzero(vs.kp_visible[a] & vs.kp_visible[b]):
+                ra, ca = _cell(vs, a, k)
+                rb, cb = _cell(vs, b, k)
+                pa, pb = vs.part[a, ra, ca], vs.part[b, rb, cb]
+                total += 1
+                if pa < 0 or pb < 0:  # keypoints on edges (tool tip, fork centre) can miss the cell
+                    continue
+                on_object += 1
+                ma = metric_coords(category, np.array(pa), vs.coords[a, ra, ca])
+                mb = metric_coords(category, np.array(pb), vs.coords[b, rb, cb])
+                agree += int(pa == pb and np.linalg.norm(ma - mb) < 0.025)
+    for i in range(len(vs)):  # the labelled cell lies on the keypoint in 3D
+        for k in np.flatnonzero(vs.kp_visible[i]):
+            r, c = _cell(vs, i, k)
+            near += int(np.linalg.norm(vs.xyz[i, r, c] - vs.keypoints[i, k]) < 0.02)
+    assert total >= 10
+    assert on_object >= 0.6 * total, (on_object, total)
+    assert agree >= 0.8 * on_object, (agree, on_object)
+    assert near >= 0.8 * vs.kp_visible.sum()
+
+
+def test_labels_well_formed(views):
+    for category, vs in views.items():
+        obj = vs.part >= 0
+        assert vs.rgb.shape[1:] == (256, 256, 3) and vs.part.shape[1:] == (64, 64)
+        assert obj.any(axis=(1, 2)).mean() > 0.8
+        assert vs.part.max() < {"mug": 2, "tool": 2, "drawer": 3}[category]
+        assert np.all(np.isfinite(vs.xyz[obj]))  # object cells always have depth
+        assert np.abs(vs.coords[obj]).max() <= 1.5
+
+
+def test_data_deterministic_and_fresh():
+    a = render_views("drawer", 1, 2, seed=11, crop=(128, 128))
+    b = render_views("drawer", 1, 2, seed=11, crop=(128, 128))
+    c = render_views("drawer", 1, 2, seed=12, crop=(128, 128))
+    for f in ("rgb", "part", "coords", "kp_pixels"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+    assert not np.array_equal(a.rgb, c.rgb)
+    named = {n for t in CATEGORIES for n in sum(list_instances(t).values(), [])}
+    rng = np.random.default_rng(0)
+    assert all(random_training_instance(t, rng).name not in named for t in CATEGORIES)
+
+
+def test_loss_prefers_true_correspondences(views):
+    """Features equal to the ground-truth coordinates score a lower loss than random ones."""
+    cfg = TrainConfig(train_crop=128, store_crop=256, pairs_per_step=3)
+    rng = np.random.default_rng(0)
+    x, labels = _sample_batch(views, cfg, rng)
+    assert x.shape == (6, 3, 128, 128)
+    coords = np.concatenate([lab[2] for lab in labels])  # (6, 32, 32, 3) metric, inf off-object
+    gt = torch.from_numpy(np.nan_to_num(coords, posinf=0.0)).permute(0, 3, 1, 2) * 20.0
+    gt = torch.nn.functional.normalize(torch.cat([gt, torch.ones_like(gt[:, :1])], 1), dim=1)
+    rand = torch.nn.functional.normalize(torch.randn(6, 4, 32, 32, generator=torch.Generator().manual_seed(0)), dim=1)
+    loss_gt = _pair_loss(gt, labels, cfg, np.random.default_rng(1))
+    loss_rand = _pair_loss(rand, labels, cfg, np.random.default_rng(1))
+    assert float(loss_gt) < float(loss_rand)
+    aug = _augment(x, torch.Generator().manual_seed(0))
+    assert aug.shape == x.shape and float(aug.min()) >= 0 and float(aug.max()) <= 1
+
+
+def test_train_three_steps_writes_loadable_weights(tmp_path):
+    cfg = TrainConfig(scenes_per_category=2, views_per_scene=2, store_crop=128, train_crop=96,
+                      pairs_per_step=2, queries=16, candidates=256, val_scenes=2, val_views=1)
+    lines = []
+    record = train(tmp_path / "w.pt", seed=3, steps=3, minutes=None, progress=lines.append, config=cfg)
+    net, training, digest = load_weights(tmp_path / "w.pt")
+    assert isinstance(net, DenseNet) and digest == record["hash"]
+    assert training["steps_done"] == 3 and training["config"]["seed"] == 3
+    assert set(training["validation_cm"]) == set(CATEGORIES)
+    assert (tmp_path / "w.pt.sha256").read_text().split()[0] == digest.removeprefix("sha256:")
+    assert any(line.startswith("step 3/3") for line in lines)
+
+
+@pytest.mark.skipif(not SHIPPED_WEIGHTS.is_file(), reason="shipped weights not built")
+def test_shipped_weights_record_their_training():
+    net, training, _ = load_weights(SHIPPED_WEIGHTS)
+    assert sum(p.numel() for p in net.parameters()) <= 5_000_000
+    assert SHIPPED_WEIGHTS.stat().st_size <= 20 * 2**20
+    assert training["config"]["seed"] == 0 and training["steps_done"] >= 1
+    for category in CATEGORIES:
+        v = training["validation_cm"][category]
+        assert v["trained"]["mean_cm"] < v["untrained"]["mean_cm"]
