@@ -14,6 +14,7 @@ STAMP   := $(VENV)/.installed
 
 demo: $(STAMP)
 	MUJOCO_GL=$${MUJOCO_GL:-egl} $(VENV)/bin/kdil-studio demo
+	MUJOCO_GL=$${MUJOCO_GL:-egl} $(VENV)/bin/kdil-studio serve demo
 
 test: $(STAMP)
 	MUJOCO_GL=$${MUJOCO_GL:-egl} $(PY) -m pytest
