@@ -1,0 +1,131 @@
+"""Keypoint diffusion policy: observation -> 20-step action chunk by DDIM denoising.
+
+Observation ([paper] "Policy"): o = [keypoints (K x 3, base frame, first frame), robot
+state (10), progress (1)], flattened and normalised to [-1, 1] with a normalizer fit on
+the training data; it conditions the :class:`ConditionalUnet1D` globally by FiLM
+([DP] Chi et al., "global conditioning"). The network predicts the noise added to a
+normalised action chunk (epsilon prediction, MSE loss); at inference diffusers'
+``DDIMScheduler`` denoises Gaussian noise in ``num_inference_steps`` steps.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from diffusers import DDIMScheduler
+from torch import nn
+from torch.nn import functional as F
+
+from kdil_studio.errors import InputError
+from kdil_studio.policy.config import STATE_DIM, PolicyConfig
+from kdil_studio.policy.normalizer import Normalizer
+from kdil_studio.policy.unet1d import ConditionalUnet1D
+
+
+def make_scheduler(config: PolicyConfig) -> DDIMScheduler:
+    """DDIM scheduler of ``config`` ([DP] settings: set_alpha_to_one, steps_offset 0)."""
+    return DDIMScheduler(
+        num_train_timesteps=config.num_train_timesteps,
+        beta_schedule=config.beta_schedule,
+        clip_sample=config.clip_sample,
+        set_alpha_to_one=True,
+        steps_offset=0,
+        prediction_type=config.prediction_type,
+    )
+
+
+class KeypointDiffusionPolicy(nn.Module):
+    """U-Net noise predictor + observation/action normalizers (all in ``state_dict``).
+
+    Args:
+        config: the policy config; ``config.n_keypoints`` must be set (K >= 1).
+    """
+
+    def __init__(self, config: PolicyConfig) -> None:
+        super().__init__()
+        if config.n_keypoints < 1:
+            raise InputError("config.n_keypoints must be set to the number of keypoints K")
+        self.config = config
+        self.obs_normalizer = Normalizer(config.obs_dim)
+        self.action_normalizer = Normalizer(STATE_DIM)
+        self.net = ConditionalUnet1D(STATE_DIM, config.obs_dim, config.down_dims, config.kernel_size,
+                                     config.n_groups, config.step_embed_dim)
+        self.train_scheduler = make_scheduler(config)
+        self.infer_scheduler = make_scheduler(config)
+        self.infer_scheduler.set_timesteps(config.num_inference_steps)
+
+    # ------------------------------------------------------------------ observation
+    @staticmethod
+    def obs_vector(keypoints: torch.Tensor, state: torch.Tensor, progress: torch.Tensor) -> torch.Tensor:
+        """Raw observation: keypoints (B, K, 3), state (B, 10), progress (B,) -> (B, 3K + 11)."""
+        return torch.cat([keypoints.flatten(1), state, progress.reshape(-1, 1)], dim=1)
+
+    def encode_obs(self, keypoints: torch.Tensor, state: torch.Tensor, progress: torch.Tensor) -> torch.Tensor:
+        """Normalised global conditioning (B, 3K + 11)."""
+        return self.obs_normalizer.normalize(self.obs_vector(keypoints, state, progress))
+
+    # ------------------------------------------------------------------ training
+    def compute_loss(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
+        """Noise-prediction MSE on a batch: keypoints (B, K, 3), state (B, 10), progress (B,),
+        actions (B, H, 10) (raw units). ``generator`` draws the noise and diffusion steps."""
+        cond = self.encode_obs(batch["keypoints"], batch["state"], batch["progress"])
+        x0 = self.action_normalizer.normalize(batch["actions"])
+        B = x0.shape[0]
+        noise = torch.randn(x0.shape, generator=generator, dtype=x0.dtype)
+        k = torch.randint(0, self.config.num_train_timesteps, (B,), generator=generator)
+        xk = self.train_scheduler.add_noise(x0, noise, k)
+        return F.mse_loss(self.net(xk, k, cond), noise)
+
+    # ------------------------------------------------------------------ inference
+    @torch.no_grad()
+    def predict_action_batch(self, keypoints: torch.Tensor, state: torch.Tensor, progress: torch.Tensor,
+                             generator: torch.Generator | None = None) -> torch.Tensor:
+        """DDIM sampling: keypoints (B, K, 3), state (B, 10), progress (B,) -> actions (B, H, 10) raw."""
+        cond = self.encode_obs(keypoints, state, progress)
+        B, H = cond.shape[0], self.config.horizon
+        x = torch.randn((B, H, STATE_DIM), generator=generator, dtype=cond.dtype)
+        sched = self.infer_scheduler
+        for k in sched.timesteps:
+            eps = self.net(x, k.expand(B), cond)
+            x = sched.step(eps, k, x).prev_sample
+        return self.action_normalizer.unnormalize(x)
+
+    @torch.no_grad()
+    def predict_action(self, keypoints: np.ndarray, state: np.ndarray, progress: float, seed: int = 0) -> np.ndarray:
+        """One action chunk (horizon, 10) float32 from keypoints (K, 3), state (10,), progress.
+
+        ``seed`` seeds the initial noise (same inputs + seed -> same chunk).
+        """
+        kp = np.asarray(keypoints, dtype=np.float32)
+        st = np.asarray(state, dtype=np.float32)
+        if kp.shape != (self.config.n_keypoints, 3):
+            raise InputError(f"keypoints must be ({self.config.n_keypoints}, 3), got {kp.shape}")
+        if st.shape != (STATE_DIM,):
+            raise InputError(f"state must be ({STATE_DIM},), got {st.shape}")
+        was_training = self.training
+        self.eval()
+        g = torch.Generator().manual_seed(int(seed))
+        out = self.predict_action_batch(torch.from_numpy(kp)[None], torch.from_numpy(st)[None],
+                                        torch.tensor([float(progress)]), generator=g)
+        self.train(was_training)
+        return out[0].numpy().astype(np.float32)
+
+
+def load_policy(path, use_ema: bool | None = None) -> tuple[KeypointDiffusionPolicy, dict]:
+    """Load a policy from a training checkpoint (``train.py``); returns (policy, info).
+
+    ``use_ema``: take the EMA weights (default: when the run used EMA). ``info`` holds
+    ``mean_length`` (progress total at execution), ``step``, ``keypoint_names``.
+    """
+    from kdil_studio.policy.train import read_checkpoint
+
+    ckpt = read_checkpoint(path)
+    config = PolicyConfig.from_dict(ckpt["config"])
+    policy = KeypointDiffusionPolicy(config)
+    weights = ckpt["model"]
+    if (config.use_ema if use_ema is None else use_ema) and ckpt.get("ema") is not None:
+        weights = ckpt["ema"]
+    policy.load_state_dict(weights)
+    policy.eval()
+    info = {k: ckpt[k] for k in ("mean_length", "step", "keypoint_names") if k in ckpt}
+    return policy, info

@@ -1,0 +1,61 @@
+"""Per-dimension min/max normalisation to [-1, 1], fit from data, saved with the model.
+
+Follows the "limits" mode of Diffusion Policy's ``LinearNormalizer`` (Chi et al.): each
+dimension is mapped affinely so that the training minimum goes to -1 and the maximum to
++1. A dimension whose range is below ``range_floor`` (constant, e.g. a gripper that never
+moves) uses the floor as its range, centred on its value, so it maps to ~0 and never
+blows up.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from kdil_studio.errors import InputError
+
+
+class Normalizer(nn.Module):
+    """Affine per-dimension map ``y = (x - offset) * scale`` with ``[min, max] -> [-1, 1]``.
+
+    Buffers ``scale`` (D,) and ``offset`` (D,) float32 live in the module's state_dict,
+    so a policy that owns normalizers saves and loads them with its weights.
+    """
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.register_buffer("scale", torch.ones(dim))
+        self.register_buffer("offset", torch.zeros(dim))
+        self.register_buffer("fitted", torch.zeros((), dtype=torch.bool))
+
+    @property
+    def dim(self) -> int:
+        return int(self.scale.shape[0])
+
+    @torch.no_grad()
+    def fit(self, data: np.ndarray | torch.Tensor, range_floor: float = 1e-4) -> Normalizer:
+        """Fit from samples ``data`` (..., D); returns self.
+
+        ``range_floor``: a dimension with ``max - min < range_floor`` uses ``range_floor``
+        as its range (centred on its mean of min/max), so constants map to 0.
+        """
+        x = torch.as_tensor(np.asarray(data, dtype=np.float32)).reshape(-1, self.dim)
+        if x.shape[0] == 0:
+            raise InputError("cannot fit a normalizer on zero samples")
+        if not torch.isfinite(x).all():
+            raise InputError("normalizer data contains NaN or inf")
+        lo, hi = x.min(0).values, x.max(0).values
+        rng = torch.clamp(hi - lo, min=range_floor)
+        self.scale.copy_(2.0 / rng)
+        self.offset.copy_((hi + lo) / 2.0)
+        self.fitted.fill_(True)
+        return self
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        """(..., D) raw -> (..., D) normalised."""
+        return (x - self.offset) * self.scale
+
+    def unnormalize(self, y: torch.Tensor) -> torch.Tensor:
+        """(..., D) normalised -> (..., D) raw."""
+        return y / self.scale + self.offset

@@ -1,0 +1,249 @@
+"""Training loop with atomic, exactly-resumable checkpoints.
+
+``train(episodes, config, steps, seed, run_dir)`` writes
+
+- ``run_dir/config.json``: the :class:`PolicyConfig` (with ``n_keypoints`` set from data)
+  plus the run's ``steps`` and ``seed``;
+- ``run_dir/metrics.jsonl``: one line ``{"step", "loss", "lr"}`` every ``log_every`` steps;
+- ``run_dir/checkpoints/latest.pt``: every ``checkpoint_every`` steps and at the end,
+  written atomically (``torch.save`` to bytes + :func:`kdil_studio.io.atomic_write_bytes`).
+  It holds the model (with both normalizers), the EMA weights, optimizer, LR scheduler,
+  the step, the RNG states (torch generator of the diffusion noise, torch global,
+  numpy generator of batches/augmentation, python ``random``) and ``mean_length``.
+
+``resume=True`` continues from ``latest.pt``: the loss sequence equals an uninterrupted
+run with the same seed (same batches, same noise, same optimizer state), on the same
+machine and thread count.
+
+Batches are drawn uniformly with replacement from all (episode, t) windows rather than
+by epochs, so the position in the data is just the numpy generator's state.
+"""
+
+from __future__ import annotations
+
+import copy
+import io
+import json
+import random
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from diffusers.optimization import get_cosine_schedule_with_warmup
+
+from kdil_studio.errors import FormatError, InputError, NotFoundError
+from kdil_studio.io import atomic_write_bytes, atomic_write_json
+from kdil_studio.policy.augment import augment_batch
+from kdil_studio.policy.config import PolicyConfig
+from kdil_studio.policy.dataset import PolicyEpisode, WindowSampler
+from kdil_studio.policy.diffusion import KeypointDiffusionPolicy
+
+CHECKPOINT_FORMAT = "kdil-policy-checkpoint"
+CHECKPOINT_VERSION = 1
+NORMALIZER_AUG_SAMPLES = 4096
+"""Augmented windows added to the data the normalizers are fit on, so that augmented
+keypoints and actions stay inside [-1, 1] (``clip_sample`` clips there at inference)."""
+
+
+@dataclass
+class TrainResult:
+    """What a :func:`train` call did."""
+
+    run_dir: Path
+    step: int
+    """Steps completed in total (including those before a resume)."""
+    losses: list[float] = field(default_factory=list)
+    """Loss of every step run by this call, in order."""
+    checkpoint: Path | None = None
+    """The latest checkpoint written."""
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """Load a checkpoint written by :func:`train` (checks its format tag)."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "checkpoints" / "latest.pt"
+    if not path.exists():
+        raise NotFoundError(f"no checkpoint at {path}")
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise FormatError(f"{path} is not a kdil-studio policy checkpoint")
+    if ckpt.get("version") != CHECKPOINT_VERSION:
+        raise FormatError(f"{path}: checkpoint version {ckpt.get('version')} is not {CHECKPOINT_VERSION}")
+    return ckpt
+
+
+class _EMA:
+    """Exponential moving average of a module's parameters; decay warms up as
+    ``min(decay, (1 + n) / (10 + n))`` after n updates (buffers are copied)."""
+
+    def __init__(self, model: torch.nn.Module, decay: float) -> None:
+        self.model = copy.deepcopy(model).eval().requires_grad_(False)
+        self.decay = decay
+        self.n = 0
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module) -> None:
+        d = min(self.decay, (1 + self.n) / (10 + self.n))
+        for pe, p in zip(self.model.parameters(), model.parameters()):
+            pe.mul_(d).add_(p.detach(), alpha=1 - d)
+        for be, b in zip(self.model.buffers(), model.buffers()):
+            be.copy_(b)
+        self.n += 1
+
+
+def _to_torch(batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    return {k: torch.from_numpy(np.ascontiguousarray(v, dtype=np.float32)) for k, v in batch.items()}
+
+
+def fit_normalizers(policy: KeypointDiffusionPolicy, sampler: WindowSampler, config: PolicyConfig,
+                    seed: int) -> None:
+    """Fit obs and action normalizers on every window, plus augmented ones when augmenting."""
+    all_w = sampler.gather(np.arange(len(sampler)))
+    kps, sts, prs, acs = [all_w["keypoints"]], [all_w["state"]], [all_w["progress"]], [all_w["actions"]]
+    if config.augment:
+        rng = np.random.default_rng([seed, 1])
+        b = sampler.sample(rng, NORMALIZER_AUG_SAMPLES)
+        kp, st, ac = augment_batch(rng, b["keypoints"], b["state"], b["actions"], config.aug_translation,
+                                   config.aug_rotation_deg, config.aug_pivot)
+        kps.append(kp), sts.append(st), prs.append(b["progress"]), acs.append(ac)
+    obs = policy.obs_vector(torch.from_numpy(np.concatenate(kps)), torch.from_numpy(np.concatenate(sts)),
+                            torch.from_numpy(np.concatenate(prs)))
+    policy.obs_normalizer.fit(obs)
+    policy.action_normalizer.fit(np.concatenate(acs).reshape(-1, acs[0].shape[-1]))
+
+
+def _truncate_metrics(path: Path, step: int) -> None:
+    if not path.exists():
+        return
+    keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= step]
+    path.write_text("".join(ln + "\n" for ln in keep))
+
+
+def train(episodes: list[PolicyEpisode], config: PolicyConfig, steps: int, seed: int, run_dir: str | Path,
+          resume: bool = False, progress: Callable[[int, float], None] | None = None,
+          stop_after: int | None = None, keypoint_names: list[str] | None = None) -> TrainResult:
+    """Train a :class:`KeypointDiffusionPolicy` for ``steps`` optimizer steps.
+
+    Args:
+        episodes: demonstrations (first-frame keypoints, states, actions).
+        config: policy config (``n_keypoints`` is set from the data).
+        steps: total optimizer steps of the run (the cosine schedule spans them).
+        seed: seeds model init, batches, augmentation and diffusion noise.
+        run_dir: output folder (see module docstring).
+        resume: continue from ``run_dir/checkpoints/latest.pt`` (config and seed must match).
+        progress: ``progress(step, loss)`` after every step (may raise to interrupt; the
+            checkpoint of that step, if due, is already written).
+        stop_after: stop (with a checkpoint) once this many total steps are done, as an
+            interruption would; the schedule still spans ``steps``.
+        keypoint_names: names of the K keypoints, stored in the checkpoint.
+    """
+    if steps < 1:
+        raise InputError(f"steps must be >= 1, got {steps}")
+    run_dir = Path(run_dir)
+    sampler = WindowSampler(episodes, config.horizon)
+    config = config.replace(n_keypoints=sampler.n_keypoints)
+    run_info = {"config": config.to_dict(), "steps": int(steps), "seed": int(seed),
+                "mean_length": sampler.mean_length, "keypoint_names": keypoint_names}
+    cfg_path = run_dir / "config.json"
+    ckpt_path = run_dir / "checkpoints" / "latest.pt"
+    metrics_path = run_dir / "metrics.jsonl"
+    if resume:
+        if not cfg_path.exists():
+            raise NotFoundError(f"cannot resume: {cfg_path} does not exist")
+        saved = json.loads(cfg_path.read_text())
+        for key in ("config", "steps", "seed"):
+            if saved.get(key) != json.loads(json.dumps(run_info[key])):
+                raise InputError(f"cannot resume {run_dir}: '{key}' differs from the saved run")
+    else:
+        if ckpt_path.exists():
+            raise InputError(f"{run_dir} already holds a run; pass resume=True or pick another run_dir")
+        atomic_write_json(cfg_path, run_info)
+        metrics_path.unlink(missing_ok=True)
+
+    torch.manual_seed(seed)
+    policy = KeypointDiffusionPolicy(config)
+    fit_normalizers(policy, sampler, config, seed)
+    policy.train()
+    opt = torch.optim.AdamW(policy.net.parameters(), lr=config.lr, betas=config.betas,
+                            weight_decay=config.weight_decay)
+    sched = get_cosine_schedule_with_warmup(opt, config.warmup_steps, steps)
+    ema = _EMA(policy, config.ema_decay) if config.use_ema else None
+    rng = np.random.default_rng(seed)
+    gen = torch.Generator().manual_seed(seed)
+    random.seed(seed)
+    step = 0
+
+    if resume:
+        ckpt = read_checkpoint(ckpt_path)
+        policy.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        sched.load_state_dict(ckpt["lr_scheduler"])
+        if ema is not None:
+            ema.model.load_state_dict(ckpt["ema"])
+            ema.n = int(ckpt["ema_updates"])
+        rng.bit_generator.state = ckpt["rng"]["numpy"]
+        gen.set_state(ckpt["rng"]["torch_generator"])
+        torch.set_rng_state(ckpt["rng"]["torch_global"])
+        random.setstate(_to_tuple(ckpt["rng"]["python"]))
+        step = int(ckpt["step"])
+        _truncate_metrics(metrics_path, step)
+
+    def save() -> Path:
+        ckpt = {
+            "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "step": step,
+            "config": config.to_dict(), "mean_length": sampler.mean_length,
+            "keypoint_names": keypoint_names,
+            "model": policy.state_dict(), "optimizer": opt.state_dict(), "lr_scheduler": sched.state_dict(),
+            "ema": ema.model.state_dict() if ema is not None else None,
+            "ema_updates": ema.n if ema is not None else 0,
+            "rng": {"numpy": rng.bit_generator.state, "torch_generator": gen.get_state(),
+                    "torch_global": torch.get_rng_state(), "python": random.getstate()},
+        }
+        buf = io.BytesIO()
+        torch.save(ckpt, buf)
+        atomic_write_bytes(ckpt_path, buf.getvalue())
+        return ckpt_path
+
+    result = TrainResult(run_dir=run_dir, step=step, checkpoint=ckpt_path if resume else None)
+    end = steps if stop_after is None else min(steps, int(stop_after))
+    t0 = time.perf_counter()
+    while step < end:
+        b = sampler.sample(rng, config.batch_size)
+        if config.augment:
+            b["keypoints"], b["state"], b["actions"] = augment_batch(
+                rng, b["keypoints"], b["state"], b["actions"], config.aug_translation,
+                config.aug_rotation_deg, config.aug_pivot)
+        loss = policy.compute_loss(_to_torch(b), generator=gen)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if config.grad_clip is not None:
+            torch.nn.utils.clip_grad_norm_(policy.net.parameters(), config.grad_clip)
+        lr = opt.param_groups[0]["lr"]
+        opt.step()
+        sched.step()
+        if ema is not None:
+            ema.update(policy)
+        step += 1
+        value = float(loss.detach())
+        result.losses.append(value)
+        if step % config.log_every == 0 or step == end:
+            with metrics_path.open("a") as f:
+                f.write(json.dumps({"step": step, "loss": value, "lr": lr,
+                                    "elapsed_s": round(time.perf_counter() - t0, 3)}) + "\n")
+        if step % config.checkpoint_every == 0 or step == end:
+            result.checkpoint = save()
+        result.step = step
+        if progress is not None:
+            progress(step, value)
+    return result
+
+
+def _to_tuple(x):
+    """python ``random`` state comes back from torch.load with lists where tuples were."""
+    if isinstance(x, list):
+        return tuple(_to_tuple(v) for v in x)
+    return x
