@@ -31,6 +31,7 @@ from kdil_studio.errors import NotFoundError
 from kdil_studio.geometry.cloud import Box
 from kdil_studio.sim.cameras import Renderer, camera_mjcf, default_cameras
 from kdil_studio.sim.objects.base import fmt, quat_about_z
+from kdil_studio.sim.world import body_pose_matrix
 from kdil_studio.template.model import FeatureBackend, Keypoint, KnowledgeTemplate
 
 MESHES_DIR = Path(__file__).resolve().parents[2].parent / "shared" / "meshes"
@@ -190,10 +191,7 @@ class ScanWorld:
 
     def pose(self) -> np.ndarray:
         """(4, 4) float64 object pose in the base frame."""
-        T = np.eye(4)
-        T[:3, :3] = self.data.xmat[self.body].reshape(3, 3)
-        T[:3, 3] = self.data.xpos[self.body]
-        return T
+        return body_pose_matrix(self.data, self.body)
 
     def render_views(self) -> dict:
         if self._renderer is None:

@@ -126,6 +126,14 @@ def _quat_angle(q0: np.ndarray, q1: np.ndarray) -> float:
     return float(2 * np.arccos(np.clip(abs(np.dot(q0, q1)), 0, 1)))
 
 
+def body_pose_matrix(data: mujoco.MjData, body_id: int) -> np.ndarray:
+    """(4, 4) float64 pose of body ``body_id`` in the world (= robot base) frame."""
+    pose = np.eye(4)
+    pose[:3, :3] = data.xmat[body_id].reshape(3, 3)
+    pose[:3, 3] = data.xpos[body_id]
+    return pose
+
+
 class SimEnv:
     """A task world: ``reset(seed)``, ``step(action)``, ground-truth readouts, success.
 
@@ -265,10 +273,7 @@ class SimEnv:
     # ------------------------------------------------------------------ readouts
     def tcp_pose(self) -> np.ndarray:
         """(4, 4) float64 pose of the gripper TCP in the base frame."""
-        T = np.eye(4)
-        T[:3, :3] = self.data.xmat[self._gripper_bid].reshape(3, 3)
-        T[:3, 3] = self.data.xpos[self._gripper_bid]
-        return T
+        return body_pose_matrix(self.data, self._gripper_bid)
 
     def gripper_width(self) -> float:
         """Current opening between the finger pads, metres."""
@@ -281,11 +286,7 @@ class SimEnv:
 
     def body_pose(self, role: str) -> np.ndarray:
         """(4, 4) float64 pose of a task object's root body (drawer: the cabinet)."""
-        b = self._bid[role]
-        T = np.eye(4)
-        T[:3, :3] = self.data.xmat[b].reshape(3, 3)
-        T[:3, 3] = self.data.xpos[b]
-        return T
+        return body_pose_matrix(self.data, self._bid[role])
 
     def object_poses(self) -> np.ndarray:
         """(n_objects, 4, 4) float32 poses of the task objects in ``roles`` order."""
