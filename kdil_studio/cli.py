@@ -53,6 +53,61 @@ def template_show(file: Path) -> None:
     typer.echo(describe(KnowledgeTemplate.load(file)))
 
 
+@app.command("train")
+def train_cmd(
+    session: str = typer.Argument(..., help="Session name (folder sessions/<name>/)."),
+    task: str = typer.Option(..., help="mug, tool or drawer."),
+    obs: str = typer.Option("fine", help="Keypoint source: fine, coarse, top1 or oracle."),
+    steps: int = typer.Option(1000, help="Total optimizer steps."),
+    device: str = typer.Option("cpu", help="cpu or cuda (feature extraction of the matching pass)."),
+    seed: int = typer.Option(0, help="Training seed."),
+    resume: bool = typer.Option(False, help="Continue the run from its last checkpoint."),
+    run: str = typer.Option(None, help="Run name (default <task>_<obs>_s<seed>)."),
+    root: Path = typer.Option(Path("sessions"), help="Folder holding the sessions."),
+) -> None:
+    """Match the templates on every demonstration's first frame (cached), then train the policy."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from kdil_studio.policy.commands import train_session
+
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+               TextColumn("{task.fields[loss]}"), TimeRemainingColumn())
+    with Progress(*columns) as progress:
+        bars: dict[str, int] = {}
+
+        def on_progress(stage: str, done: int, total: int, info: dict) -> None:
+            if stage not in bars:
+                label = "matching first frames" if stage == "match" else f"training {task} ({obs})"
+                bars[stage] = progress.add_task(label, total=total, loss="")
+            loss = f"loss {info['loss']:.4f}" if "loss" in info else ""
+            progress.update(bars[stage], completed=done, total=total, loss=loss)
+
+        run_dir = train_session(session, task, obs=obs, steps=steps, device=device, seed=seed, resume=resume,
+                                root=root, progress=on_progress, run=run)
+    typer.echo(f"run: {run_dir}")
+
+
+@app.command("rollout")
+def rollout_cmd(
+    run: Path = typer.Argument(..., help="Run directory sessions/<name>/runs/<run>/."),
+    episodes: int = typer.Option(20, help="Number of evaluation episodes."),
+    instances: str = typer.Option("seen", help="seen, unseen (cycled) or one instance name."),
+    seed: int = typer.Option(0, help="Seed of the first episode (episode i uses seed + i)."),
+    device: str = typer.Option("cpu", help="cpu or cuda (feature extraction)."),
+) -> None:
+    """Execute a trained policy open loop (keypoints from the first frame) and print a summary table."""
+    from rich.progress import Progress
+
+    from kdil_studio.policy.commands import rollout_run, summary_table
+
+    with Progress() as progress:
+        bar = progress.add_task(f"rollouts ({instances})", total=episodes)
+        result = rollout_run(run, episodes=episodes, instances=instances, seed=seed, device=device,
+                             progress=lambda stage, done, total, row: progress.update(bar, completed=done))
+    typer.echo(summary_table(result))
+    typer.echo(f"wrote {Path(run) / 'rollouts' / f'{instances}_s{seed}.json'}")
+
+
 @app.command("demo")
 def demo(seed: int = typer.Option(0, help="Seed of the generated scenes.")) -> None:
     """Build the demo session (when missing), then match a template on generated scenes."""

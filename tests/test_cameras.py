@@ -5,7 +5,6 @@ from __future__ import annotations
 import itertools
 import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402

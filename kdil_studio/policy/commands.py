@@ -1,0 +1,231 @@
+"""The ``kdil-studio train`` and ``kdil-studio rollout`` commands as library functions.
+
+``train_session`` picks a session's demonstrations of a task on seen instances, turns
+their first frames into keypoints for the observation source (matched once and cached in
+``sessions/<name>/matches/``, :mod:`kdil_studio.policy.cache`), then trains
+(:func:`kdil_studio.policy.train.train`). The run directory
+``sessions/<name>/runs/<run>/`` holds
+
+- ``config.json`` (policy config, steps, seed, mean length; written by ``train``),
+- ``run.json`` (session, task, obs source, templates hash, the episodes trained on),
+- ``normalizer.json`` (the fitted observation / action normalizers, for reading),
+- ``checkpoints/latest.pt`` (atomic) and ``metrics.jsonl``.
+
+``rollout_run`` executes a run's policy open loop in fresh simulator worlds
+(:func:`kdil_studio.policy.rollout.rollout`): the keypoints come from the first frame
+only, by the same :func:`kdil_studio.policy.observe.observe` code path as training.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from kdil_studio.errors import InputError, NotFoundError
+from kdil_studio.io import atomic_write_json
+from kdil_studio.policy.cache import first_frame_keypoints
+from kdil_studio.policy.config import OBS_SOURCES, PolicyConfig
+from kdil_studio.policy.dataset import PolicyEpisode, from_arrays
+from kdil_studio.policy.observe import TEMPLATES_DIR, Observer, observe_env, templates_hash
+
+ProgressFn = Callable[[str, int, int, dict], None]
+"""``progress(stage, done, total, info)``: stage "match" (info {}), "train" (info
+{"loss"}) or "rollout" (info: the episode's row)."""
+
+
+def default_run_name(task: str, obs: str, seed: int) -> str:
+    return f"{task}_{obs}_s{seed}"
+
+
+def _session_datasets(session_dir: Path) -> list[Path]:
+    paths = sorted(p for p in session_dir.glob("*.zarr") if p.is_dir())
+    if not paths:
+        raise NotFoundError(f"session {session_dir} holds no *.zarr dataset")
+    return paths
+
+
+def train_session(session: str, task: str, obs: str = "fine", steps: int = 1000, device: str = "cpu",
+                  seed: int = 0, resume: bool = False, root: str | Path = Path("sessions"),
+                  progress: ProgressFn | None = None, run: str | None = None,
+                  config: PolicyConfig | None = None, templates_dir: str | Path = TEMPLATES_DIR,
+                  only_successful: bool = True) -> Path:
+    """Train a policy on a session's ``task`` demonstrations of seen instances; returns the run dir.
+
+    Args:
+        session: session name (folder ``root/session``).
+        task: "mug", "tool" or "drawer"; episodes whose meta ``task`` equals it and whose
+            instance is one of the task's seen instances are used.
+        obs: observation source, one of :data:`OBS_SOURCES`.
+        steps: total optimizer steps.
+        device: "cpu" or "cuda" — the feature extractor of the matching pass runs there.
+            (Training itself runs on the CPU: ``train()`` has no device argument yet.)
+        seed: seeds training (batches, noise, init).
+        resume: continue the run from its latest checkpoint (same steps, seed, config).
+        run: run name (default ``<task>_<obs>_s<seed>``).
+        config: policy config (default ``PolicyConfig()``); ``obs_source`` is set to ``obs``.
+        only_successful: skip demonstrations whose expert failed.
+    """
+    from kdil_studio.data.dataset import EpisodeDataset
+    from kdil_studio.policy.train import train
+    from kdil_studio.sim.objects.registry import list_instances
+    from kdil_studio.sim.tasks import make_task
+
+    if obs not in OBS_SOURCES:
+        raise InputError(f"--obs must be one of {', '.join(OBS_SOURCES)}, got {obs!r}")
+    session_dir = Path(root) / session
+    if not session_dir.is_dir():
+        raise NotFoundError(f"no session folder {session_dir}")
+    roles = list(make_task(task).roles)
+    seen = set(list_instances(task)["seen"])
+    config = (config or PolicyConfig()).replace(obs_source=obs)
+    run_dir = session_dir / "runs" / (run or default_run_name(task, obs, seed))
+
+    chosen: list[tuple[Path, object, list[int]]] = []
+    for path in _session_datasets(session_dir):
+        ds = EpisodeDataset.open(path)
+        idx = [i for i in range(len(ds))
+               if (m := ds.episode(i).meta).get("task") == task and m.get("instance") in seen
+               and (m.get("success", True) or not only_successful)]
+        if idx:
+            chosen.append((path, ds, idx))
+    if not chosen:
+        raise NotFoundError(f"session {session} has no {task} demonstrations on seen instances ({', '.join(sorted(seen))})")
+
+    observer = Observer(roles, obs, templates_dir=templates_dir, device=device) if obs != "oracle" else None
+    total = sum(len(i) for _, _, i in chosen)
+    done = 0
+    episodes: list[PolicyEpisode] = []
+    used = []
+    for path, ds, idx in chosen:
+        name = path.relative_to(session_dir).as_posix()
+
+        def on_match(k: int, n: int, _base=done) -> None:
+            if progress is not None:
+                progress("match", min(_base + k, total), total, {})
+
+        kps = first_frame_keypoints(session_dir, _Subset(ds, idx), name, roles, obs,
+                                    templates_dir=templates_dir, observer=observer, progress=on_match)
+        for j, i in enumerate(idx):
+            ep = ds.episode(i)
+            episodes.append(from_arrays(kps[j], ep.array("state"), ep.array("action")))
+            used.append({"dataset": name, "episode": i})
+        done += len(idx)
+
+    keypoint_names = [f"{t.name}/{k.name}" for t in observer.templates for k in t.keypoints] \
+        if observer is not None else list(chosen[0][1].episode(chosen[0][2][0]).meta.get("keypoint_names", []))
+    run_info = {"session": session, "task": task, "obs": obs, "roles": roles, "device": device,
+                "templates_hash": templates_hash(roles, templates_dir) if obs != "oracle" else None,
+                "episodes": used}
+    run_json = run_dir / "run.json"
+    if resume and run_json.exists():
+        saved = json.loads(run_json.read_text())
+        if saved.get("episodes") != used or saved.get("templates_hash") != run_info["templates_hash"]:
+            raise InputError(f"cannot resume {run_dir}: the session's demonstrations or templates changed")
+    if not resume:
+        if (run_dir / "checkpoints" / "latest.pt").exists():
+            raise InputError(f"{run_dir} already holds a run; pass --resume or pick another --run")
+        atomic_write_json(run_json, run_info)
+
+    def on_step(step: int, loss: float) -> None:
+        if progress is not None:
+            progress("train", step, steps, {"loss": loss})
+
+    train(episodes, config, steps, seed, run_dir, resume=resume, progress=on_step, keypoint_names=keypoint_names)
+    if not run_json.exists():
+        atomic_write_json(run_json, run_info)
+    _write_normalizer(run_dir)
+    return run_dir
+
+
+class _Subset:
+    """The episodes ``idx`` of a dataset, indexed 0..len-1 (what the matches cache iterates)."""
+
+    def __init__(self, ds, idx: list[int]) -> None:
+        self._ds, self._idx, self.cameras = ds, idx, ds.cameras
+
+    def __len__(self) -> int:
+        return len(self._idx)
+
+    def episode(self, j: int):
+        return self._ds.episode(self._idx[j])
+
+
+def _write_normalizer(run_dir: Path) -> None:
+    from kdil_studio.policy.train import read_checkpoint
+
+    model = read_checkpoint(run_dir)["model"]
+    norm = {k: v.tolist() for k, v in model.items() if "normalizer" in k}
+    atomic_write_json(run_dir / "normalizer.json", norm)
+
+
+def rollout_run(run_dir: str | Path, episodes: int = 20, instances: str = "seen", seed: int = 0,
+                progress: ProgressFn | None = None, device: str = "cpu", time_limit: int | None = None,
+                write: bool = True) -> dict:
+    """Evaluate a run open loop in ``episodes`` fresh worlds.
+
+    Episode i resets ``SimEnv(task, instance_i, seed + i, render=(obs != "oracle"))``
+    (instances cycled from the split, or one named instance), observes the first frame
+    with the run's obs source, then runs :func:`kdil_studio.policy.rollout.rollout`
+    (re-plan every ``n_action_steps``; stop on success, ``env.failure()`` — e.g. the mug
+    tipped over — or the time limit, 1.5 x the mean training length by default).
+
+    Returns ``{"run", "task", "obs", "instances", "seed", "episodes": [rows], "summary"}``;
+    a row is ``{"episode", "instance", "seed", "success", "steps", "reason", "replans"}``,
+    the summary ``{"episodes", "successes", "success_rate", "mean_steps", "reasons"}``.
+    Written to ``run_dir/rollouts/<instances>_s<seed>.json`` when ``write``.
+    """
+    from kdil_studio.policy.diffusion import load_policy
+    from kdil_studio.policy.rollout import rollout
+    from kdil_studio.sim.generate import episode_plan
+    from kdil_studio.sim.world import SimEnv
+
+    run_dir = Path(run_dir)
+    run_json = run_dir / "run.json"
+    if not run_json.exists():
+        raise NotFoundError(f"{run_dir} is not a training run (no run.json)")
+    info = json.loads(run_json.read_text())
+    task, obs, roles = info["task"], info["obs"], info["roles"]
+    if episodes < 1:
+        raise InputError(f"--episodes must be >= 1, got {episodes}")
+    policy, pinfo = load_policy(run_dir)
+    observer = Observer(roles, obs, device=device)
+    plan = episode_plan(task, instances, episodes, seed)
+    rows = []
+    for i, (instance, ep_seed) in enumerate(plan):
+        env = SimEnv(task, instance, seed=ep_seed, render=(obs != "oracle"))
+        try:
+            res = rollout(env, policy, lambda e: observe_env(e, observer), pinfo["mean_length"],
+                          seed=ep_seed, time_limit=time_limit)
+        finally:
+            env.close()
+        row = {"episode": i, "instance": instance, "seed": int(ep_seed), "success": bool(res["success"]),
+               "steps": int(res["steps"]), "reason": res["reason"], "replans": int(res["replans"])}
+        rows.append(row)
+        if progress is not None:
+            progress("rollout", i + 1, len(plan), row)
+    reasons: dict[str, int] = {}
+    for r in rows:
+        reasons[r["reason"]] = reasons.get(r["reason"], 0) + 1
+    n_ok = sum(r["success"] for r in rows)
+    summary = {"episodes": len(rows), "successes": n_ok, "success_rate": n_ok / len(rows),
+               "mean_steps": float(np.mean([r["steps"] for r in rows])), "reasons": reasons}
+    out = {"run": str(run_dir), "task": task, "obs": obs, "instances": instances, "seed": int(seed),
+           "checkpoint_step": int(pinfo.get("step", -1)), "episodes": rows, "summary": summary}
+    if write:
+        atomic_write_json(run_dir / "rollouts" / f"{instances}_s{seed}.json", out)
+    return out
+
+
+def summary_table(result: dict) -> str:
+    """A plain-text table of a :func:`rollout_run` result (per episode, then the summary)."""
+    lines = [f"{'ep':>3}  {'instance':<24} {'seed':>6}  {'success':<7} {'steps':>5}  reason"]
+    for r in result["episodes"]:
+        lines.append(f"{r['episode']:>3}  {r['instance']:<24} {r['seed']:>6}  {'yes' if r['success'] else 'no':<7} "
+                     f"{r['steps']:>5}  {r['reason']}")
+    s = result["summary"]
+    lines.append(f"success {s['successes']}/{s['episodes']} ({100 * s['success_rate']:.0f} %), "
+                 f"mean steps {s['mean_steps']:.1f}, reasons " + ", ".join(f"{k} {v}" for k, v in s["reasons"].items()))
+    return "\n".join(lines)

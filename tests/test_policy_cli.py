@@ -1,0 +1,87 @@
+"""train_session / rollout_run on a tiny drawer session, and observe() on a rendered frame."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from kdil_studio.policy.commands import rollout_run, summary_table, train_session
+from kdil_studio.policy.config import tiny_config
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def session_root(tmp_path_factory):
+    from kdil_studio.data.dataset import EpisodeDataset
+    from kdil_studio.sim.experts import run_expert_episode
+
+    root = tmp_path_factory.mktemp("sessions")
+    demos = [run_expert_episode("drawer", seed=s, render=False) for s in range(2)]
+    ds = EpisodeDataset.create(root / "tiny" / "drawer_seen.zarr", demos[0].cameras)
+    for d in demos:
+        ds.append(d)
+    return root
+
+
+def _losses(run_dir):
+    return [json.loads(ln)["loss"] for ln in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_train_resume_and_rollout(session_root):
+    cfg = tiny_config(log_every=1, checkpoint_every=10)
+    steps: list[int] = []
+    run = train_session("tiny", "drawer", obs="oracle", steps=20, seed=3, root=session_root, config=cfg,
+                        run="full", progress=lambda stage, done, total, info: steps.append(done))
+    assert run == session_root / "tiny" / "runs" / "full"
+    for name in ("config.json", "run.json", "normalizer.json", "metrics.jsonl", "checkpoints/latest.pt"):
+        assert (run / name).exists(), name
+    assert steps[-1] == 20
+    full = _losses(run)
+    assert len(full) == 20 and all(np.isfinite(full))
+
+    # interrupted after 10 steps (the progress callback raises), then --resume
+    class Stop(Exception):
+        pass
+
+    def stop_at_10(stage, done, total, info):
+        if stage == "train" and done == 10:
+            raise Stop
+
+    with pytest.raises(Stop):
+        train_session("tiny", "drawer", obs="oracle", steps=20, seed=3, root=session_root, config=cfg,
+                      run="cut", progress=stop_at_10)
+    part = train_session("tiny", "drawer", obs="oracle", steps=20, seed=3, root=session_root, config=cfg,
+                         run="cut", resume=True)
+    assert _losses(part) == pytest.approx(full, rel=0, abs=0)
+
+    res = rollout_run(run, episodes=1, instances="seen", seed=7, time_limit=16)
+    (row,) = res["episodes"]
+    assert set(row) >= {"success", "steps", "reason"}
+    assert 1 <= row["steps"] <= 16 and isinstance(row["success"], bool)
+    assert res["summary"]["episodes"] == 1
+    assert (run / "rollouts" / "seen_s7.json").exists()
+    assert "success" in summary_table(res)
+
+
+def test_observe_fine_on_a_rendered_frame():
+    from kdil_studio.policy.observe import Observer, observe_env
+    from kdil_studio.sim.world import SimEnv
+
+    env = SimEnv("drawer", seed=3, render=True)
+    try:
+        kp = observe_env(env, Observer(env.roles, "fine"))
+        gt = env.keypoints_gt()[0]
+    finally:
+        env.close()
+    assert kp.shape == gt.shape and kp.dtype == np.float32 and np.all(np.isfinite(kp))
+    assert np.linalg.norm(kp - gt, axis=1).max() < 0.10
