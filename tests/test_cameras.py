@@ -5,15 +5,14 @@ from __future__ import annotations
 import itertools
 import os
 
+import mujoco
+import numpy as np
+import pytest
 
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-
-from kdil_studio.errors import InputError, NotFoundError  # noqa: E402
-from kdil_studio.geometry.camera import Camera  # noqa: E402
-from kdil_studio.geometry.cloud import lift  # noqa: E402
-from kdil_studio.sim.cameras import (  # noqa: E402
+from kdil_studio.errors import InputError, NotFoundError
+from kdil_studio.geometry.camera import Camera
+from kdil_studio.geometry.cloud import lift
+from kdil_studio.sim.cameras import (
     EDGE_DROPOUT,
     Renderer,
     add_depth_noise,
