@@ -70,10 +70,10 @@ def run_case(n_points: int, k: int, dim: int, repeats: int, seed: int = 0) -> tu
     obj = synthetic.make_object(rng, n_points=n_points // OBJECT_SHARE, dim=dim)
     template = synthetic.make_template(obj, synthetic.keypoint_indices(obj, k, rng))
     params = MatchParams()
-    scenes = [synthetic.make_scene(rng, obj, n_points=n_points) for _ in range(repeats + 1)]
     times: dict[str, list[float]] = {m: [] for m in (*METHODS, PEER)}
     errors: dict[str, list[float]] = {m: [] for m in (*METHODS, PEER)}
-    for i, scene in enumerate(scenes):
+    for i in range(repeats + 1):
+        scene = synthetic.make_scene(rng, obj, n_points=n_points)  # one at a time: RSS is one scene's
         truth = scene.true_positions(template.positions)
         for method in METHODS:
             start = time.perf_counter()
@@ -96,7 +96,11 @@ def run_case(n_points: int, k: int, dim: int, repeats: int, seed: int = 0) -> tu
 
 
 def run(quick: bool = False, repeats: int = 7, seed: int = 0) -> dict:
-    """The whole grid: ``{"cases": [...], "peer": [...], "peak_rss_mb", "threads"}``."""
+    """The whole grid: ``{"cases": [...], "peer": [...], "peak_rss_mb", "threads"}``.
+
+    ``peak_rss_mb`` is the process's high-water mark over the whole grid, so it bounds the
+    largest case (N = 200k, D = 384 in the full grid): one scene, its template and matching.
+    """
     grid = QUICK_GRID if quick else FULL_GRID
     cases, peer = [], []
     for n_points, k, dim in product(grid["n_points"], grid["k"], grid["dim"]):
