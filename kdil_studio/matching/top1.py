@@ -29,7 +29,8 @@ def similarity(template_features: torch.Tensor, cloud_features: torch.Tensor) ->
     """
     t = template_features / torch.linalg.vector_norm(template_features, dim=1, keepdim=True).clamp_min(_EPS)
     inverse_norm = 1.0 / torch.linalg.vector_norm(cloud_features, dim=1).clamp_min(_EPS)
-    return ((cloud_features @ t.T) * inverse_norm[:, None]).T.contiguous()
+    # (K, D) @ (D, N) straight into the (K, N) layout: no (N, K) result to transpose and copy
+    return torch.mm(t, cloud_features.T).mul_(inverse_norm)
 
 
 def feature_distance(sim: torch.Tensor) -> torch.Tensor:
