@@ -28,6 +28,7 @@ from kdil_studio.errors import InputError
 from kdil_studio.geometry.cloud import SemanticCloud
 from kdil_studio.geometry.transforms import Sim3, random_rotation, rotation_about_z
 from kdil_studio.template.model import FeatureBackend, KnowledgeTemplate, Keypoint, Provenance
+from kdil_studio.template.sampling import farthest_point_sampling
 
 MUG_RADIUS = 0.04
 """Outer radius of the mug body, metres."""
@@ -284,17 +285,8 @@ def make_scene(
 
 
 def keypoint_indices(template_object: SyntheticObject, n_keypoints: int, rng: np.random.Generator) -> np.ndarray:
-    """(K,) int64 indices of K mug points by farthest point sampling over position.
-
-    Starts from a random point; each next point is the one farthest from those chosen.
-    """
-    points = template_object.points
-    chosen = [int(rng.integers(len(points)))]
-    nearest = np.linalg.norm(points - points[chosen[0]], axis=1)
-    for _ in range(n_keypoints - 1):
-        chosen.append(int(nearest.argmax()))
-        nearest = np.minimum(nearest, np.linalg.norm(points - points[chosen[-1]], axis=1))
-    return np.array(chosen, dtype=np.int64)
+    """(K,) int64 indices of K mug points by farthest point sampling over position, from a random start."""
+    return farthest_point_sampling(template_object.points, n_keypoints, rng=rng)
 
 
 def make_template(
