@@ -9,6 +9,9 @@ import json
 import os
 import tempfile
 from pathlib import Path
+from typing import Any
+
+from kdil_studio.errors import FormatError, NotFoundError
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
@@ -35,3 +38,23 @@ def atomic_write_text(path: str | Path, text: str) -> None:
 def atomic_write_json(path: str | Path, obj: object) -> None:
     """Write ``obj`` as indented JSON to ``path`` atomically."""
     atomic_write_text(path, json.dumps(obj, indent=2) + "\n")
+
+
+def read_json(path: str | Path, what: str) -> Any:
+    """The parsed JSON file at ``path``; ``what`` names it in errors ("template file").
+
+    Raises:
+        NotFoundError: the file does not exist.
+        FormatError: it is not UTF-8 text or not valid JSON (with line and column).
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise NotFoundError(f"{what} {path} does not exist") from None
+    except UnicodeDecodeError:
+        raise FormatError(f"{path}: not a UTF-8 text file; a {what} is a JSON file") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise FormatError(f"{path}: not valid JSON: {e.msg} at line {e.lineno} column {e.colno}") from None

@@ -24,12 +24,12 @@ A session holds one template per object role of its task (the paper's code: mug 
 from __future__ import annotations
 
 import copy
-import json
 import math
 from pathlib import Path
 from typing import Any
 
-from kdil_studio.errors import FormatError, NotFoundError
+from kdil_studio.errors import FormatError
+from kdil_studio.io import read_json
 
 SCHEMA_VERSION = 1
 """The session file version this code writes and reads."""
@@ -78,14 +78,7 @@ def empty_template(name: str) -> dict[str, Any]:
 
 def load_session(path: Path) -> dict[str, Any]:
     """Read and validate ``path`` (a session.json); FormatError names the bad field."""
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise NotFoundError(f"session file {path} does not exist") from None
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise FormatError(f"{path}: not valid JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
+    data = read_json(path, "session file")
     try:
         return validate(data)
     except FormatError as e:

@@ -18,7 +18,6 @@ Unknown fields are rejected, so a typo in a hand-edited file is reported, not ig
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -28,9 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from kdil_studio.errors import BackendMismatchError, FormatError, InputError, NotFoundError
+from kdil_studio.errors import BackendMismatchError, FormatError, InputError
 from kdil_studio.geometry.cloud import SemanticCloud
-from kdil_studio.io import atomic_write_json
+from kdil_studio.io import atomic_write_json, read_json
 
 SCHEMA_VERSION = 1
 """The template file version this code writes and reads."""
@@ -267,16 +266,7 @@ class KnowledgeTemplate:
                 the file and the line/column or field.
         """
         path = Path(path)
-        try:
-            text = path.read_text(encoding="utf-8")
-        except FileNotFoundError:
-            raise NotFoundError(f"template file {path} does not exist") from None
-        except UnicodeDecodeError:
-            raise FormatError(f"{path}: not a UTF-8 text file; a template is a JSON file") from None
-        try:
-            d = json.loads(text)
-        except json.JSONDecodeError as e:
-            raise FormatError(f"{path}: not valid JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
+        d = read_json(path, "template file")
         try:
             return KnowledgeTemplate.from_dict(d)
         except FormatError as e:
