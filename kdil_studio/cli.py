@@ -59,8 +59,9 @@ def train_cmd(
     task: str = typer.Option(..., help="mug, tool or drawer."),
     obs: str = typer.Option("fine", help="Keypoint source: fine, coarse, top1 or oracle."),
     steps: int = typer.Option(1000, help="Total optimizer steps."),
-    device: str = typer.Option("cpu", help="cpu or cuda (feature extraction of the matching pass)."),
+    device: str = typer.Option("cpu", help="cpu or cuda: where matching's feature extractor and training run."),
     seed: int = typer.Option(0, help="Training seed."),
+    demos: int = typer.Option(None, help="Train on the first N seen demonstrations only (default: all)."),
     resume: bool = typer.Option(False, help="Continue the run from its last checkpoint."),
     run: str = typer.Option(None, help="Run name (default <task>_<obs>_s<seed>)."),
     root: Path = typer.Option(Path("sessions"), help="Folder holding the sessions."),
@@ -83,7 +84,7 @@ def train_cmd(
             progress.update(bars[stage], completed=done, total=total, loss=loss)
 
         run_dir = train_session(session, task, obs=obs, steps=steps, device=device, seed=seed, resume=resume,
-                                root=root, progress=on_progress, run=run)
+                                root=root, progress=on_progress, run=run, max_demos=demos)
     typer.echo(f"run: {run_dir}")
 
 
@@ -94,6 +95,8 @@ def rollout_cmd(
     instances: str = typer.Option("seen", help="seen, unseen (cycled) or one instance name."),
     seed: int = typer.Option(0, help="Seed of the first episode (episode i uses seed + i)."),
     device: str = typer.Option("cpu", help="cpu or cuda (feature extraction)."),
+    record: bool = typer.Option(True, help="Record every episode to sessions/<name>/rollouts/<run>/*.rrd."),
+    record_every: int = typer.Option(None, help="Recorded images every N steps (default: at every re-plan)."),
 ) -> None:
     """Execute a trained policy open loop (keypoints from the first frame) and print a summary table."""
     from rich.progress import Progress
@@ -103,9 +106,34 @@ def rollout_cmd(
     with Progress() as progress:
         bar = progress.add_task(f"rollouts ({instances})", total=episodes)
         result = rollout_run(run, episodes=episodes, instances=instances, seed=seed, device=device,
+                             record=record, record_every=record_every,
                              progress=lambda stage, done, total, row: progress.update(bar, completed=done))
     typer.echo(summary_table(result))
     typer.echo(f"wrote {Path(run) / 'rollouts' / f'{instances}_s{seed}.json'}")
+    if record:
+        typer.echo(f"recordings: {Path(run).parent.parent / 'rollouts' / Path(run).name}/ "
+                   f"(kdil-studio replay {Path(run).parent.parent.name} --episode N)")
+
+
+@app.command("replay")
+def replay_cmd(
+    target: str = typer.Argument(..., help="A .rrd file, or a session name (its rollout recordings)."),
+    episode: int = typer.Option(None, help="Episode of the session's rollouts (or dataset with --demo); default 0."),
+    demo: bool = typer.Option(False, help="Record a dataset episode of the session on the fly."),
+    web: bool = typer.Option(False, help="Serve the web viewer on 127.0.0.1 (also used without a display)."),
+    save: Path = typer.Option(None, help="Write the recording to this .rrd and open no viewer."),
+    run: str = typer.Option(None, help="Rollout run of the session (default: the one recorded last)."),
+    dataset: str = typer.Option(None, help="Dataset of the session for --demo (default: its first)."),
+    image_every: int = typer.Option(1, help="--demo: images every N steps."),
+    port: int = typer.Option(9090, help="Web viewer port."),
+    root: Path = typer.Option(Path("sessions"), help="Folder holding the sessions."),
+    device: str = typer.Option("cpu", help="cpu or cuda (--demo's first-frame matching)."),
+) -> None:
+    """Open a demonstration or rollout in Rerun's viewer (native, or web on 127.0.0.1)."""
+    from kdil_studio.replay.commands import replay
+
+    replay(target, episode=episode, demo=demo, web=web, save=save, run=run, dataset=dataset,
+           image_every=image_every, port=port, root=root, device=device, echo=typer.echo)
 
 
 @app.command("demo")
@@ -295,6 +323,30 @@ def bench_features(
 
     result = run(repeats=repeats, threads=threads)
     typer.echo(format_table(result))
+    _write_json(json_path, result)
+
+
+@bench_app.command("policy")
+def bench_policy(
+    json_path: Path = typer.Option(None, "--json", help="Write the results here as JSON."),
+    quick: bool = typer.Option(False, help="The small CI configuration (mug, 3 demos, tiny network)."),
+    tasks: str = typer.Option(None, help="Comma-separated tasks (default mug,tool,drawer)."),
+    obs: str = typer.Option(None, help="Comma-separated observation sources (default oracle,top1,fine)."),
+    steps: int = typer.Option(None, help="Optimizer steps per policy (default 3000)."),
+    down_dims: str = typer.Option(None, help="U-Net widths, e.g. 64,128 (default the paper's 256,512)."),
+    lr: float = typer.Option(None, help="Peak learning rate (default Diffusion Policy's 1e-4)."),
+    seen_trials: int = typer.Option(None, help="Rollouts on the seen instance (default 20)."),
+    unseen_trials: int = typer.Option(None, help="Rollouts on unseen instances (default 10)."),
+    efficiency: bool = typer.Option(True, help="Also the mug data-efficiency runs (12, 24, 45 demos)."),
+    root: Path = typer.Option(Path("sessions"), help="Folder holding the bench session."),
+    session: str = typer.Option(None, help="Bench session name (default bench-policy, or bench-policy-quick)."),
+) -> None:
+    """Success per task, observation source and split, shaped like the paper's Tables I and II."""
+    from kdil_studio.bench.policy import format_tables, make_config, run
+
+    cfg = make_config(quick, tasks, steps, down_dims, seen_trials, unseen_trials, efficiency, lr, obs)
+    result = run(cfg, root=root, session=session or ("bench-policy-quick" if quick else "bench-policy"), echo=typer.echo)
+    typer.echo(format_tables(result))
     _write_json(json_path, result)
 
 

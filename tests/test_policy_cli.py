@@ -85,3 +85,23 @@ def test_observe_fine_on_a_rendered_frame():
         env.close()
     assert kp.shape == gt.shape and kp.dtype == np.float32 and np.all(np.isfinite(kp))
     assert np.linalg.norm(kp - gt, axis=1).max() < 0.10
+
+
+def test_max_demos_and_device_are_checked(session_root):
+    from kdil_studio.errors import InputError, NotFoundError
+
+    cfg = tiny_config(checkpoint_every=10)
+    run = train_session("tiny", "drawer", obs="oracle", steps=2, seed=0, root=session_root, config=cfg,
+                        run="one", max_demos=1)
+    assert json.loads((run / "run.json").read_text())["episodes"] == [{"dataset": "drawer_seen.zarr", "episode": 0}]
+    with pytest.raises(NotFoundError, match="fewer than the 5"):
+        train_session("tiny", "drawer", obs="oracle", steps=2, root=session_root, config=cfg, run="five", max_demos=5)
+    with pytest.raises(InputError, match="--demos"):
+        train_session("tiny", "drawer", obs="oracle", steps=2, root=session_root, config=cfg, run="zero", max_demos=0)
+    with pytest.raises(InputError, match="--device"):
+        train_session("tiny", "drawer", obs="oracle", steps=2, root=session_root, config=cfg, run="tpu", device="tpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(InputError, match="no CUDA device"):
+            train_session("tiny", "drawer", obs="oracle", steps=2, root=session_root, config=cfg, run="gpu",
+                          device="cuda")
+    assert not (session_root / "tiny" / "runs" / "tpu").exists()  # refused before anything is written

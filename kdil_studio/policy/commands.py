@@ -13,7 +13,8 @@ their first frames into keypoints for the observation source (matched once and c
 
 ``rollout_run`` executes a run's policy open loop in fresh simulator worlds
 (:func:`kdil_studio.policy.rollout.rollout`): the keypoints come from the first frame
-only, by the same :func:`kdil_studio.policy.observe.observe` code path as training.
+only, by the same :func:`kdil_studio.policy.observe.observe` code path as training; each
+episode is recorded for Rerun replay in ``sessions/<name>/rollouts/<run>/``.
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ def train_session(session: str, task: str, obs: str = "fine", steps: int = 1000,
                   seed: int = 0, resume: bool = False, root: str | Path = Path("sessions"),
                   progress: ProgressFn | None = None, run: str | None = None,
                   config: PolicyConfig | None = None, templates_dir: str | Path = TEMPLATES_DIR,
-                  only_successful: bool = True) -> Path:
+                  only_successful: bool = True, max_demos: int | None = None) -> Path:
     """Train a policy on a session's ``task`` demonstrations of seen instances; returns the run dir.
 
     Args:
@@ -60,21 +61,26 @@ def train_session(session: str, task: str, obs: str = "fine", steps: int = 1000,
             instance is one of the task's seen instances are used.
         obs: observation source, one of :data:`OBS_SOURCES`.
         steps: total optimizer steps.
-        device: "cpu" or "cuda" — the feature extractor of the matching pass runs there.
-            (Training itself runs on the CPU: ``train()`` has no device argument yet.)
+        device: "cpu" or "cuda": where the matching pass's feature extractor and the
+            training run.
         seed: seeds training (batches, noise, init).
         resume: continue the run from its latest checkpoint (same steps, seed, config).
         run: run name (default ``<task>_<obs>_s<seed>``).
         config: policy config (default ``PolicyConfig()``); ``obs_source`` is set to ``obs``.
         only_successful: skip demonstrations whose expert failed.
+        max_demos: train on the first ``max_demos`` of those demonstrations (datasets in
+            name order, episodes in order); default all of them.
     """
     from kdil_studio.data.dataset import EpisodeDataset
-    from kdil_studio.policy.train import train
+    from kdil_studio.policy.train import resolve_device, train
     from kdil_studio.sim.objects.registry import list_instances
     from kdil_studio.sim.tasks import make_task
 
     if obs not in OBS_SOURCES:
         raise InputError(f"--obs must be one of {', '.join(OBS_SOURCES)}, got {obs!r}")
+    if max_demos is not None and max_demos < 1:
+        raise InputError(f"--demos must be >= 1, got {max_demos}")
+    resolve_device(device)
     session_dir = Path(root) / session
     if not session_dir.is_dir():
         raise NotFoundError(f"no session folder {session_dir}")
@@ -89,13 +95,18 @@ def train_session(session: str, task: str, obs: str = "fine", steps: int = 1000,
         idx = [i for i in range(len(ds))
                if (m := ds.episode(i).meta).get("task") == task and m.get("instance") in seen
                and (m.get("success", True) or not only_successful)]
+        if max_demos is not None:
+            idx = idx[:max(0, max_demos - sum(len(i) for _, _, i in chosen))]
         if idx:
             chosen.append((path, ds, idx))
     if not chosen:
         raise NotFoundError(f"session {session} has no {task} demonstrations on seen instances ({', '.join(sorted(seen))})")
 
-    observer = Observer(roles, obs, templates_dir=templates_dir, device=device) if obs != "oracle" else None
     total = sum(len(i) for _, _, i in chosen)
+    if max_demos is not None and total < max_demos:
+        raise NotFoundError(f"session {session} has {total} {task} demonstrations on seen instances, "
+                            f"fewer than the {max_demos} asked for")
+    observer = Observer(roles, obs, templates_dir=templates_dir, device=device) if obs != "oracle" else None
     done = 0
     episodes: list[PolicyEpisode] = []
     used = []
@@ -133,7 +144,8 @@ def train_session(session: str, task: str, obs: str = "fine", steps: int = 1000,
         if progress is not None:
             progress("train", step, steps, {"loss": loss})
 
-    train(episodes, config, steps, seed, run_dir, resume=resume, progress=on_step, keypoint_names=keypoint_names)
+    train(episodes, config, steps, seed, run_dir, resume=resume, progress=on_step, keypoint_names=keypoint_names,
+          device=device)
     if not run_json.exists():
         atomic_write_json(run_json, run_info)
     _write_normalizer(run_dir)
@@ -163,19 +175,27 @@ def _write_normalizer(run_dir: Path) -> None:
 
 def rollout_run(run_dir: str | Path, episodes: int = 20, instances: str = "seen", seed: int = 0,
                 progress: ProgressFn | None = None, device: str = "cpu", time_limit: int | None = None,
-                write: bool = True) -> dict:
+                write: bool = True, record: bool = True, record_every: int | None = None) -> dict:
     """Evaluate a run open loop in ``episodes`` fresh worlds.
 
-    Episode i resets ``SimEnv(task, instance_i, seed + i, render=(obs != "oracle"))``
-    (instances cycled from the split, or one named instance), observes the first frame
-    with the run's obs source, then runs :func:`kdil_studio.policy.rollout.rollout`
-    (re-plan every ``n_action_steps``; stop on success, ``env.failure()`` — e.g. the mug
-    tipped over — or the time limit, 1.5 x the mean training length by default).
+    Episode i resets ``SimEnv(task, instance_i, seed + i)`` (instances cycled from the
+    split, or one named instance; cameras rendered when the obs source or the recording
+    needs them), observes the first frame with the run's obs source, then runs
+    :func:`kdil_studio.policy.rollout.rollout` (re-plan every ``n_action_steps``; stop on
+    success, ``env.failure()`` — e.g. the mug tipped over — or the time limit, 1.5 x the
+    mean training length by default).
 
-    Returns ``{"run", "task", "obs", "instances", "seed", "episodes": [rows], "summary"}``;
-    a row is ``{"episode", "instance", "seed", "success", "steps", "reason", "replans"}``,
-    the summary ``{"episodes", "successes", "success_rate", "mean_steps", "reasons"}``.
-    Written to ``run_dir/rollouts/<instances>_s<seed>.json`` when ``write``.
+    With ``record``, episode i is recorded (:class:`kdil_studio.replay.rollout.RolloutRecorder`;
+    images at every re-plan, or every ``record_every`` steps) to
+    ``<session>/rollouts/<run>/<instances>_s<seed>_ep<i:03d>.rrd``, where ``<session>`` is
+    ``run_dir.parent.parent``, and its row gets ``"rrd"``: that path relative to the session.
+
+    Returns ``{"run", "task", "obs", "instances", "seed", "checkpoint_step", "episodes": [rows],
+    "summary", "complete"}``; a row is ``{"episode", "instance", "seed", "success", "steps",
+    "reason", "replans"}`` (+ ``"rrd"``), the summary ``{"episodes", "successes",
+    "success_rate", "mean_steps", "reasons"}`` over the rows so far. When ``write``, written
+    to ``run_dir/rollouts/<instances>_s<seed>.json`` after every episode (``"complete"``
+    false) and at the end (true).
     """
     from kdil_studio.policy.diffusion import load_policy
     from kdil_studio.policy.rollout import rollout
@@ -193,30 +213,52 @@ def rollout_run(run_dir: str | Path, episodes: int = 20, instances: str = "seen"
     policy, pinfo = load_policy(run_dir)
     observer = Observer(roles, obs, device=device)
     plan = episode_plan(task, instances, episodes, seed)
+    if record:
+        from kdil_studio.replay.matches import FrameMatcher
+        from kdil_studio.replay.rollout import RolloutRecorder
+
+        session_dir = run_dir.parent.parent
+        matcher = FrameMatcher(observer if obs != "oracle" else Observer(roles, "fine", device=device))
+    head = {"run": str(run_dir), "task": task, "obs": obs, "instances": instances, "seed": int(seed),
+            "checkpoint_step": int(pinfo.get("step", -1))}
     rows = []
     for i, (instance, ep_seed) in enumerate(plan):
-        env = SimEnv(task, instance, seed=ep_seed, render=(obs != "oracle"))
+        env = SimEnv(task, instance, seed=ep_seed, render=record or obs != "oracle")
+        row = {"episode": i, "instance": instance, "seed": int(ep_seed)}
         try:
-            res = rollout(env, policy, lambda e: observe_env(e, observer), pinfo["mean_length"],
-                          seed=ep_seed, time_limit=time_limit)
+            if record:
+                rrd = Path("rollouts") / run_dir.name / f"{instances}_s{seed}_ep{i:03d}.rrd"
+                text = (f"# rollout {run_dir.name}, episode {i}\n\n- task {task}, instance {instance}, seed {ep_seed}\n"
+                        f"- observation {obs}, checkpoint step {head['checkpoint_step']}\n")
+                with RolloutRecorder(session_dir / rrd, env, observer, matcher, text, record_every) as recorder:
+                    res = rollout(env, policy, recorder.observe, pinfo["mean_length"], seed=ep_seed,
+                                  time_limit=time_limit, hooks=recorder)
+            else:
+                res = rollout(env, policy, lambda e: observe_env(e, observer), pinfo["mean_length"],
+                              seed=ep_seed, time_limit=time_limit)
         finally:
             env.close()
-        row = {"episode": i, "instance": instance, "seed": int(ep_seed), "success": bool(res["success"]),
-               "steps": int(res["steps"]), "reason": res["reason"], "replans": int(res["replans"])}
+        row.update(success=bool(res["success"]), steps=int(res["steps"]), reason=res["reason"],
+                   replans=int(res["replans"]))
+        if record:
+            row["rrd"] = rrd.as_posix()
         rows.append(row)
+        out = {**head, "episodes": rows, "summary": _summary(rows), "complete": i + 1 == len(plan)}
+        if write:
+            atomic_write_json(run_dir / "rollouts" / f"{instances}_s{seed}.json", out)
         if progress is not None:
             progress("rollout", i + 1, len(plan), row)
+    return out
+
+
+def _summary(rows: list[dict]) -> dict:
+    """``{"episodes", "successes", "success_rate", "mean_steps", "reasons"}`` of rollout rows."""
     reasons: dict[str, int] = {}
     for r in rows:
         reasons[r["reason"]] = reasons.get(r["reason"], 0) + 1
     n_ok = sum(r["success"] for r in rows)
-    summary = {"episodes": len(rows), "successes": n_ok, "success_rate": n_ok / len(rows),
-               "mean_steps": float(np.mean([r["steps"] for r in rows])), "reasons": reasons}
-    out = {"run": str(run_dir), "task": task, "obs": obs, "instances": instances, "seed": int(seed),
-           "checkpoint_step": int(pinfo.get("step", -1)), "episodes": rows, "summary": summary}
-    if write:
-        atomic_write_json(run_dir / "rollouts" / f"{instances}_s{seed}.json", out)
-    return out
+    return {"episodes": len(rows), "successes": n_ok, "success_rate": n_ok / len(rows),
+            "mean_steps": float(np.mean([r["steps"] for r in rows])), "reasons": reasons}
 
 
 def summary_table(result: dict) -> str:

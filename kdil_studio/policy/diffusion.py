@@ -71,8 +71,8 @@ class KeypointDiffusionPolicy(nn.Module):
         cond = self.encode_obs(batch["keypoints"], batch["state"], batch["progress"])
         x0 = self.action_normalizer.normalize(batch["actions"])
         B = x0.shape[0]
-        noise = torch.randn(x0.shape, generator=generator, dtype=x0.dtype)
-        k = torch.randint(0, self.config.num_train_timesteps, (B,), generator=generator)
+        noise = torch.randn(x0.shape, generator=generator, dtype=x0.dtype, device=x0.device)
+        k = torch.randint(0, self.config.num_train_timesteps, (B,), generator=generator, device=x0.device)
         xk = self.train_scheduler.add_noise(x0, noise, k)
         return F.mse_loss(self.net(xk, k, cond), noise)
 

@@ -26,15 +26,19 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from kdil_studio.bench.scenes import VOXEL_M, WORKSPACE
 from kdil_studio.errors import InputError, NotFoundError
 from kdil_studio.geometry.camera import Camera
-from kdil_studio.geometry.cloud import Box
+from kdil_studio.geometry.cloud import Box, SemanticCloud
 from kdil_studio.policy.config import OBS_SOURCES
 from kdil_studio.template.model import KnowledgeTemplate
+
+if TYPE_CHECKING:
+    from kdil_studio.matching.pipeline import MatchResult
 
 TEMPLATES_DIR = Path(__file__).resolve().parents[2] / "templates"
 """The shipped templates (``templates/<role>.json``)."""
@@ -120,8 +124,17 @@ class Observer:
             if "keypoints_gt" not in frame:
                 raise InputError("oracle observation needs the frame's 'keypoints_gt'")
             return np.asarray(frame["keypoints_gt"], dtype=np.float32).reshape(-1, 3)
-        from kdil_studio.matching.pipeline import match
+        parts = [r.positions for r in self.match(self.cloud(frame, cameras))]
+        out = np.concatenate(parts, axis=0).astype(np.float32)
+        if not np.all(np.isfinite(out)):
+            raise InputError(f"{self.source} matching returned non-finite keypoints")
+        return out
 
+    def cloud(self, frame: dict[str, np.ndarray], cameras: Sequence[Camera]) -> SemanticCloud:
+        """The object cloud of ``frame`` that the templates are matched in: the studio's
+        scene build, table points dropped when the frame has a segmentation."""
+        if self._features is None:
+            raise InputError("an 'oracle' observer builds no cloud; use a top1, coarse or fine observer")
         self._calls += 1  # a fresh feature-cache key per frame: never reuse another frame's maps
         scene = _build(frame, cameras, self.roles, (f"<observe:{id(self)}>", self._calls), self.workspace,
                        self.voxel, self._features)
@@ -130,14 +143,17 @@ class Observer:
             cloud = cloud.select(np.flatnonzero(scene.labels >= 0))
         if len(cloud) == 0:
             raise InputError("the observed cloud is empty (no object points inside the workspace)")
+        return cloud
+
+    def match(self, cloud: SemanticCloud, method: str | None = None) -> list[MatchResult]:
+        """Every task template matched in ``cloud`` (from :meth:`cloud`) with ``method``
+        (default the observer's source), in roles order, with the observer's seed."""
+        from kdil_studio.matching.pipeline import match
+
         backend = self._features.extractor.backend
         backend = backend() if callable(backend) else backend
-        parts = [match(t, cloud, method=self.source, seed=self.seed, backend=backend).positions
-                 for t in self.templates]
-        out = np.concatenate(parts, axis=0).astype(np.float32)
-        if not np.all(np.isfinite(out)):
-            raise InputError(f"{self.source} matching returned non-finite keypoints")
-        return out
+        return [match(t, cloud, method=method or self.source, seed=self.seed, backend=backend)
+                for t in self.templates]
 
 
 def _build(frame, cameras, roles, key, workspace, voxel, features):

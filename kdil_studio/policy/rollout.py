@@ -6,15 +6,32 @@ every re-plan uses them with the live robot state and the progress
 predicted chunk's first ``n_action_steps`` actions are executed, then the policy
 re-plans. The episode stops on success, on ``env.failure()`` or at the time limit
 (1.5 x the mean training length by default).
+
+A recorder follows the episode through :class:`RolloutHooks` (see
+:class:`kdil_studio.replay.rollout.RolloutRecorder`); without one the loop does no extra work.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Protocol
 
 import numpy as np
 
 from kdil_studio.policy.diffusion import KeypointDiffusionPolicy
+
+
+class RolloutHooks(Protocol):
+    """What :func:`rollout` tells a recorder; ``step`` counts the control steps executed so far."""
+
+    def on_plan(self, step: int, chunk: np.ndarray, env) -> None:
+        """A (horizon, 10) action chunk was predicted at ``step``."""
+
+    def on_step(self, step: int, state: np.ndarray, action: np.ndarray, env) -> None:
+        """The (10,) ``action`` is about to be executed from the (10,) ``state``."""
+
+    def on_end(self, result: dict, env) -> None:
+        """The episode stopped; ``result`` is what :func:`rollout` returns."""
 
 
 def oracle_keypoints(env) -> np.ndarray:
@@ -24,7 +41,7 @@ def oracle_keypoints(env) -> np.ndarray:
 
 def rollout(env, policy: KeypointDiffusionPolicy, obs_fn: Callable[[object], np.ndarray], mean_length: float,
             seed: int = 0, n_action_steps: int | None = None, time_limit: int | None = None,
-            record: bool = False) -> dict:
+            record: bool = False, hooks: RolloutHooks | None = None) -> dict:
     """Run one episode in ``env`` (already reset to the evaluation seed).
 
     Args:
@@ -36,6 +53,7 @@ def rollout(env, policy: KeypointDiffusionPolicy, obs_fn: Callable[[object], np.
         n_action_steps: actions executed per chunk (default: the policy config's).
         time_limit: max control steps (default: ``ceil(1.5 * mean_length)``).
         record: also return ``states`` (N, 10), ``actions`` (N, 10) and ``keypoints``.
+        hooks: told of every plan, step and the end (a recorder), or None.
 
     Returns:
         ``{"success": bool, "steps": int, "reason": "success" | "time_limit" | <failure>,
@@ -51,10 +69,16 @@ def rollout(env, policy: KeypointDiffusionPolicy, obs_fn: Callable[[object], np.
     while steps < limit and not done:
         chunk = policy.predict_action(keypoints, env.state(), steps / mean_length, seed=seed * 100003 + replans)
         replans += 1
+        if hooks is not None:
+            hooks.on_plan(steps, chunk, env)
         for a in chunk[:n_exec]:
-            if record:
-                states.append(env.state())
-                actions.append(a)
+            if record or hooks is not None:
+                state = env.state()
+                if record:
+                    states.append(state)
+                    actions.append(a)
+                if hooks is not None:
+                    hooks.on_step(steps, state, a, env)
             env.step(a)
             steps += 1
             failure = env.failure()
@@ -68,4 +92,6 @@ def rollout(env, policy: KeypointDiffusionPolicy, obs_fn: Callable[[object], np.
     if record:
         out.update(states=np.asarray(states, np.float32).reshape(-1, 10),
                    actions=np.asarray(actions, np.float32).reshape(-1, 10), keypoints=keypoints)
+    if hooks is not None:
+        hooks.on_end(out, env)
     return out

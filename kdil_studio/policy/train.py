@@ -95,8 +95,17 @@ class _EMA:
         self.n += 1
 
 
-def _to_torch(batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-    return {k: torch.from_numpy(np.ascontiguousarray(v, dtype=np.float32)) for k, v in batch.items()}
+def _to_torch(batch: dict[str, np.ndarray], device: torch.device) -> dict[str, torch.Tensor]:
+    return {k: torch.from_numpy(np.ascontiguousarray(v, dtype=np.float32)).to(device) for k, v in batch.items()}
+
+
+def resolve_device(device: str) -> torch.device:
+    """``"cpu"`` or ``"cuda"`` / ``"cuda:N"`` as a torch device; CUDA must be visible to torch."""
+    if device != "cpu" and not device.startswith("cuda"):
+        raise InputError(f"--device must be cpu or cuda, got {device!r}")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise InputError(f"--device {device}: torch sees no CUDA device (torch.cuda.is_available() is False)")
+    return torch.device(device)
 
 
 def fit_normalizers(policy: KeypointDiffusionPolicy, sampler: WindowSampler, config: PolicyConfig,
@@ -125,7 +134,8 @@ def _truncate_metrics(path: Path, step: int) -> None:
 
 def train(episodes: list[PolicyEpisode], config: PolicyConfig, steps: int, seed: int, run_dir: str | Path,
           resume: bool = False, progress: Callable[[int, float], None] | None = None,
-          stop_after: int | None = None, keypoint_names: list[str] | None = None) -> TrainResult:
+          stop_after: int | None = None, keypoint_names: list[str] | None = None,
+          device: str = "cpu") -> TrainResult:
     """Train a :class:`KeypointDiffusionPolicy` for ``steps`` optimizer steps.
 
     Args:
@@ -140,7 +150,12 @@ def train(episodes: list[PolicyEpisode], config: PolicyConfig, steps: int, seed:
         stop_after: stop (with a checkpoint) once this many total steps are done, as an
             interruption would; the schedule still spans ``steps``.
         keypoint_names: names of the K keypoints, stored in the checkpoint.
+        device: "cpu" or "cuda". Batches are drawn and augmented on the CPU (numpy) and
+            moved there; the diffusion noise comes from a generator on that device, so a
+            run resumes exactly on the device it started on (CPU and CUDA runs of one
+            seed draw different noise).
     """
+    dev = resolve_device(device)
     if steps < 1:
         raise InputError(f"steps must be >= 1, got {steps}")
     run_dir = Path(run_dir)
@@ -167,13 +182,13 @@ def train(episodes: list[PolicyEpisode], config: PolicyConfig, steps: int, seed:
     torch.manual_seed(seed)
     policy = KeypointDiffusionPolicy(config)
     fit_normalizers(policy, sampler, config, seed)
-    policy.train()
+    policy.to(dev).train()
     opt = torch.optim.AdamW(policy.net.parameters(), lr=config.lr, betas=config.betas,
                             weight_decay=config.weight_decay)
     sched = get_cosine_schedule_with_warmup(opt, config.warmup_steps, steps)
     ema = _EMA(policy, config.ema_decay) if config.use_ema else None
     rng = np.random.default_rng(seed)
-    gen = torch.Generator().manual_seed(seed)
+    gen = torch.Generator(device=dev).manual_seed(seed)
     random.seed(seed)
     step = 0
 
@@ -217,7 +232,7 @@ def train(episodes: list[PolicyEpisode], config: PolicyConfig, steps: int, seed:
             b["keypoints"], b["state"], b["actions"] = augment_batch(
                 rng, b["keypoints"], b["state"], b["actions"], config.aug_translation,
                 config.aug_rotation_deg, config.aug_pivot)
-        loss = policy.compute_loss(_to_torch(b), generator=gen)
+        loss = policy.compute_loss(_to_torch(b, dev), generator=gen)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         if config.grad_clip is not None:

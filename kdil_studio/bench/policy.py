@@ -1,0 +1,281 @@
+"""``kdil-studio bench policy``: success of the keypoint policy per observation source ([paper] Tables I, II).
+
+For each task, expert demonstrations of the seen instance (the paper's counts: mug 45,
+tool 20, drawer 20) are recorded once into the bench session ``<root>/<session>/``
+(``<task>_seen.zarr``, demo seeds 0, 1, ...). On the same demonstrations one policy is
+trained per observation source (``oracle``, ``top1``, ``fine`` by default) with
+:func:`kdil_studio.policy.commands.train_session`, then evaluated open loop with
+:func:`kdil_studio.policy.commands.rollout_run` on the seen instance (20 trials) and
+on the unseen instances (10 trials, cycled), from rollout seeds that no demonstration
+used. The data-efficiency question (mug, ``fine``, 12 / 24 / 45 demos) trains on the
+first N of the same demonstrations.
+
+Everything is resumable: datasets are topped up, a finished run (checkpoint at the full
+step count) is reused, a cut one resumes, and rollout results are read back when they
+exist for the same checkpoint. ``inference_ms`` is the median wall time of one DDIM
+action chunk (``predict_action``) of the first trained policy, timed after training.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from kdil_studio.policy.config import OBS_SOURCES, PolicyConfig, tiny_config
+
+PAPER_DEMOS = {"mug": 45, "tool": 20, "drawer": 20}
+"""Demonstrations of the seen instance per task ([paper] Implementation)."""
+PAPER_RESULTS = {
+    ("mug", "fine", "seen"): (16, 20), ("tool", "fine", "seen"): (22, 25), ("drawer", "fine", "seen"): (15, 20),
+    ("mug", "fine", "unseen"): (6, 10), ("tool", "fine", "unseen"): (7, 10), ("drawer", "fine", "unseen"): (5, 10),
+    ("mug", "top1", "seen"): (14, 20), ("tool", "top1", "seen"): (15, 25), ("drawer", "top1", "seen"): (11, 20),
+    ("mug", "top1", "unseen"): (7, 10), ("tool", "top1", "unseen"): (2, 10), ("drawer", "top1", "unseen"): (5, 10),
+}
+"""The paper's Tables I and II: ours (``fine``) and P3-PO (``top1``), (successes, trials)."""
+ROLLOUT_SEED = 100_000
+"""First rollout seed; demonstrations use seeds 0 .. n-1, so no evaluation world was demonstrated."""
+
+
+@dataclass
+class PolicyBenchConfig:
+    """What one ``bench policy`` run trains and evaluates."""
+
+    tasks: tuple[str, ...] = ("mug", "tool", "drawer")
+    demos: dict[str, int] = field(default_factory=lambda: dict(PAPER_DEMOS))
+    obs: tuple[str, ...] = ("oracle", "top1", "fine")
+    seen_trials: int = 20
+    unseen_trials: int = 10
+    steps: int = 3000
+    """Optimizer steps per policy."""
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    efficiency_demos: tuple[int, ...] = (12, 24, 45)
+    """Demo counts of the data-efficiency runs (mug, ``fine``); () skips them."""
+    seed: int = 0
+    """Training seed of every run."""
+    time_limit: int | None = None
+    """Max control steps per rollout (default 1.5 x the mean demonstration length)."""
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["policy"] = self.policy.to_dict()
+        return d
+
+
+def quick_config() -> PolicyBenchConfig:
+    """The CI configuration: the mug task, 3 demos, a tiny network, 60 steps, 2 + 1 trials.
+
+    It records, matches, trains and rolls out for real; its success counts say nothing
+    about the method (a 60-step policy does not solve the task).
+    """
+    return PolicyBenchConfig(tasks=("mug",), demos={"mug": 3}, seen_trials=2, unseen_trials=1, steps=60,
+                             policy=tiny_config(checkpoint_every=1000), efficiency_demos=(2,), time_limit=40)
+
+
+def make_config(quick: bool = False, tasks: str | None = None, steps: int | None = None,
+                down_dims: str | None = None, seen_trials: int | None = None, unseen_trials: int | None = None,
+                efficiency: bool = True, lr: float | None = None, obs: str | None = None) -> PolicyBenchConfig:
+    """The full (paper) or quick configuration with the CLI's overrides applied and checked.
+
+    ``tasks`` and ``obs`` are comma-separated ("mug,drawer", "oracle,fine"); ``down_dims``
+    too ("64,128", which also sets the step embedding to the first width).
+    """
+    from kdil_studio.errors import InputError
+
+    cfg = quick_config() if quick else PolicyBenchConfig()
+    changes: dict = {}
+    if tasks is not None:
+        names = tuple(t.strip() for t in tasks.split(",") if t.strip())
+        if not names or any(t not in PAPER_DEMOS for t in names):
+            raise InputError(f"--tasks must name mug, tool or drawer (comma-separated), got {tasks!r}")
+        changes["tasks"] = names
+        changes["demos"] = {t: cfg.demos.get(t, min(3, PAPER_DEMOS[t]) if quick else PAPER_DEMOS[t]) for t in names}
+    if obs is not None:
+        sources = tuple(o.strip() for o in obs.split(",") if o.strip())
+        if not sources or any(o not in OBS_SOURCES for o in sources):
+            raise InputError(f"--obs must name {', '.join(OBS_SOURCES)} (comma-separated), got {obs!r}")
+        changes["obs"] = sources
+    if down_dims is not None:
+        try:
+            dims = tuple(int(d) for d in down_dims.split(","))
+        except ValueError:
+            raise InputError(f"--down-dims must be comma-separated integers, got {down_dims!r}") from None
+        changes["policy"] = cfg.policy.replace(down_dims=dims, step_embed_dim=dims[0])
+    if lr is not None:
+        if not lr > 0:
+            raise InputError(f"--lr must be > 0, got {lr}")
+        changes["policy"] = changes.get("policy", cfg.policy).replace(lr=lr)
+    for name, value in (("steps", steps), ("seen_trials", seen_trials), ("unseen_trials", unseen_trials)):
+        if value is not None:
+            if value < 1:
+                raise InputError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+            changes[name] = value
+    if not efficiency:
+        changes["efficiency_demos"] = ()
+    return dataclasses.replace(cfg, **changes)
+
+
+def ensure_demos(session_dir: Path, task: str, n: int, echo: Callable[[str], None]) -> Path:
+    """``session_dir/<task>_seen.zarr`` holding at least ``n`` demos (seeds 0..); records the missing ones."""
+    from kdil_studio.data.dataset import EpisodeDataset
+    from kdil_studio.sim.generate import generate
+
+    path = session_dir / f"{task}_seen.zarr"
+    have = len(EpisodeDataset.open(path)) if path.exists() else 0
+    if have < n:
+        echo(f"recording {n - have} {task} demonstrations (seeds {have}..{n - 1}) into {path}")
+        generate(task, n - have, "seen", have, path, append=have > 0,
+                 on_episode=lambda i, ep: echo(f"  demo {have + i + 1}/{n}: {'ok' if ep.success else 'expert failed'}"))
+    return path
+
+
+def _checkpoint_step(run_dir: Path, cfg: PolicyBenchConfig | None = None) -> int:
+    """Steps done by the run in ``run_dir`` (-1: none); with ``cfg``, refuses a run of another configuration."""
+    from kdil_studio.errors import InputError
+    from kdil_studio.policy.train import read_checkpoint
+
+    cfg_path = run_dir / "config.json"
+    if not (run_dir / "checkpoints" / "latest.pt").exists() or not cfg_path.exists():
+        return -1
+    if cfg is not None:
+        saved = json.loads(cfg_path.read_text())
+        mine = cfg.policy.replace(n_keypoints=saved["config"]["n_keypoints"], obs_source=saved["config"]["obs_source"])
+        if saved["steps"] != cfg.steps or saved["seed"] != cfg.seed or saved["config"] != mine.to_dict():
+            raise InputError(f"{run_dir} was trained with another configuration; pass another --session")
+    return int(read_checkpoint(run_dir)["step"])
+
+
+def train_or_reuse(session_dir: Path, task: str, obs: str, n_demos: int, cfg: PolicyBenchConfig,
+                   echo: Callable[[str], None]) -> tuple[Path, float]:
+    """Train run ``<task>_<obs>_d<n>_s<seed>`` (or reuse / resume it); returns (run dir, minutes spent now)."""
+    from kdil_studio.policy.commands import train_session
+
+    run = f"{task}_{obs}_d{n_demos}_s{cfg.seed}"
+    run_dir = session_dir / "runs" / run
+    done = _checkpoint_step(run_dir, cfg)
+    if done >= cfg.steps:
+        echo(f"{run}: trained ({done} steps), reused")
+        return run_dir, 0.0
+    echo(f"{run}: training {cfg.steps} steps on {n_demos} demos" + (f" (resuming at {done})" if done >= 0 else ""))
+    last = [time.perf_counter()]
+
+    def progress(stage: str, k: int, total: int, info: dict) -> None:
+        if stage == "train" and (time.perf_counter() - last[0] > 30 or k == total):
+            last[0] = time.perf_counter()
+            echo(f"  step {k}/{total} loss {info['loss']:.4f}")
+
+    start = time.perf_counter()
+    train_session(session_dir.name, task, obs=obs, steps=cfg.steps, seed=cfg.seed, resume=done >= 0,
+                  root=session_dir.parent, run=run, config=cfg.policy, max_demos=n_demos, progress=progress)
+    return run_dir, (time.perf_counter() - start) / 60
+
+
+def evaluate(run_dir: Path, split: str, trials: int, cfg: PolicyBenchConfig,
+             echo: Callable[[str], None]) -> dict:
+    """Rollouts of a run on ``split`` (reads back a complete result of the same checkpoint)."""
+    from kdil_studio.policy.commands import rollout_run
+
+    path = run_dir / "rollouts" / f"{split}_s{ROLLOUT_SEED}.json"
+    step = _checkpoint_step(run_dir)
+    if path.exists():
+        old = json.loads(path.read_text())
+        if old.get("complete", True) and old.get("checkpoint_step") == step and old["summary"]["episodes"] == trials:
+            return old
+    res = rollout_run(run_dir, episodes=trials, instances=split, seed=ROLLOUT_SEED, time_limit=cfg.time_limit,
+                      record=False,
+                      progress=lambda stage, k, n, row: echo(f"  {run_dir.name} {split} {k}/{n}: {row['reason']}"))
+    s = res["summary"]
+    echo(f"{run_dir.name} {split}: {s['successes']}/{s['episodes']}")
+    return res
+
+
+def inference_ms(run_dir: Path, repeats: int = 20) -> float:
+    """Median wall ms of one DDIM action chunk of a trained run (batch 1, this process's threads)."""
+    from kdil_studio.policy.diffusion import load_policy
+
+    policy, _ = load_policy(run_dir)
+    k = policy.config.n_keypoints
+    rng = np.random.default_rng(0)
+    times = []
+    for i in range(repeats + 2):
+        kp, st = rng.normal(size=(k, 3)).astype(np.float32), rng.normal(size=10).astype(np.float32)
+        start = time.perf_counter()
+        policy.predict_action(kp, st, 0.5, seed=i)
+        times.append(time.perf_counter() - start)
+    return float(np.median(times[2:]) * 1000)
+
+
+def run(cfg: PolicyBenchConfig, root: Path = Path("sessions"), session: str = "bench-policy",
+        echo: Callable[[str], None] = print) -> dict:
+    """Record, train, evaluate; returns ``{"rows", "efficiency", "train_minutes", "inference_ms", ...}``.
+
+    A row is ``{"task", "obs", "split", "successes", "trials", "demos", "run"}``.
+    """
+    session_dir = Path(root) / session
+    session_dir.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    need = {t: max([cfg.demos[t]] + ([max(cfg.efficiency_demos)] if t == "mug" and cfg.efficiency_demos else []))
+            for t in cfg.tasks}
+    for task in cfg.tasks:
+        ensure_demos(session_dir, task, need[task], echo)
+    rows, efficiency, minutes, latency = [], [], 0.0, None
+
+    def evaluate_run(task: str, obs: str, n: int) -> list[dict]:
+        nonlocal minutes, latency
+        run_dir, spent = train_or_reuse(session_dir, task, obs, n, cfg, echo)
+        minutes += spent
+        if latency is None:
+            latency = inference_ms(run_dir)
+        out = []
+        for split, trials in (("seen", cfg.seen_trials), ("unseen", cfg.unseen_trials)):
+            s = evaluate(run_dir, split, trials, cfg, echo)["summary"]
+            out.append({"task": task, "obs": obs, "split": split, "successes": int(s["successes"]),
+                        "trials": int(s["episodes"]), "demos": n, "run": run_dir.name,
+                        "reasons": s["reasons"]})
+        return out
+
+    for task in cfg.tasks:
+        for obs in cfg.obs:
+            rows += evaluate_run(task, obs, cfg.demos[task])
+    if "mug" in cfg.tasks:
+        for n in cfg.efficiency_demos:
+            efficiency += evaluate_run("mug", "fine", n)
+    return {"rows": rows, "efficiency": efficiency, "train_minutes": round(minutes, 2),
+            "inference_ms": latency, "total_minutes": round((time.perf_counter() - start) / 60, 2),
+            "config": cfg.to_dict()}
+
+
+def format_tables(result: dict) -> str:
+    """Markdown tables shaped like [paper] Tables I (seen) and II (unseen), then data efficiency."""
+    rows = result["rows"]
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    sources = list(dict.fromkeys(r["obs"] for r in rows))
+    cell = {(r["task"], r["obs"], r["split"]): r for r in rows}
+    lines = []
+    for split, title in (("seen", "Table I: seen instance"), ("unseen", "Table II: unseen instances")):
+        lines += [f"**{title}** (paper in brackets: ours = fine, P3-PO = top1)", "",
+                  "| obs | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]
+        for obs in sources:
+            cells = []
+            for task in tasks:
+                r = cell.get((task, obs, split))
+                text = f"{r['successes']}/{r['trials']}" if r else "–"
+                paper = PAPER_RESULTS.get((task, obs, split))
+                cells.append(text + (f" ({paper[0]}/{paper[1]})" if paper else ""))
+            lines.append(f"| {obs} | " + " | ".join(cells) + " |")
+        lines.append("")
+    if result["efficiency"]:
+        lines += ["**Data efficiency** (mug, fine)", "", "| demos | seen | unseen |", "|---|---|---|"]
+        for n in dict.fromkeys(r["demos"] for r in result["efficiency"]):
+            got = {r["split"]: r for r in result["efficiency"] if r["demos"] == n}
+            lines.append(f"| {n} | " + " | ".join(f"{got[s]['successes']}/{got[s]['trials']}" if s in got else "–"
+                                                for s in ("seen", "unseen")) + " |")
+        lines.append("")
+    lines.append(f"training {result['train_minutes']:.1f} min (this run), DDIM action chunk "
+                 f"{result['inference_ms']:.0f} ms median, total {result['total_minutes']:.1f} min")
+    return "\n".join(lines)

@@ -1,0 +1,85 @@
+"""Recording a rollout while it runs: the :class:`~kdil_studio.policy.rollout.RolloutHooks` of a ``.rrd``.
+
+The first frame — the one the policy's keypoints come from — is rendered once: the
+policy observes it (:meth:`RolloutRecorder.observe` is the rollout's ``obs_fn``), and it
+is logged with its cloud, the top-1 / coarse / fine matches and the ground-truth
+keypoints. Later images are rendered at every re-plan (every ``n_action_steps``), or
+every ``image_every`` steps when given; the end-effector, gripper, state and action are
+logged every step, each predicted chunk at the step it was planned, and the outcome at
+the stop step (layout in :mod:`kdil_studio.replay.record`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from kdil_studio.errors import InputError
+from kdil_studio.policy.observe import Observer, env_frame
+from kdil_studio.replay.matches import FrameMatcher
+from kdil_studio.replay.record import (Recording, log_action, log_cameras, log_frame, log_info, log_keypoints,
+                                       log_matches, log_outcome, log_plan, log_robot)
+
+
+class RolloutRecorder:
+    """Records one rollout episode of ``env`` to ``path`` (written atomically when the block exits).
+
+    Use as a context manager around :func:`kdil_studio.policy.rollout.rollout`, passing
+    :meth:`observe` as its ``obs_fn`` and the recorder as its ``hooks``; an exception
+    inside the block leaves no file.
+
+    Args:
+        path: the ``.rrd`` to write.
+        env: the episode's :class:`kdil_studio.sim.world.SimEnv` (built with ``render=True``).
+        observer: the policy's observation source (it makes the keypoints the policy uses).
+        matcher: matches the first frame with every method, for the recording.
+        info: markdown for ``episode/info`` (run, task, instance, seed...).
+        image_every: log images every this many steps; None: at every re-plan.
+    """
+
+    def __init__(self, path: str | Path, env, observer: Observer, matcher: FrameMatcher, info: str,
+                 image_every: int | None = None) -> None:
+        if image_every is not None and image_every < 1:
+            raise InputError(f"record_every must be >= 1, got {image_every}")
+        self.observer, self.matcher, self.image_every = observer, matcher, image_every
+        self.rec = Recording(path, env.cameras)
+        log_info(self.rec, info)
+        log_cameras(self.rec, env.cameras)
+
+    def observe(self, env) -> np.ndarray:
+        """(K, 3) float32 keypoints of the first frame for the policy; logs that frame at step 0."""
+        frame = env_frame(env)
+        matches = self.matcher(frame, env.cameras)
+        if self.matcher.observer is self.observer:  # one cloud build: the policy's source is one of the three
+            keypoints = matches.positions(self.observer.source)
+        else:
+            keypoints = self.observer(frame, env.cameras)
+        self.rec.set_step(0)
+        log_frame(self.rec, frame, env.cameras)
+        log_matches(self.rec, matches)
+        log_keypoints(self.rec, "gt", frame["keypoints_gt"], env.keypoint_names)
+        return keypoints
+
+    def on_plan(self, step: int, chunk: np.ndarray, env) -> None:
+        self.rec.set_step(step)
+        log_plan(self.rec, chunk)
+        if self.image_every is None and step > 0:
+            log_frame(self.rec, env_frame(env), env.cameras)
+
+    def on_step(self, step: int, state: np.ndarray, action: np.ndarray, env) -> None:
+        self.rec.set_step(step)
+        log_robot(self.rec, state)
+        log_action(self.rec, action)
+        if self.image_every is not None and step > 0 and step % self.image_every == 0:
+            log_frame(self.rec, env_frame(env), env.cameras)
+
+    def on_end(self, result: dict, env) -> None:
+        self.rec.set_step(result["steps"])
+        log_outcome(self.rec, result["success"], result["reason"])
+
+    def __enter__(self) -> RolloutRecorder:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.rec.__exit__(exc_type, exc, tb)

@@ -1,0 +1,71 @@
+"""``bench policy --quick`` records, trains and rolls out for real, and a rerun reuses it all."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from kdil_studio.bench.policy import PolicyBenchConfig, format_tables, make_config, quick_config, run
+from kdil_studio.errors import InputError
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_quick_bench_trains_rolls_out_and_resumes(tmp_path):
+    cfg = quick_config()
+    lines: list[str] = []
+    result = run(cfg, root=tmp_path, session="b", echo=lines.append)
+
+    rows = result["rows"]
+    assert [(r["obs"], r["split"]) for r in rows] == [(o, s) for o in cfg.obs for s in ("seen", "unseen")]
+    for r in rows:
+        assert r["task"] == "mug" and r["demos"] == 3
+        assert r["trials"] == (cfg.seen_trials if r["split"] == "seen" else cfg.unseen_trials)
+        assert 0 <= r["successes"] <= r["trials"]
+        assert sum(r["reasons"].values()) == r["trials"]
+    assert [(r["demos"], r["split"]) for r in result["efficiency"]] == [(2, "seen"), (2, "unseen")]
+    assert result["train_minutes"] > 0 and result["inference_ms"] > 0
+    session = tmp_path / "b"
+    assert len(json.loads((session / "runs" / "mug_fine_d2_s0" / "run.json").read_text())["episodes"]) == 2
+    for obs in cfg.obs:
+        ckpt = session / "runs" / f"mug_{obs}_d3_s0" / "checkpoints" / "latest.pt"
+        assert ckpt.exists()
+    table = format_tables(result)
+    assert "Table I" in table and "Table II" in table and "(16/20)" in table  # the paper's mug figure beside ours
+
+    # everything is reused: no training, same rollout results
+    again = run(cfg, root=tmp_path, session="b", echo=lines.append)
+    assert again["train_minutes"] == 0
+    assert [r["successes"] for r in again["rows"]] == [r["successes"] for r in rows]
+    assert any("reused" in line for line in lines)
+
+    # a run of another configuration in the same session is refused, not silently reused
+    with pytest.raises(InputError, match="another configuration"):
+        run(PolicyBenchConfig(**{**cfg.__dict__, "steps": 61}), root=tmp_path, session="b", echo=lines.append)
+
+
+def test_make_config_overrides_and_errors():
+    cfg = make_config(tasks="drawer,tool", steps=10, down_dims="32,64", seen_trials=3)
+    assert cfg.tasks == ("drawer", "tool") and cfg.demos == {"drawer": 20, "tool": 20}
+    assert cfg.steps == 10 and cfg.seen_trials == 3 and cfg.policy.down_dims == (32, 64)
+    assert make_config(quick=True, tasks="drawer").demos == {"drawer": 3}
+    assert make_config(efficiency=False).efficiency_demos == ()
+    for bad in (dict(tasks="cup"), dict(down_dims="a,b"), dict(steps=0)):
+        with pytest.raises(InputError):
+            make_config(**bad)
+
+
+def test_cli_bad_option_is_one_line():
+    from kdil_studio.cli import app
+
+    res = CliRunner().invoke(app, ["bench", "policy", "--tasks", "cup"], standalone_mode=False)
+    assert isinstance(res.exception, InputError) and "--tasks" in str(res.exception)
