@@ -62,6 +62,7 @@ def train_cmd(
     device: str = typer.Option("cpu", help="cpu or cuda: where matching's feature extractor and training run."),
     seed: int = typer.Option(0, help="Training seed."),
     demos: int = typer.Option(None, help="Train on the first N seen demonstrations only (default: all)."),
+    tiny: bool = typer.Option(False, help="The small smoke-test network (down dims 32,64; seconds per run)."),
     resume: bool = typer.Option(False, help="Continue the run from its last checkpoint."),
     run: str = typer.Option(None, help="Run name (default <task>_<obs>_s<seed>)."),
     root: Path = typer.Option(Path("sessions"), help="Folder holding the sessions."),
@@ -70,6 +71,7 @@ def train_cmd(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     from kdil_studio.policy.commands import train_session
+    from kdil_studio.policy.config import tiny_config
 
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                TextColumn("{task.fields[loss]}"), TimeRemainingColumn())
@@ -84,7 +86,8 @@ def train_cmd(
             progress.update(bars[stage], completed=done, total=total, loss=loss)
 
         run_dir = train_session(session, task, obs=obs, steps=steps, device=device, seed=seed, resume=resume,
-                                root=root, progress=on_progress, run=run, max_demos=demos)
+                                root=root, progress=on_progress, run=run, max_demos=demos,
+                                config=tiny_config() if tiny else None)
     typer.echo(f"run: {run_dir}")
 
 
@@ -97,19 +100,22 @@ def rollout_cmd(
     device: str = typer.Option("cpu", help="cpu or cuda (feature extraction)."),
     record: bool = typer.Option(True, help="Record every episode to sessions/<name>/rollouts/<run>/*.rrd."),
     record_every: int = typer.Option(None, help="Recorded images every N steps (default: at every re-plan)."),
+    time_limit: int = typer.Option(None, help="Max control steps per episode (default 1.5 x the mean demo length)."),
 ) -> None:
     """Execute a trained policy open loop (keypoints from the first frame) and print a summary table."""
     from rich.progress import Progress
 
-    from kdil_studio.policy.commands import rollout_run, summary_table
+    from kdil_studio.policy.commands import rollout_result_path, rollout_run, summary_table
 
+    if time_limit is not None and time_limit < 1:
+        raise InputError(f"--time-limit must be >= 1, got {time_limit}")
     with Progress() as progress:
         bar = progress.add_task(f"rollouts ({instances})", total=episodes)
         result = rollout_run(run, episodes=episodes, instances=instances, seed=seed, device=device,
-                             record=record, record_every=record_every,
+                             record=record, record_every=record_every, time_limit=time_limit,
                              progress=lambda stage, done, total, row: progress.update(bar, completed=done))
     typer.echo(summary_table(result))
-    typer.echo(f"wrote {Path(run) / 'rollouts' / f'{instances}_s{seed}.json'}")
+    typer.echo(f"wrote {rollout_result_path(run, instances, seed)}")
     if record:
         typer.echo(f"recordings: {Path(run).parent.parent / 'rollouts' / Path(run).name}/ "
                    f"(kdil-studio replay {Path(run).parent.parent.name} --episode N)")

@@ -3,13 +3,18 @@ against a live server on a free port.
 
 Loads a session, adds keypoints by clicking canvas positions computed from the browser
 camera the server set, runs FPS, opens a heatmap, runs matching and exports a template;
-asserts on the server state and the exported file. Screenshots go to test-artifacts/.
+asserts on the server state and the exported file. A second test trains a policy from the
+Train tab (progress bar and loss plot in the browser, across a reload and a server restart),
+then runs a recorded rollout from the Rollout tab and opens its replay in Rerun's web viewer.
+Screenshots go to test-artifacts/.
 """
 
 from __future__ import annotations
 
 import socket
 import time
+import urllib.parse
+import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -141,3 +146,89 @@ def test_studio_in_a_real_browser(tmp_path, studio_data, extractor):  # noqa: F8
 
     saved = load_session(tmp_path / "demo" / "session.json")
     assert len(saved["templates"]["mug"]["keypoints"]) == 7 and saved["view"]["color_mode"] == "similarity"
+
+
+
+def test_training_from_the_train_tab(tmp_path, studio_data, extractor, monkeypatch):  # noqa: F811
+    """Start training in the Train tab; after a browser reload and a server restart the tab shows
+    the same job, its progress bar advances in the browser and the loss plot fills."""
+    from playwright.sync_api import sync_playwright
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")  # the job's torch: one thread on the shared machine
+    ARTIFACTS.mkdir(exist_ok=True)
+    make_session(tmp_path, "demo", studio_data)
+    app = serve("demo", port=free_port(), root=tmp_path, block=False, extractor=extractor)
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            page.goto(app.url)
+            page.wait_for_selector("canvas", timeout=60_000)
+            page.get_by_role("tab", name="Train").click()
+            app.jobs.train.obs.value, app.jobs.train.steps.value = "oracle", 600
+            app.jobs.train.tiny.value = True  # `kdil-studio train --tiny`: seconds, not minutes
+            page.get_by_role("button", name="Start training").click()
+            job = wait_for(app.jobs.train.shown, what="the job the click started")
+            assert (job.run, job.params["steps"], job.params["obs"]) == ("mug_oracle_s0", 600, "oracle")
+            label = f"{job.id} ({job.run})"
+            page.reload()  # the GUI is the server's: a reloaded page shows the same job
+            page.get_by_role("tab", name="Train").click()
+            page.locator(f'input[value="{label}"]').first.wait_for(state="attached", timeout=30_000)
+
+            app.stop()  # a server restart: the job runs on, the new server's tab finds it
+            app = serve("demo", port=free_port(), root=tmp_path, block=False, extractor=extractor)
+            assert app.jobs.train.shown().id == job.id
+            page.goto(app.url)
+            page.get_by_role("tab", name="Train").click()
+            page.locator(f'input[value="{label}"]').first.wait_for(state="attached", timeout=30_000)
+            bar = page.get_by_role("progressbar").first
+            seen = set()
+            end = time.time() + 150
+            while app.jobs.manager.job(job.id).status == "running" and time.time() < end:
+                seen.add(float(bar.get_attribute("aria-valuenow")))
+                time.sleep(0.1)
+            assert app.jobs.manager.job(job.id).status == "finished", app.jobs.manager.log_tail(job)
+            wait_for(lambda: float(bar.get_attribute("aria-valuenow")) == 100.0, what="a full progress bar")
+            between = sorted(v for v in seen if 0 < v < 100)
+            assert len(between) >= 3, seen  # the browser saw the bar advance while training ran
+            page.get_by_text("finished").first.wait_for(timeout=10_000)
+
+            steps, losses = app.jobs.train.plot.data
+            assert steps.tolist() == list(range(10, 601, 10)) and np.all(np.isfinite(losses))
+            page.locator(".uplot .u-over").first.hover()  # the legend shows the loss under the cursor
+            legend = page.locator(".uplot .u-legend .u-series").nth(1).locator(".u-value")
+            shown = wait_for(lambda: legend.inner_text().strip() not in ("", "--") and legend.inner_text(),
+                             what="a loss value in the plot's legend")
+            assert np.isclose(float(shown), losses, rtol=1e-2).any(), (shown, losses)  # one of the logged losses
+            time.sleep(0.5)
+            page.screenshot(path=str(ARTIFACTS / "studio-train.png"))
+
+            # --- one recorded rollout of the new run from the Rollout tab, then its replay. The
+            # restarted server runs the unmodified `kdil-studio rollout` (the run's network is small).
+            page.get_by_role("tab", name="Rollout").click()
+            panel = app.jobs.rollout
+            wait_for(lambda: panel.run.value == "mug_oracle_s0", what="the trained run in the Run dropdown")
+            panel.episodes.value = 1
+            page.get_by_role("button", name="Start rollouts").click()
+            roll = wait_for(panel.shown, what="the rollout job")
+            page.get_by_text("successes").first.wait_for(timeout=150_000)  # the counter, once episode 1 is in
+            wait_for(lambda: app.jobs.manager.job(roll.id).status != "running", timeout=150, what="the rollouts")
+            (row,) = app.jobs.manager.rollout_progress(app.jobs.manager.job(roll.id)).rows
+            page.get_by_text(f"{int(row['success'])} / 1 successes").first.wait_for(timeout=10_000)
+            cells = page.locator("table").last.locator("tbody tr").first.locator("td").all_inner_texts()
+            assert cells[:5] == ["0", row["instance"], str(row["seed"]), "yes" if row["success"] else "no",
+                                 str(row["steps"])]
+            wait_for(lambda: panel.replay_path() is not None, what="the recorded episode in Replay episode")
+            assert panel.replay_path() == str(app.studio.folder.resolve() / row["rrd"])
+            page.get_by_text(f"kdil-studio replay {panel.replay_path()} --web").first.wait_for(timeout=10_000)
+            page.get_by_role("button", name="Open in the web viewer").click()
+            link = page.get_by_role("link", name="http://127.0.0.1").first
+            link.wait_for(timeout=60_000)
+            viewer = urllib.parse.urlsplit(link.get_attribute("href"))
+            with urllib.request.urlopen(f"http://{viewer.netloc}/", timeout=10) as answer:  # the viewer serves
+                assert answer.status == 200
+            time.sleep(0.5)
+            page.screenshot(path=str(ARTIFACTS / "studio-rollout.png"))
+            browser.close()
+    finally:
+        app.stop()

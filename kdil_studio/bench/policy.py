@@ -178,9 +178,9 @@ def train_or_reuse(session_dir: Path, task: str, obs: str, n_demos: int, cfg: Po
 def evaluate(run_dir: Path, split: str, trials: int, cfg: PolicyBenchConfig,
              echo: Callable[[str], None]) -> dict:
     """Rollouts of a run on ``split`` (reads back a complete result of the same checkpoint)."""
-    from kdil_studio.policy.commands import rollout_run
+    from kdil_studio.policy.commands import rollout_result_path, rollout_run
 
-    path = run_dir / "rollouts" / f"{split}_s{ROLLOUT_SEED}.json"
+    path = rollout_result_path(run_dir, split, ROLLOUT_SEED)
     step = _checkpoint_step(run_dir)
     if path.exists():
         old = json.loads(path.read_text())

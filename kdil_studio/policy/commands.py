@@ -41,6 +41,11 @@ def default_run_name(task: str, obs: str, seed: int) -> str:
     return f"{task}_{obs}_s{seed}"
 
 
+def rollout_result_path(run_dir: str | Path, instances: str, seed: int) -> Path:
+    """Where :func:`rollout_run` writes the result of ``instances`` from ``seed``: ``run_dir/rollouts/<instances>_s<seed>.json``."""
+    return Path(run_dir) / "rollouts" / f"{instances}_s{seed}.json"
+
+
 def _session_datasets(session_dir: Path) -> list[Path]:
     paths = sorted(p for p in session_dir.glob("*.zarr") if p.is_dir())
     if not paths:
@@ -194,7 +199,7 @@ def rollout_run(run_dir: str | Path, episodes: int = 20, instances: str = "seen"
     "summary", "complete"}``; a row is ``{"episode", "instance", "seed", "success", "steps",
     "reason", "replans"}`` (+ ``"rrd"``), the summary ``{"episodes", "successes",
     "success_rate", "mean_steps", "reasons"}`` over the rows so far. When ``write``, written
-    to ``run_dir/rollouts/<instances>_s<seed>.json`` after every episode (``"complete"``
+    to :func:`rollout_result_path` after every episode (``"complete"``
     false) and at the end (true).
     """
     from kdil_studio.policy.diffusion import load_policy
@@ -245,7 +250,7 @@ def rollout_run(run_dir: str | Path, episodes: int = 20, instances: str = "seen"
         rows.append(row)
         out = {**head, "episodes": rows, "summary": _summary(rows), "complete": i + 1 == len(plan)}
         if write:
-            atomic_write_json(run_dir / "rollouts" / f"{instances}_s{seed}.json", out)
+            atomic_write_json(rollout_result_path(run_dir, instances, seed), out)
         if progress is not None:
             progress("rollout", i + 1, len(plan), row)
     return out

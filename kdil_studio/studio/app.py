@@ -21,6 +21,8 @@ from typing import Any
 import numpy as np
 
 from kdil_studio.errors import KdilError
+from kdil_studio.studio.jobs import JobManager
+from kdil_studio.studio.panels.jobs import JobPanels
 from kdil_studio.studio.state import Studio, open_or_create
 
 KEYPOINT_COLOR = (255, 215, 0)
@@ -172,6 +174,8 @@ class StudioServer:
             h["progress"] = gui.add_progress_bar(0.0, visible=False)
             h["match_all_info"] = gui.add_markdown("")
             h["jump"] = gui.add_dropdown("Jump to result", ["-"], initial_value="-")
+        self.jobs = JobPanels(gui, tabs, JobManager(st.folder), self._guard)
+        """The Train and Rollout tabs (background ``kdil-studio train`` / ``rollout`` jobs)."""
         g = self._guard
         h["dataset"].on_update(g(lambda e: self.set_frame(dataset=h["dataset"].value)))
         h["episode"].on_update(g(lambda e: self.set_frame(episode=int(h["episode"].value))))
@@ -545,16 +549,23 @@ class StudioServer:
     # ---- lifetime
 
     def _poll_file(self) -> None:
-        """Pick up edits another process made to session.json (e.g. a second server)."""
+        """Once a second: pick up edits another process made to session.json (e.g. a second
+        server), and redraw the job panels from their files."""
         while not self._stopped.wait(1.0):
-            try:
-                if self.studio.store.refresh():
-                    self.redraw_all()
-            except Exception:
-                traceback.print_exc(file=sys.stderr)
+            for step in (self._refresh_session, self.jobs.refresh):
+                try:
+                    step()
+                except Exception:
+                    traceback.print_exc(file=sys.stderr)
+
+    def _refresh_session(self) -> None:
+        if self.studio.store.refresh():
+            self.redraw_all()
 
     def stop(self) -> None:
+        """Stop serving (background jobs keep running; a new server finds them again)."""
         self._stopped.set()
+        self.jobs.close()
         self.server.stop()
 
 
