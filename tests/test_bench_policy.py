@@ -59,7 +59,10 @@ def test_make_config_overrides_and_errors():
     assert cfg.steps == 10 and cfg.seen_trials == 3 and cfg.policy.down_dims == (32, 64)
     assert make_config(quick=True, tasks="drawer").demos == {"drawer": 3}
     assert make_config(efficiency=False).efficiency_demos == ()
-    for bad in (dict(tasks="cup"), dict(down_dims="a,b"), dict(steps=0)):
+    assert make_config(obs="fine,oracle").obs == ("fine", "oracle")
+    assert make_config(augment=False, lr=1e-3).policy.augment is False
+    assert make_config(augment=False, lr=1e-3).policy.lr == 1e-3
+    for bad in (dict(tasks="cup"), dict(down_dims="a,b"), dict(steps=0), dict(obs="depth"), dict(lr=0.0)):
         with pytest.raises(InputError):
             make_config(**bad)
 

@@ -79,7 +79,8 @@ def quick_config() -> PolicyBenchConfig:
 
 def make_config(quick: bool = False, tasks: str | None = None, steps: int | None = None,
                 down_dims: str | None = None, seen_trials: int | None = None, unseen_trials: int | None = None,
-                efficiency: bool = True, lr: float | None = None, obs: str | None = None) -> PolicyBenchConfig:
+                efficiency: bool = True, lr: float | None = None, obs: str | None = None,
+                augment: bool = True) -> PolicyBenchConfig:
     """The full (paper) or quick configuration with the CLI's overrides applied and checked.
 
     ``tasks`` and ``obs`` are comma-separated ("mug,drawer", "oracle,fine"); ``down_dims``
@@ -117,6 +118,8 @@ def make_config(quick: bool = False, tasks: str | None = None, steps: int | None
             changes[name] = value
     if not efficiency:
         changes["efficiency_demos"] = ()
+    if not augment:
+        changes["policy"] = changes.get("policy", cfg.policy).replace(augment=False)
     return dataclasses.replace(cfg, **changes)
 
 
