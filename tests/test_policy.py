@@ -22,12 +22,7 @@ from kdil_studio.policy.normalizer import Normalizer
 from kdil_studio.policy.train import read_checkpoint, train
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _random_poses(rng: np.random.Generator, n: int) -> np.ndarray:

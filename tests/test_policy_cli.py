@@ -12,12 +12,7 @@ from kdil_studio.policy.commands import rollout_run, summary_table, train_sessio
 from kdil_studio.policy.config import tiny_config
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -20,12 +20,7 @@ CAMERAS = ("front", "side")
 METHODS = ("top1", "coarse", "fine")
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _chunks(path) -> dict[str, dict]:
@@ -84,6 +79,7 @@ def session(tmp_path_factory):
     from kdil_studio.data.dataset import EpisodeDataset
     from kdil_studio.sim.experts import run_expert_episode
 
+    threads = torch.get_num_threads()
     torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("sessions")
     demos = [run_expert_episode("drawer", seed=s, render=False) for s in range(2)]
@@ -97,6 +93,7 @@ def session(tmp_path_factory):
         partial.append(json.loads((run / "rollouts" / "seen_s7.json").read_text()))
 
     result = rollout_run(run, episodes=2, instances="seen", seed=7, time_limit=12, progress=on_progress)
+    torch.set_num_threads(threads)
     return {"root": root, "dir": root / "tiny", "run": run, "result": result, "partial": partial}
 
 
