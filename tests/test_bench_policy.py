@@ -38,7 +38,8 @@ def test_quick_bench_trains_rolls_out_and_resumes(tmp_path):
 
     # everything is reused: no training, same rollout results
     again = run(cfg, root=tmp_path, session="b", echo=lines.append)
-    assert again["train_minutes"] == 0
+    assert again["train_minutes"] == result["train_minutes"]  # read from the runs' metrics, not re-measured
+    assert set(again["train_minutes_per_run"]) == {f"mug_{o}_d3_s0" for o in cfg.obs} | {"mug_fine_d2_s0"}
     assert [r["successes"] for r in again["rows"]] == [r["successes"] for r in rows]
     assert any("reused" in line for line in lines)
 

@@ -154,8 +154,8 @@ def _checkpoint_step(run_dir: Path, cfg: PolicyBenchConfig | None = None) -> int
 
 
 def train_or_reuse(session_dir: Path, task: str, obs: str, n_demos: int, cfg: PolicyBenchConfig,
-                   echo: Callable[[str], None]) -> tuple[Path, float]:
-    """Train run ``<task>_<obs>_d<n>_s<seed>`` (or reuse / resume it); returns (run dir, minutes spent now)."""
+                   echo: Callable[[str], None]) -> Path:
+    """Train run ``<task>_<obs>_d<n>_s<seed>`` (or reuse / resume it); returns its folder."""
     from kdil_studio.policy.commands import train_session
 
     run = f"{task}_{obs}_d{n_demos}_s{cfg.seed}"
@@ -163,7 +163,7 @@ def train_or_reuse(session_dir: Path, task: str, obs: str, n_demos: int, cfg: Po
     done = _checkpoint_step(run_dir, cfg)
     if done >= cfg.steps:
         echo(f"{run}: trained ({done} steps), reused")
-        return run_dir, 0.0
+        return run_dir
     echo(f"{run}: training {cfg.steps} steps on {n_demos} demos" + (f" (resuming at {done})" if done >= 0 else ""))
     last = [time.perf_counter()]
 
@@ -172,10 +172,17 @@ def train_or_reuse(session_dir: Path, task: str, obs: str, n_demos: int, cfg: Po
             last[0] = time.perf_counter()
             echo(f"  step {k}/{total} loss {info['loss']:.4f}")
 
-    start = time.perf_counter()
     train_session(session_dir.name, task, obs=obs, steps=cfg.steps, seed=cfg.seed, resume=done >= 0,
                   root=session_dir.parent, run=run, config=cfg.policy, max_demos=n_demos, progress=progress)
-    return run_dir, (time.perf_counter() - start) / 60
+    return run_dir
+
+
+def training_minutes(run_dir: Path) -> float:
+    """Wall minutes the run's optimizer steps took, from ``metrics.jsonl`` (``elapsed_s``
+    restarts at every resume, so the last value of each training call is summed)."""
+    lines = [json.loads(ln) for ln in (run_dir / "metrics.jsonl").read_text().splitlines() if ln.strip()]
+    elapsed = [float(m["elapsed_s"]) for m in lines]
+    return sum(e for e, nxt in zip(elapsed, elapsed[1:] + [0.0]) if nxt < e) / 60
 
 
 def evaluate(run_dir: Path, split: str, trials: int, cfg: PolicyBenchConfig,
@@ -217,6 +224,9 @@ def run(cfg: PolicyBenchConfig, root: Path = Path("sessions"), session: str = "b
         echo: Callable[[str], None] = print) -> dict:
     """Record, train, evaluate; returns ``{"rows", "efficiency", "train_minutes", "inference_ms", ...}``.
 
+    ``train_minutes`` is the training wall time of every run in the tables, reused ones
+    included (:func:`training_minutes`); ``total_minutes`` is this call's wall time.
+
     A row is ``{"task", "obs", "split", "successes", "trials", "demos", "run"}``.
     """
     session_dir = Path(root) / session
@@ -226,12 +236,12 @@ def run(cfg: PolicyBenchConfig, root: Path = Path("sessions"), session: str = "b
             for t in cfg.tasks}
     for task in cfg.tasks:
         ensure_demos(session_dir, task, need[task], echo)
-    rows, efficiency, minutes, latency = [], [], 0.0, None
+    rows, efficiency, minutes, latency = [], [], {}, None
 
     def evaluate_run(task: str, obs: str, n: int) -> list[dict]:
-        nonlocal minutes, latency
-        run_dir, spent = train_or_reuse(session_dir, task, obs, n, cfg, echo)
-        minutes += spent
+        nonlocal latency
+        run_dir = train_or_reuse(session_dir, task, obs, n, cfg, echo)
+        minutes[run_dir.name] = round(training_minutes(run_dir), 2)
         if latency is None:
             latency = inference_ms(run_dir)
         out = []
@@ -248,8 +258,9 @@ def run(cfg: PolicyBenchConfig, root: Path = Path("sessions"), session: str = "b
     if "mug" in cfg.tasks:
         for n in cfg.efficiency_demos:
             efficiency += evaluate_run("mug", "fine", n)
-    return {"rows": rows, "efficiency": efficiency, "train_minutes": round(minutes, 2),
-            "inference_ms": latency, "total_minutes": round((time.perf_counter() - start) / 60, 2),
+    return {"rows": rows, "efficiency": efficiency, "train_minutes": round(sum(minutes.values()), 2),
+            "train_minutes_per_run": minutes, "inference_ms": latency,
+            "total_minutes": round((time.perf_counter() - start) / 60, 2),
             "config": cfg.to_dict()}
 
 
@@ -279,6 +290,6 @@ def format_tables(result: dict) -> str:
             lines.append(f"| {n} | " + " | ".join(f"{got[s]['successes']}/{got[s]['trials']}" if s in got else "–"
                                                 for s in ("seen", "unseen")) + " |")
         lines.append("")
-    lines.append(f"training {result['train_minutes']:.1f} min (this run), DDIM action chunk "
+    lines.append(f"training {result['train_minutes']:.1f} min (all runs in the tables), DDIM action chunk "
                  f"{result['inference_ms']:.0f} ms median, total {result['total_minutes']:.1f} min")
     return "\n".join(lines)
