@@ -194,7 +194,7 @@ def evaluate(run_dir: Path, split: str, trials: int, cfg: PolicyBenchConfig,
     step = _checkpoint_step(run_dir)
     if path.exists():
         old = json.loads(path.read_text())
-        if old.get("complete", True) and old.get("checkpoint_step") == step and old["summary"]["episodes"] == trials:
+        if old.get("complete") and old.get("checkpoint_step") == step and old["summary"]["episodes"] == trials:
             return old
     res = rollout_run(run_dir, episodes=trials, instances=split, seed=ROLLOUT_SEED, time_limit=cfg.time_limit,
                       record=False,
