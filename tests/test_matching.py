@@ -160,3 +160,32 @@ def test_synthetic_scene_answer_is_in_the_cloud(cases):
         assert len(cloud) == 30_000 and abs(1.0 - c.scene.visible.mean() - 0.3) < 0.01
         gaps = [1000.0 * np.linalg.norm(cloud.points - p, axis=1).min() for p in c.truth[c.visible]]
         assert max(gaps) < 5.0
+
+
+def test_refine_box_prefilter_matches_an_exhaustive_search():
+    import torch
+
+    from kdil_studio.matching.fine import refine
+    from kdil_studio.matching.top1 import feature_distance, similarity
+
+    rng = np.random.default_rng(7)
+    points = rng.uniform(-0.5, 0.5, (5000, 3)).astype(np.float32)
+    features = rng.normal(size=(5000, 16)).astype(np.float32)
+    keys = rng.normal(size=(4, 16)).astype(np.float32)
+    predictions = np.concatenate([points[:3] + 0.01, [[5.0, 5.0, 5.0]]]).astype(np.float32)  # the last is off the cloud
+    params = MatchParams(feature_threshold=2.0)
+    sim = similarity(torch.from_numpy(keys), torch.from_numpy(features))
+    fit = refine(torch.from_numpy(predictions), torch.from_numpy(points), sim, params)
+
+    distance = feature_distance(sim).numpy()
+    gap = np.linalg.norm(predictions[:, None] - points[None], axis=2)
+    cost = np.where(gap <= params.fine_radius, distance + params.beta * gap, np.inf)
+    expected = cost[:3].argmin(axis=1)
+    assert fit.index[:3].tolist() == expected.tolist()
+    np.testing.assert_allclose(fit.positions[:3], points[expected])
+    np.testing.assert_allclose(fit.feature_distance[:3], distance[np.arange(3), expected], rtol=1e-6)
+    assert fit.index[3] == -1 and np.isnan(fit.feature_distance[3])
+    np.testing.assert_array_equal(fit.positions[3], predictions[3])
+
+    nothing = refine(torch.from_numpy(predictions[3:]), torch.from_numpy(points), sim[3:], params)
+    assert nothing.index.tolist() == [-1] and np.isnan(nothing.feature_distance).all()

@@ -26,7 +26,7 @@ from kdil_studio.data import synthetic
 from kdil_studio.matching.coarse import find_candidates
 from kdil_studio.matching.params import MatchParams
 from kdil_studio.matching.pipeline import METHODS, match
-from kdil_studio.matching.top1 import similarity
+from kdil_studio.matching.top1 import rank, similarity
 from kdil_studio.template.model import KnowledgeTemplate
 
 FULL_GRID = {"n_points": (10_000, 50_000, 200_000), "k": (6, 12, 20), "dim": (32, 384)}
@@ -41,7 +41,7 @@ def _peer(template: KnowledgeTemplate, cloud, params: MatchParams, seed: int) ->
     """open3d's correspondence RANSAC on our candidates: (K, 3) predictions and ms."""
     start = time.perf_counter()
     sim = similarity(torch.from_numpy(template.features), torch.from_numpy(cloud.features))
-    candidates = find_candidates(sim, torch.from_numpy(cloud.points), params)
+    candidates = find_candidates(rank(sim, params.candidate_pool), torch.from_numpy(cloud.points), params)
     index = candidates.index.numpy()
     keypoint, slot = np.nonzero(index >= 0)
     source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(template.positions.astype(np.float64)))

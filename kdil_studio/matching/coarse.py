@@ -55,33 +55,33 @@ class CoarseFit:
     """(K,) float32 feature distance at that candidate; NaN for non-inliers."""
 
 
-def find_candidates(sim: torch.Tensor, points: torch.Tensor, params: MatchParams) -> Candidates:
+def find_candidates(ranking: tuple[torch.Tensor, torch.Tensor], points: torch.Tensor, params: MatchParams) -> Candidates:
     """Candidates per keypoint: feature distance <= δ_f, greedy NMS, the best M kept.
 
-    Only the ``params.candidate_pool`` most similar points per keypoint are considered
-    (torch.topk). Greedy NMS in feature order: a candidate within ``params.nms_radius``
-    of an already kept one is dropped; one round per kept slot, batched over keypoints.
+    Only the ranked pool is considered (``params.candidate_pool`` most similar points
+    per keypoint, from :func:`kdil_studio.matching.top1.rank`). Greedy NMS in feature
+    order: a candidate within ``params.nms_radius`` of an already kept one is dropped;
+    one round per kept slot, batched over keypoints.
 
     Args:
-        sim: (K, N) cosine similarity (see :func:`kdil_studio.matching.top1.similarity`).
-        points: (N, 3) float32 cloud positions, metres, on the device of ``sim``.
-        params: thresholds (feature_threshold, nms_radius, max_candidates, candidate_pool).
+        ranking: (K, P) similarity and (K, P) cloud index, most similar first.
+        points: (N, 3) float32 cloud positions, metres, on the device of ``ranking``.
+        params: thresholds (feature_threshold, nms_radius, max_candidates).
 
     Returns:
-        The :class:`Candidates`, M = min(max_candidates, N).
+        The :class:`Candidates`, M = min(max_candidates, P).
     """
-    k = sim.shape[0]
-    pool = min(params.candidate_pool, sim.shape[1])
+    top_sim, top_index = ranking
+    k, pool = top_sim.shape
     n_slots = min(params.max_candidates, pool)
-    top_sim, top_index = torch.topk(sim, pool, dim=1)
     top_distance = feature_distance(top_sim)
     alive = (top_distance <= params.feature_threshold).to(torch.uint8)
     pos = points[top_index]
     local = pos - pos[:, :1]
     near = torch.cdist(local, local) <= params.nms_radius
-    rows = torch.arange(k, device=sim.device)
-    slots = torch.zeros((k, n_slots), dtype=torch.int64, device=sim.device)
-    used = torch.zeros((k, n_slots), dtype=torch.bool, device=sim.device)
+    rows = torch.arange(k, device=points.device)
+    slots = torch.zeros((k, n_slots), dtype=torch.int64, device=points.device)
+    used = torch.zeros((k, n_slots), dtype=torch.bool, device=points.device)
     for m in range(n_slots):
         has, first = alive.max(dim=1)
         if not bool(has.any()):

@@ -4,8 +4,9 @@ Paper, "Fine Template Matching": per keypoint k with coarse prediction q_k, pick
 cloud point minimising ``dis(f_i, f̂_k) + β ‖p_i - q_k‖`` among the points within δ_p of
 q_k. Like a coarse candidate, a point qualifies only within feature distance δ_f of the
 keypoint, so an occluded keypoint is not pulled onto an unrelated visible surface. The
-radius query is a (K, N) distance matrix from the K predictions to all
-points (K·N·3 flops, cheaper than building a KD-tree per call).
+radius query first keeps the points inside the predictions' bounding box grown by δ_p
+(one (N, 3) comparison), then takes a (K, n) distance matrix to those n points; on a
+table scene n is about a fifth of N, and this is cheaper than building a KD-tree per call.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import numpy as np
 import torch
 
 from kdil_studio.matching.params import MatchParams
+from kdil_studio.matching.top1 import feature_distance
 
 
 @dataclass(frozen=True)
@@ -30,31 +32,43 @@ class FineFit:
     """(K,) float32 feature distance at the chosen point; NaN where none was found."""
 
 
-def refine(
-    predictions: torch.Tensor, points: torch.Tensor, distance: torch.Tensor, params: MatchParams
-) -> FineFit:
+def refine(predictions: torch.Tensor, points: torch.Tensor, sim: torch.Tensor, params: MatchParams) -> FineFit:
     """Per keypoint, the point within ``params.fine_radius`` (and δ_f in feature) of minimal
     feature + β·distance cost.
 
     Args:
         predictions: (K, 3) float32 coarse predictions, metres.
         points: (N, 3) float32 cloud positions, metres, same device.
-        distance: (K, N) float32 feature distances keypoint-to-point (in [0, 2]).
+        sim: (K, N) float32 cosine similarity keypoint-to-point (see
+            :func:`kdil_studio.matching.top1.similarity`).
         params: fine_radius (δ_p, metres), feature_threshold (δ_f) and beta (per metre).
 
     Returns:
         The :class:`FineFit`.
     """
+    k = predictions.shape[0]
+    reach = params.fine_radius
+    low = predictions.min(dim=0).values - reach
+    high = predictions.max(dim=0).values + reach
+    nearby = torch.nonzero(((points >= low) & (points <= high)).all(dim=1))[:, 0]
+    if nearby.numel() == 0:
+        return FineFit(
+            positions=predictions.cpu().numpy().astype(np.float32),
+            index=np.full(k, -1, dtype=np.int64),
+            feature_distance=np.full(k, np.nan, dtype=np.float32),
+        )
+    local = points[nearby]
+    distance = feature_distance(sim[:, nearby])
     centre = predictions.mean(dim=0)
-    gap = torch.cdist(predictions - centre, points - centre)
-    near = (gap <= params.fine_radius) & (distance <= params.feature_threshold)
+    gap = torch.cdist(predictions - centre, local - centre)
+    near = (gap <= reach) & (distance <= params.feature_threshold)
     cost = torch.where(near, distance + params.beta * gap, torch.inf)
     best_cost, best = cost.min(dim=1)
     found = torch.isfinite(best_cost)
-    positions = torch.where(found[:, None], points[best], predictions)
+    positions = torch.where(found[:, None], local[best], predictions)
     chosen_distance = torch.where(found, distance.gather(1, best[:, None])[:, 0], torch.nan)
     return FineFit(
         positions=positions.cpu().numpy().astype(np.float32),
-        index=torch.where(found, best, -1).cpu().numpy().astype(np.int64),
+        index=torch.where(found, nearby[best], -1).cpu().numpy().astype(np.int64),
         feature_distance=chosen_distance.cpu().numpy().astype(np.float32),
     )

@@ -55,8 +55,10 @@ class MatchParams:
     """The best hypotheses refit together in one batch (local optimisation); the best
     refit wins. On 20 synthetic scenes the worst coarse error was 21 mm refitting 1 or 2,
     6.5 mm with 4 and 5.9 mm with 8; batched, 8 cost little more than 1."""
-    max_refits: int = 10
-    """Most refit rounds after RANSAC; on the synthetic scenes fits settle in 2-5."""
+    max_refits: int = 5
+    """Most refit rounds after RANSAC. On 20 synthetic scenes (N = 50k, K = 12) a cap of
+    10 used 5-10 rounds, and a cap of 5 gave the same errors to 0.01 mm (mean 2.17,
+    worst 4.82 mm; 3 rounds: 2.34 / 4.86) at half the refit time."""
     min_triangle_ratio: float = 0.1
     """A template triplet is degenerate when 2·area / (longest side)² is below this
     (a needle-like triangle leaves the rotation about its long side undetermined)."""

@@ -23,13 +23,15 @@ from kdil_studio.geometry.transforms import Sim3
 from kdil_studio.matching.coarse import find_candidates, ransac
 from kdil_studio.matching.fine import refine
 from kdil_studio.matching.params import MatchParams
-from kdil_studio.matching.top1 import feature_distance, similarity, top1
+from kdil_studio.matching.top1 import rank, similarity, top1
 from kdil_studio.template.model import FeatureBackend, KnowledgeTemplate
 
 METHODS = ("top1", "coarse", "fine")
 """Valid values of ``match(method=...)``."""
 TIMING_KEYS = ("normalise", "top1", "candidates", "ransac", "fine", "total")
-"""Keys of :attr:`MatchResult.timings_ms`; stages a method does not run report 0."""
+"""Keys of :attr:`MatchResult.timings_ms`; stages a method does not run report 0.
+"normalise" is the (K, N) similarity, "top1" the ranking of it that top-1 and the
+coarse candidates share, "candidates" their thresholding and NMS."""
 
 
 class KeypointStatus(str, Enum):
@@ -159,7 +161,8 @@ def match(
         torch.from_numpy(np.ascontiguousarray(cloud.features, dtype=np.float32)),
     )
     lap("normalise")
-    top1_index, top1_distance = top1(sim)
+    ranking = rank(sim, 1 if method == "top1" else params.candidate_pool)
+    top1_index, top1_distance = top1(ranking)
     top1_positions = cloud.points[top1_index].astype(np.float32)
     lap("top1")
     k = top1_index.shape[0]
@@ -181,7 +184,7 @@ def match(
             **no_fit,
         )
 
-    candidates = find_candidates(sim, points, params)
+    candidates = find_candidates(ranking, points, params)
     counts = candidates.counts.cpu().numpy().astype(np.int32)
     lap("candidates")
     generator = torch.Generator(device=points.device).manual_seed(seed)
@@ -211,7 +214,7 @@ def match(
             **coarse_fields,
         )
 
-    refined = refine(torch.from_numpy(fit.positions), points, feature_distance(sim), params)
+    refined = refine(torch.from_numpy(fit.positions), points, sim, params)
     lap("fine")
     return finish(
         positions=refined.positions,

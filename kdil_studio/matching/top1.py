@@ -2,7 +2,7 @@
 
 Features are compared L2-normalised with the L2 distance, ``‖a - b‖ = sqrt(2 - 2 a·b)``
 for unit vectors, in [0, 2]. Top-1 matching takes, per keypoint, the cloud point of
-smallest feature distance (the P3-PO baseline, paper eq. 1).
+smallest feature distance (the P3-PO baseline, paper eq. 1), read off :func:`rank`.
 """
 
 from __future__ import annotations
@@ -17,20 +17,22 @@ _EPS = 1e-12
 def similarity(template_features: torch.Tensor, cloud_features: torch.Tensor) -> torch.Tensor:
     """Cosine similarity of every keypoint to every cloud point.
 
-    The cloud is normalised by one pass for its (N,) norms, folded into the (N, K)
-    matmul, so no normalised (N, D) copy is made.
+    Two passes over the (N, D) cloud features, the least raw features allow: one for
+    their (N,) norms, one (N, D) @ (D, K) product, the layout BLAS runs about twice as
+    fast as (K, D) @ (D, N) at this shape. No normalised (N, D) copy is made; the
+    (N, K) product is scaled and written transposed into the (K, N) result.
 
     Args:
         template_features: (K, D) float32 keypoint features (any norm).
         cloud_features: (N, D) float32 cloud features (any norm), same device.
 
     Returns:
-        (K, N) float32 cosine similarity, in [-1, 1].
+        (K, N) float32 contiguous cosine similarity, in [-1, 1].
     """
     t = template_features / torch.linalg.vector_norm(template_features, dim=1, keepdim=True).clamp_min(_EPS)
     inverse_norm = 1.0 / torch.linalg.vector_norm(cloud_features, dim=1).clamp_min(_EPS)
-    # (K, D) @ (D, N) straight into the (K, N) layout: no (N, K) result to transpose and copy
-    return torch.mm(t, cloud_features.T).mul_(inverse_norm)
+    out = torch.empty((t.shape[0], cloud_features.shape[0]), dtype=t.dtype, device=t.device)
+    return torch.mul(torch.mm(cloud_features, t.T).T, inverse_norm, out=out)
 
 
 def feature_distance(sim: torch.Tensor) -> torch.Tensor:
@@ -38,16 +40,31 @@ def feature_distance(sim: torch.Tensor) -> torch.Tensor:
     return torch.sqrt((2.0 - 2.0 * sim).clamp_min(0.0))
 
 
-def top1(sim: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-    """Per keypoint the cloud point of smallest feature distance.
+def rank(sim: torch.Tensor, depth: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``depth`` most similar cloud points per keypoint, most similar first.
+
+    One ``torch.topk`` serves both top-1 (its first column) and the coarse candidates
+    (the whole pool), so the (K, N) similarity is scanned once.
 
     Args:
         sim: (K, N) cosine similarity from :func:`similarity`, N >= 1.
+        depth: points kept per keypoint (at most N are).
 
     Returns:
-        index (K,) int64 cloud index of the nearest feature (first one on ties) and
-        distance (K,) float32 its feature distance.
+        similarity (K, d) float32 and cloud index (K, d) int64, d = min(depth, N).
     """
-    index = sim.argmax(dim=1)
-    best = sim.gather(1, index[:, None])[:, 0]
-    return index.cpu().numpy().astype(np.int64), feature_distance(best).cpu().numpy().astype(np.float32)
+    return torch.topk(sim, min(depth, sim.shape[1]), dim=1)
+
+
+def top1(ranking: tuple[torch.Tensor, torch.Tensor]) -> tuple[np.ndarray, np.ndarray]:
+    """Per keypoint the cloud point of smallest feature distance.
+
+    Args:
+        ranking: from :func:`rank` (any depth >= 1).
+
+    Returns:
+        index (K,) int64 cloud index of the nearest feature and distance (K,) float32
+        its feature distance.
+    """
+    top_sim, top_index = ranking
+    return top_index[:, 0].cpu().numpy(), feature_distance(top_sim[:, 0]).cpu().numpy().astype(np.float32)
