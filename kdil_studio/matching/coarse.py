@@ -293,8 +293,15 @@ def _pair(
         inlier (B, K) bool, gap (B, K) distance to the paired candidate (metres) and
         slot (B, K) int64 its slot.
     """
-    predicted = _apply(scale, rotation, translation, template_positions)
-    gap = torch.linalg.vector_norm(predicted[:, :, None] - candidates.positions[None], dim=3)
+    # |p - c|² = |p|² + |c|² - 2 p·c about each keypoint's first candidate: a (B, K, M)
+    # product instead of a (B, K, M, 3) difference; centred, the coordinates are object
+    # sized, so float32 cancellation stays below 0.1 mm
+    centre = candidates.positions[:, :1]
+    local = candidates.positions - centre
+    predicted = _apply(scale, rotation, translation, template_positions) - centre[:, 0]
+    squared = (predicted * predicted).sum(dim=2)[..., None] + (local * local).sum(dim=2)[None]
+    squared -= 2.0 * torch.einsum("bkd,kmd->bkm", predicted, local)
+    gap = squared.clamp_min_(0.0).sqrt_()
     used = torch.arange(candidates.positions.shape[1], device=gap.device) < candidates.counts[:, None]
     gap = torch.where(used, gap, torch.inf)
     cost = torch.where(gap <= eps, candidates.distance[None] + beta * gap, torch.inf)
