@@ -155,12 +155,13 @@ def _hypotheses(
 ) -> Fit | None:
     """The surviving hypotheses of one batch of ``params.n_hypotheses``, or None if none survive.
 
-    A hypothesis: 3 distinct keypoints that have candidates, one random candidate each,
-    fit by Umeyama with scale. Dropped before the SVD when the template triangle is
-    degenerate (2·area/longest² < ``min_triangle_ratio``) or its side lengths disagree
-    with the candidates' (by more than 2ε after the mean side ratio, or that ratio
-    outside ``scale_bounds``); after it, when the scale is out of bounds or a sampled
-    pair is off by more than ε.
+    A hypothesis: a template triplet drawn uniformly from the non-degenerate ones
+    (3 distinct keypoints that have candidates, 2·area/longest² >= ``min_triangle_ratio``,
+    found once per call among all C(K, 3)), one random candidate per keypoint, fit by
+    Umeyama with scale. Dropped before the SVD when the side lengths disagree with the
+    candidates' (by more than 2ε after the mean side ratio, or that ratio outside
+    ``scale_bounds``); after it, when the scale is out of bounds or a sampled pair is
+    off by more than ε.
     """
     usable = torch.nonzero(candidates.counts > 0)[:, 0]
     if usable.numel() < 3:
@@ -168,18 +169,26 @@ def _hypotheses(
     device = template_positions.device
     eps = params.inlier_threshold
     low, high = params.scale_bounds
-    order = torch.rand((params.n_hypotheses, usable.numel()), generator=generator, device=device).argsort(dim=1)
-    keys = usable[order[:, :3]]
+    triplets = torch.combinations(usable, 3)
+    corners = template_positions[triplets]
+    sides = _sides(corners)
+    longest = sides.max(dim=1).values
+    area2 = torch.linalg.vector_norm(
+        torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), dim=1
+    )
+    proper = torch.nonzero((area2 >= params.min_triangle_ratio * longest**2) & (longest > 0))[:, 0]
+    if proper.numel() == 0:
+        return None
+    pick = proper[torch.randint(proper.numel(), (params.n_hypotheses,), generator=generator, device=device)]
+    keys = triplets[pick]
     counts = candidates.counts[keys]
     slot = torch.minimum((torch.rand(keys.shape, generator=generator, device=device) * counts).long(), counts - 1)
     src = template_positions[keys]
     dst = candidates.positions[keys, slot]
 
-    side_src, side_dst = _sides(src), _sides(dst)
-    longest = side_src.max(dim=1).values
-    area2 = torch.linalg.vector_norm(torch.linalg.cross(src[:, 1] - src[:, 0], src[:, 2] - src[:, 0]), dim=1)
+    side_src, side_dst = sides[pick], _sides(dst)
     ratio = side_dst.sum(dim=1) / side_src.sum(dim=1).clamp_min(1e-12)
-    good = (area2 >= params.min_triangle_ratio * longest**2) & (longest > 0) & (ratio >= low) & (ratio <= high)
+    good = (ratio >= low) & (ratio <= high)
     good &= (side_dst - ratio[:, None] * side_src).abs().max(dim=1).values <= 2 * eps
     if not bool(good.any()):
         return None
