@@ -80,7 +80,7 @@ def quick_config() -> PolicyBenchConfig:
 def make_config(quick: bool = False, tasks: str | None = None, steps: int | None = None,
                 down_dims: str | None = None, seen_trials: int | None = None, unseen_trials: int | None = None,
                 efficiency: bool = True, lr: float | None = None, obs: str | None = None,
-                augment: bool = True) -> PolicyBenchConfig:
+                augment: bool = True, ema: bool = False) -> PolicyBenchConfig:
     """The full (paper) or quick configuration with the CLI's overrides applied and checked.
 
     ``tasks`` and ``obs`` are comma-separated ("mug,drawer", "oracle,fine"); ``down_dims``
@@ -120,6 +120,8 @@ def make_config(quick: bool = False, tasks: str | None = None, steps: int | None
         changes["efficiency_demos"] = ()
     if not augment:
         changes["policy"] = changes.get("policy", cfg.policy).replace(augment=False)
+    if ema:
+        changes["policy"] = changes.get("policy", cfg.policy).replace(use_ema=True)
     return dataclasses.replace(cfg, **changes)
 
 
