@@ -129,10 +129,13 @@ def ransac(
             feature_distance=np.full(k, np.nan, dtype=np.float32),
         )
     eps = params.inlier_threshold
-    inliers, gap, slot = _pair(*hypotheses, template_positions, candidates, eps, params.beta)
+    reach = _Reach.of(candidates)
+    predicted = _apply(*hypotheses, template_positions)
+    inliers, gap, slot = _pair(predicted, reach, candidates, eps, params.beta)
     top = torch.topk(_support(gap, inliers, eps), min(params.refine_top, gap.shape[0])).indices
     fit, inliers, slot, support = _refit(
-        tuple(x[top] for x in hypotheses), inliers[top], gap[top], slot[top], template_positions, candidates, params
+        tuple(x[top] for x in hypotheses), predicted[top], inliers[top], gap[top], slot[top], template_positions,
+        candidates, reach, params,
     )
     best = int(torch.argmax(support))
     fit, inliers, slot = tuple(x[best : best + 1] for x in fit), inliers[best], slot[best]
@@ -204,11 +207,13 @@ def _hypotheses(
 
 def _refit(
     fit: Fit,
+    predicted: torch.Tensor,
     inliers: torch.Tensor,
     gap: torch.Tensor,
     slot: torch.Tensor,
     template_positions: torch.Tensor,
     candidates: Candidates,
+    reach: _Reach,
     params: MatchParams,
 ) -> tuple[Fit, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Refit B transforms at once on their inliers until each settles (local optimisation).
@@ -221,8 +226,10 @@ def _refit(
 
     Args:
         fit: B starting transforms.
+        predicted: (B, K, 3) the template transformed by them, metres.
         inliers, gap, slot: (B, K) their pairs, as from :func:`_pair`.
         template_positions, candidates, params: as in :func:`ransac`.
+        reach: the candidates' :class:`_Reach`.
 
     Returns:
         The B final transforms, inliers (B, K) bool, slots (B, K) int64 and soft inlier
@@ -237,14 +244,16 @@ def _refit(
     for _ in range(params.max_refits):
         weights = torch.where(inliers, _tukey(gap, eps), 0.0)
         refit = umeyama_batched(src, candidates.positions[rows, slot], weights, with_scale=True)
-        new_inliers, new_gap, new_slot = _pair(*refit, template_positions, candidates, eps, params.beta)
+        new_predicted = _apply(*refit, template_positions)
+        new_inliers, new_gap, new_slot = _pair(new_predicted, reach, candidates, eps, params.beta)
         new_support = _support(new_gap, new_inliers, eps)
         scale = refit[0]
         better = active & torch.isfinite(scale) & (scale >= low) & (scale <= high) & (new_support >= support)
-        moved = torch.linalg.vector_norm(_apply(*refit, template_positions) - _apply(*fit, template_positions), dim=2)
+        moved = torch.linalg.vector_norm(new_predicted - predicted, dim=2)
         settled = (new_inliers == inliers).all(dim=1) & ((new_slot == slot) | ~inliers).all(dim=1)
         settled &= moved.max(dim=1).values < _SETTLED
         fit = tuple(torch.where(better.view(-1, *[1] * (a.dim() - 1)), a, b) for a, b in zip(refit, fit))
+        predicted = torch.where(better[:, None, None], new_predicted, predicted)
         inliers = torch.where(better[:, None], new_inliers, inliers)
         gap = torch.where(better[:, None], new_gap, gap)
         slot = torch.where(better[:, None], new_slot, slot)
@@ -275,14 +284,27 @@ def _sides(triangles: torch.Tensor) -> torch.Tensor:
     return torch.linalg.vector_norm(triangles - triangles.roll(-1, dims=1), dim=2)
 
 
+@dataclass(frozen=True)
+class _Reach:
+    """The candidates laid out for :func:`_pair`, computed once per :func:`ransac` call."""
+
+    centre: torch.Tensor
+    """(K, 3) each keypoint's first candidate, metres."""
+    local: torch.Tensor
+    """(K, M, 3) candidates relative to it, metres."""
+    squared: torch.Tensor
+    """(K, M) their squared norms, m²; inf in unused slots (so they are never in reach)."""
+
+    @staticmethod
+    def of(candidates: Candidates) -> _Reach:
+        centre = candidates.positions[:, 0]
+        local = candidates.positions - centre[:, None]
+        used = torch.arange(local.shape[1], device=local.device) < candidates.counts[:, None]
+        return _Reach(centre, local, torch.where(used, (local * local).sum(dim=2), torch.inf))
+
+
 def _pair(
-    scale: torch.Tensor,
-    rotation: torch.Tensor,
-    translation: torch.Tensor,
-    template_positions: torch.Tensor,
-    candidates: Candidates,
-    eps: float,
-    beta: float,
+    predicted: torch.Tensor, reach: _Reach, candidates: Candidates, eps: float, beta: float
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Pair each keypoint with a candidate under each of B transforms.
 
@@ -292,27 +314,23 @@ def _pair(
     reach, the nearest candidate.
 
     Args:
-        scale, rotation, translation: (B,), (B, 3, 3), (B, 3) similarity transforms.
-        template_positions: (K, 3) template positions, metres.
-        candidates: the (K, M) candidates; unused slots count as infinitely far.
+        predicted: (B, K, 3) template positions transformed by each of B transforms, metres.
+        reach: the candidates' :class:`_Reach`.
+        candidates: the (K, M) candidates.
         eps: inlier threshold, metres.
         beta: weight of the gap, per metre.
 
     Returns:
-        inlier (B, K) bool, gap (B, K) distance to the paired candidate (metres) and
-        slot (B, K) int64 its slot.
+        inlier (B, K) bool, gap (B, K) distance to the paired candidate (metres; inf when
+        the keypoint has no candidate) and slot (B, K) int64 its slot.
     """
     # |p - c|² = |p|² + |c|² - 2 p·c about each keypoint's first candidate: a (B, K, M)
     # product instead of a (B, K, M, 3) difference; centred, the coordinates are object
     # sized, so float32 cancellation stays below 0.1 mm
-    centre = candidates.positions[:, :1]
-    local = candidates.positions - centre
-    predicted = _apply(scale, rotation, translation, template_positions) - centre[:, 0]
-    squared = (predicted * predicted).sum(dim=2)[..., None] + (local * local).sum(dim=2)[None]
-    squared -= 2.0 * torch.einsum("bkd,kmd->bkm", predicted, local)
+    p = predicted - reach.centre
+    squared = (p * p).sum(dim=2)[..., None] + reach.squared
+    squared -= 2.0 * torch.einsum("bkd,kmd->bkm", p, reach.local)
     gap = squared.clamp_min_(0.0).sqrt_()
-    used = torch.arange(candidates.positions.shape[1], device=gap.device) < candidates.counts[:, None]
-    gap = torch.where(used, gap, torch.inf)
     cost = torch.where(gap <= eps, candidates.distance[None] + beta * gap, torch.inf)
     best_cost, best_slot = cost.min(dim=2)
     inlier = torch.isfinite(best_cost)
