@@ -429,3 +429,29 @@ def test_voxel_downsample_is_deterministic_on_a_plane() -> None:
     assert np.abs(a.points[:, 2]).max() * MM < 0.01
     keys = np.floor(a.points / 0.02).astype(np.int64)
     assert len(np.unique(keys, axis=0)) == len(a)
+
+
+def test_lift_views_samples_features_at_each_voxels_source_pixel():
+    from kdil_studio.geometry.cloud import View, lift_views, sample_feature_map
+
+    cam = Camera("c", 32, 24, 100.0, 100.0, 15.5, 11.5, np.eye(4, dtype=np.float32))
+    rng = np.random.default_rng(3)
+    rgb = rng.integers(0, 256, (24, 32, 3), dtype=np.uint8)
+    depth = np.full((24, 32), 1000, dtype=np.uint16)
+    depth[:4] = 0  # invalid rows
+    fmap = rng.normal(size=(6, 8, 5)).astype(np.float32)
+    moved = np.eye(4, dtype=np.float32)
+    moved[0, 3] = 1.0  # the second camera sees a disjoint patch of points
+    cam2 = Camera("c2", 32, 24, 100.0, 100.0, 15.5, 11.5, moved)
+    views = [View(rgb, depth, cam, 0, features=fmap), View(rgb, depth, cam2, 3, features=-fmap)]
+    cloud = lift_views(views, workspace=None, voxel_size=0.02)
+    assert 0 < len(cloud) < 2 * 20 * 32 and set(np.unique(cloud.camera_index)) == {0, 3}
+    for index, sign in ((0, 1.0), (3, -1.0)):
+        sel = cloud.camera_index == index
+        expected = sign * sample_feature_map(fmap, cloud.pixels[sel], (32, 24))
+        np.testing.assert_allclose(cloud.features[sel], expected, rtol=1e-6)
+    assert cloud.pixels[:, 1].min() >= 4
+    geometry = lift_views([View(rgb, depth, cam, 0), View(rgb, depth, cam2, 3)], workspace=None, voxel_size=0.02)
+    assert geometry.features is None and np.array_equal(geometry.points, cloud.points)
+    with pytest.raises(InputError, match="every view"):
+        lift_views([View(rgb, depth, cam, 0, features=fmap), View(rgb, depth, cam, 1)], None, None)

@@ -2,7 +2,9 @@
 
 A scene is one reset of a :class:`~kdil_studio.sim.world.SimEnv` rendered by both cameras:
 depth noise on (D435-like, :func:`~kdil_studio.sim.cameras.add_depth_noise`), features from
-one extractor, both views lifted into the :data:`WORKSPACE` box, fused and voxel-downsampled.
+one extractor, both views lifted into the :data:`WORKSPACE` box, fused and voxel-downsampled
+by :func:`~kdil_studio.geometry.cloud.lift_views`, the studio's and the policy's own cloud
+build (features sampled at each voxel's source pixel).
 Every point keeps its source pixel, so its ground truth is read at that pixel from the
 noise-free render: the geom it hit, the object it belongs to, and the exact surface point,
 in world and in its body's frame (the closed-drawer frame for the drawer's tray, which is
@@ -31,7 +33,7 @@ from scipy.spatial import cKDTree
 
 from kdil_studio.errors import InputError
 from kdil_studio.features.base import FeatureExtractor
-from kdil_studio.geometry.cloud import Box, SemanticCloud, fuse, lift, voxel_downsample
+from kdil_studio.geometry.cloud import Box, SemanticCloud, View, lift_views
 from kdil_studio.sim.cameras import add_depth_noise
 from kdil_studio.sim.objects.base import quat_about_z
 from kdil_studio.sim.world import SimEnv
@@ -186,16 +188,13 @@ def render_scene(
     fmap = None
     if extractor is not None:
         fmap = extractor.extract(np.stack([views[n].rgb for n in names])).features
-    clouds, raw = [], {}
+    inputs, raw = [], {}
     for i, (name, cam) in enumerate(zip(names, env.cameras)):
         v = views[name]
-        depth_mm = add_depth_noise(v.depth_m, rng, enabled=depth_noise)
         raw[i] = (v.depth_m, v.geom_id, cam)
-        clouds.append(lift(v.rgb, depth_mm, cam, features=None if fmap is None else fmap[i],
-                           workspace=workspace, camera_index=i))
-    cloud = fuse(clouds)
-    if voxel is not None:
-        cloud = voxel_downsample(cloud, voxel)
+        inputs.append(View(v.rgb, add_depth_noise(v.depth_m, rng, enabled=depth_noise), cam, i,
+                           features=None if fmap is None else fmap[i]))
+    cloud = lift_views(inputs, workspace, voxel)
     n = len(cloud)
     geom = np.full(n, -1, dtype=np.int32)
     exact = np.zeros((n, 3), dtype=np.float32)

@@ -253,3 +253,57 @@ def voxel_downsample(cloud: SemanticCloud, voxel_size: float) -> SemanticCloud:
         pixels=cloud.pixels[first],
         camera_index=cloud.camera_index[first],
     )
+
+
+@dataclass(frozen=True)
+class View:
+    """One camera's RGB-D frame (+ its feature map) for :func:`lift_views`."""
+
+    rgb: np.ndarray
+    """(H, W, 3) uint8."""
+    depth: np.ndarray
+    """(H, W) uint16 millimetres or float metres."""
+    camera: Camera
+    camera_index: int
+    """Stored in :attr:`SemanticCloud.camera_index` for this view's points."""
+    features: np.ndarray | None = None
+    """(h, w, D) feature map covering the image, or None."""
+    mask: np.ndarray | None = None
+    """(H, W) bool pixels to lift, or None for all."""
+
+
+def lift_views(views: Sequence[View], workspace: Box | None, voxel_size: float | None) -> SemanticCloud:
+    """The scene cloud of several views: lift, fuse, crop, voxel-downsample, then features.
+
+    Geometry and colors come first (:func:`lift` without features, :func:`fuse`,
+    :func:`voxel_downsample` when ``voxel_size`` is given); each output point then takes
+    the feature bilinearly sampled at its source pixel (a voxel's first point's), so
+    features are those of one pixel (unit length up to the bilinear interpolation
+    between cells), not voxel averages, and only N_out samples are taken.
+
+    Args:
+        views: at least one view; all with a feature map or all without.
+        workspace: crop box, base frame, or None.
+        voxel_size: voxel edge, metres, or None to keep every pixel.
+
+    Returns:
+        The cloud, features (N, D) float32 or None.
+    """
+    if not views:
+        raise InputError("lift_views needs at least one view")
+    with_features = {v.features is not None for v in views}
+    if len(with_features) != 1:
+        raise InputError("either every view has a feature map or none has")
+    cloud = fuse([lift(v.rgb, v.depth, v.camera, mask=v.mask, workspace=workspace, camera_index=v.camera_index)
+                  for v in views])
+    if voxel_size is not None:
+        cloud = voxel_downsample(cloud, voxel_size)
+    if with_features == {False}:
+        return cloud
+    features = np.zeros((len(cloud), views[0].features.shape[-1]), dtype=np.float32)
+    for v in views:
+        sel = np.flatnonzero(cloud.camera_index == v.camera_index)
+        if len(sel):
+            features[sel] = sample_feature_map(v.features, cloud.pixels[sel], (v.camera.width, v.camera.height))
+    return SemanticCloud(points=cloud.points, colors=cloud.colors, features=features, pixels=cloud.pixels,
+                         camera_index=cloud.camera_index)

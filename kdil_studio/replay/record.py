@@ -37,7 +37,7 @@ import rerun.blueprint as rrb
 
 from kdil_studio.bench.scenes import WORKSPACE
 from kdil_studio.geometry.camera import Camera
-from kdil_studio.geometry.cloud import fuse, lift, voxel_downsample
+from kdil_studio.geometry.cloud import View, lift_views
 from kdil_studio.geometry.transforms import rotation_from_6d
 from kdil_studio.sim.world import CONTROL_HZ
 
@@ -170,13 +170,12 @@ def log_cloud(rec: Recording, frame: dict[str, np.ndarray], cameras: Sequence[Ca
               stride: int = CLOUD_STRIDE, voxel: float = CLOUD_VOXEL_M) -> None:
     """``world/cloud``: every ``stride``-th pixel of the frame's cameras lifted, fused, cropped
     to the workspace and voxel-downsampled (edge ``voxel`` metres), colored by RGB."""
-    clouds = []
+    views = []
     for i, cam in enumerate(cameras):
         mask = np.zeros((cam.height, cam.width), dtype=bool)
         mask[::stride, ::stride] = True
-        clouds.append(lift(frame[f"{cam.name}/rgb"], frame[f"{cam.name}/depth"], cam, mask=mask, workspace=WORKSPACE,
-                           camera_index=i))
-    cloud = voxel_downsample(fuse(clouds), voxel)
+        views.append(View(frame[f"{cam.name}/rgb"], frame[f"{cam.name}/depth"], cam, i, mask=mask))
+    cloud = lift_views(views, WORKSPACE, voxel)
     rec.stream.log("world/cloud", rr.Points3D(cloud.points, colors=cloud.colors, radii=voxel / 2))
 
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from kdil_studio.errors import InputError
 from kdil_studio.geometry.camera import Camera
-from kdil_studio.geometry.cloud import Box, SemanticCloud, fuse, lift, sample_feature_map, voxel_downsample
+from kdil_studio.geometry.cloud import Box, SemanticCloud, View, lift_views
 
 PICK_RADIUS = 0.006
 """Largest distance (metres) of a cloud point from the click ray for it to be picked."""
@@ -54,7 +54,7 @@ class FrameScene:
     from_segmentation: bool
     """True when :attr:`labels` come from the dataset's segmentation, False from clustering."""
     timings_ms: dict[str, float] = field(default_factory=dict)
-    """Wall time of the build stages (features, lift, voxel, labels), milliseconds."""
+    """Wall time of the build stages (read, features, cloud, labels), milliseconds."""
     _pca: np.ndarray | None = None
 
     def pca_colors(self) -> np.ndarray:
@@ -208,28 +208,16 @@ def build_scene(dataset, key: FrameKey, camera_names: Sequence[str], workspace: 
     if not chosen:
         raise InputError(f"no camera selected; cameras: {', '.join(c.name for c in all_cams)}")
     lap("read")
-    clouds, segs, fmaps = [], {}, {}
+    views, segs = [], {}
     for i, cam in chosen:
         rgb = frame[f"{cam.name}/rgb"]
-        fmaps[i] = features.get((key.dataset, key.episode, key.frame, cam.name), rgb)
-        lap("features")
-        clouds.append(lift(rgb, frame[f"{cam.name}/depth"], cam, workspace=workspace, camera_index=i))
+        fmap = features.get((key.dataset, key.episode, key.frame, cam.name), rgb)
+        views.append(View(rgb, frame[f"{cam.name}/depth"], cam, i, features=fmap))
         if f"{cam.name}/segmentation" in frame:
             segs[i] = frame[f"{cam.name}/segmentation"]
-        lap("lift")
-    geometry = voxel_downsample(fuse(clouds), voxel_size)
-    lap("voxel")
-    # Features are sampled at each voxel's source pixel (its first point's), after the
-    # downsampling: unit features, and N_voxels samples instead of every pixel's.
-    dim = next(iter(fmaps.values())).shape[-1]
-    feats = np.zeros((len(geometry), dim), dtype=np.float32)
-    for i, cam in chosen:
-        sel = np.flatnonzero(geometry.camera_index == i)
-        if len(sel):
-            feats[sel] = sample_feature_map(fmaps[i], geometry.pixels[sel], (cam.width, cam.height))
-    cloud = SemanticCloud(points=geometry.points, colors=geometry.colors, features=feats,
-                          pixels=geometry.pixels, camera_index=geometry.camera_index)
-    lap("sample")
+    lap("features")
+    cloud = lift_views(views, workspace, voxel_size)
+    lap("cloud")
     from_seg = len(segs) == len(chosen) and bool(roles)
     if from_seg:
         labels = np.full(len(cloud), -1, dtype=np.int16)
