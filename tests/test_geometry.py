@@ -155,12 +155,16 @@ def test_umeyama_zero_weights_ignore_outliers() -> None:
 
 def test_umeyama_batched_matches_per_batch() -> None:
     rng = np.random.default_rng(7)
-    src = rng.uniform(-0.1, 0.1, size=(6, 8, 3))
-    dst = np.stack([random_sim3(rng).apply(s) for s in src]) + rng.normal(scale=0.002, size=(6, 8, 3))
-    weights = rng.uniform(0.2, 1.0, size=(6, 8))
+    src = rng.uniform(-0.1, 0.1, size=(8, 8, 3))
+    dst = np.stack([random_sim3(rng).apply(s) for s in src]) + rng.normal(scale=0.002, size=(8, 8, 3))
+    dst[6] = src[6] * np.array([1.0, 1.0, -1.0])  # mirrored: the reflection fix must give a rotation
+    src[7, :, 2] = 0.0  # planar, as every 3-point RANSAC sample is
+    dst[7] = random_sim3(rng).apply(src[7])
+    weights = rng.uniform(0.2, 1.0, size=(8, 8))
     scale, rot, trans = umeyama_batched(torch.from_numpy(src), torch.from_numpy(dst), torch.from_numpy(weights))
-    assert scale.shape == (6,) and rot.shape == (6, 3, 3) and trans.shape == (6, 3)
-    for b in range(6):
+    assert scale.shape == (8,) and rot.shape == (8, 3, 3) and trans.shape == (8, 3)
+    assert np.allclose(np.linalg.det(rot.numpy()), 1.0, atol=1e-6)
+    for b in range(8):
         one = umeyama(src[b], dst[b], weights=weights[b])
         assert abs(float(scale[b]) - one.scale) < 1e-5
         assert np.abs(rot[b].numpy() - one.rotation).max() < 1e-5

@@ -196,23 +196,26 @@ def umeyama_batched(
         Degenerate samples (collinear or all-zero weight) give scale 0 or NaN; callers
         filter them with a scale-bounds test.
     """
+    # written for few dispatched ops (RANSAC refits call it on tiny batches): bmm for the
+    # weighted sums, one det of U Vh (= det U · det Vh, ±1) for the reflection fix
     if weights is None:
-        weights = torch.ones(src.shape[:2], dtype=src.dtype, device=src.device)
-    w = weights / weights.sum(dim=1, keepdim=True).clamp_min(1e-12)
-    mu_s = (w[..., None] * src).sum(dim=1)
-    mu_d = (w[..., None] * dst).sum(dim=1)
-    xs = src - mu_s[:, None]
-    xd = dst - mu_d[:, None]
-    cov = torch.einsum("bm,bmi,bmj->bij", w, xd, xs)
-    u, sig, vh = torch.linalg.svd(cov)
-    d = torch.ones_like(sig)
-    d[:, 2] = torch.sign(torch.linalg.det(u) * torch.linalg.det(vh))
-    d[:, 2] = torch.where(d[:, 2] == 0, torch.ones_like(d[:, 2]), d[:, 2])
-    rot = u @ torch.diag_embed(d) @ vh
-    if with_scale:
-        var_s = (w * (xs * xs).sum(dim=-1)).sum(dim=1)
-        scale = (sig * d).sum(dim=1) / var_s.clamp_min(1e-12)
+        w = torch.full(src.shape[:2], 1.0 / src.shape[1], dtype=src.dtype, device=src.device)
     else:
-        scale = torch.ones_like(mu_s[:, 0])
-    trans = mu_d - scale[:, None] * torch.einsum("bij,bj->bi", rot, mu_s)
+        w = weights / weights.sum(dim=1, keepdim=True).clamp_min(1e-12)
+    mu_s = torch.bmm(w[:, None], src)
+    mu_d = torch.bmm(w[:, None], dst)
+    xs = src - mu_s
+    xd = dst - mu_d
+    cov = torch.bmm((xd * w[..., None]).transpose(1, 2), xs)
+    u, sig, vh = torch.linalg.svd(cov)
+    rot = torch.bmm(u, vh)
+    det = (torch.linalg.cross(rot[:, 0], rot[:, 1], dim=1) * rot[:, 2]).sum(dim=1)
+    flip = torch.where(det < 0, -2.0, 0.0).to(src.dtype)  # d - 1 for d = sign(det), d = 1 at det 0
+    rot = rot + flip[:, None, None] * (u[:, :, 2:] * vh[:, 2:, :])
+    if with_scale:
+        var_s = (w * (xs * xs).sum(dim=2)).sum(dim=1)
+        scale = (sig.sum(dim=1) + flip * sig[:, 2]) / var_s.clamp_min(1e-12)
+    else:
+        scale = torch.ones_like(w[:, 0])
+    trans = mu_d[:, 0] - scale[:, None] * torch.bmm(mu_s, rot.transpose(1, 2))[:, 0]
     return scale, rot, trans
