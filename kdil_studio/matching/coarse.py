@@ -78,17 +78,17 @@ def find_candidates(ranking: tuple[torch.Tensor, torch.Tensor], points: torch.Te
     alive = (top_distance <= params.feature_threshold).to(torch.uint8)
     pos = points[top_index]
     local = pos - pos[:, :1]
-    near = torch.cdist(local, local) <= params.nms_radius
+    near = (torch.cdist(local, local) <= params.nms_radius).view(k * pool, pool)
     rows = torch.arange(k, device=points.device)
-    slots = torch.zeros((k, n_slots), dtype=torch.int64, device=points.device)
-    used = torch.zeros((k, n_slots), dtype=torch.bool, device=points.device)
-    for m in range(n_slots):
+    row_start = rows * pool
+    firsts, kept = [], []
+    for _ in range(n_slots):  # a fixed count of 4-op rounds: cheaper than a sync per round
         has, first = alive.max(dim=1)
-        if not bool(has.any()):
-            break
-        slots[:, m] = first
-        used[:, m] = has.bool()
-        alive.masked_fill_(near[rows, first], 0)
+        firsts.append(first)
+        kept.append(has)
+        alive.masked_fill_(near.index_select(0, row_start + first), 0)
+    slots = torch.stack(firsts, dim=1)
+    used = torch.stack(kept, dim=1).bool()
     return Candidates(
         index=torch.where(used, top_index.gather(1, slots), -1),
         distance=torch.where(used, top_distance.gather(1, slots), torch.inf),
