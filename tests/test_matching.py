@@ -166,7 +166,7 @@ def test_refine_box_prefilter_matches_an_exhaustive_search():
     import torch
 
     from kdil_studio.matching.fine import refine
-    from kdil_studio.matching.top1 import feature_distance, similarity
+    from kdil_studio.matching.top1 import cosine_similarity, feature_distance
 
     rng = np.random.default_rng(7)
     points = rng.uniform(-0.5, 0.5, (5000, 3)).astype(np.float32)
@@ -174,7 +174,7 @@ def test_refine_box_prefilter_matches_an_exhaustive_search():
     keys = rng.normal(size=(4, 16)).astype(np.float32)
     predictions = np.concatenate([points[:3] + 0.01, [[5.0, 5.0, 5.0]]]).astype(np.float32)  # the last is off the cloud
     params = MatchParams(feature_threshold=2.0)
-    sim = similarity(torch.from_numpy(keys), torch.from_numpy(features))
+    sim = cosine_similarity(torch.from_numpy(keys), torch.from_numpy(features))
     fit = refine(torch.from_numpy(predictions), torch.from_numpy(points), sim, params)
 
     distance = feature_distance(sim).numpy()

@@ -26,7 +26,7 @@ from kdil_studio.data import synthetic
 from kdil_studio.matching.coarse import find_candidates
 from kdil_studio.matching.params import MatchParams
 from kdil_studio.matching.pipeline import METHODS, match
-from kdil_studio.matching.top1 import rank, similarity
+from kdil_studio.matching.top1 import cosine_similarity, rank
 from kdil_studio.template.model import KnowledgeTemplate
 
 FULL_GRID = {"n_points": (10_000, 50_000, 200_000), "k": (6, 12, 20), "dim": (32, 384)}
@@ -40,7 +40,7 @@ the scene at every N and the table the rest."""
 def _peer(template: KnowledgeTemplate, cloud, params: MatchParams, seed: int) -> tuple[np.ndarray, float]:
     """open3d's correspondence RANSAC on our candidates: (K, 3) predictions and ms."""
     start = time.perf_counter()
-    sim = similarity(torch.from_numpy(template.features), torch.from_numpy(cloud.features))
+    sim = cosine_similarity(torch.from_numpy(template.features), torch.from_numpy(cloud.features))
     candidates = find_candidates(rank(sim, params.candidate_pool), torch.from_numpy(cloud.points), params)
     index = candidates.index.numpy()
     keypoint, slot = np.nonzero(index >= 0)

@@ -40,7 +40,7 @@ def refine(predictions: torch.Tensor, points: torch.Tensor, sim: torch.Tensor, p
         predictions: (K, 3) float32 coarse predictions, metres.
         points: (N, 3) float32 cloud positions, metres, same device.
         sim: (K, N) float32 cosine similarity keypoint-to-point (see
-            :func:`kdil_studio.matching.top1.similarity`).
+            :func:`kdil_studio.matching.top1.cosine_similarity`).
         params: fine_radius (δ_p, metres), feature_threshold (δ_f) and beta (per metre).
 
     Returns:

@@ -23,7 +23,7 @@ from kdil_studio.geometry.transforms import Sim3
 from kdil_studio.matching.coarse import find_candidates, ransac
 from kdil_studio.matching.fine import refine
 from kdil_studio.matching.params import MatchParams
-from kdil_studio.matching.top1 import rank, similarity, top1
+from kdil_studio.matching.top1 import cosine_similarity, rank, top1
 from kdil_studio.template.model import FeatureBackend, KnowledgeTemplate
 
 METHODS = ("top1", "coarse", "fine")
@@ -156,7 +156,7 @@ def match(
         clock = now
 
     points = torch.from_numpy(np.ascontiguousarray(cloud.points, dtype=np.float32))
-    sim = similarity(
+    sim = cosine_similarity(
         torch.from_numpy(np.ascontiguousarray(template.features, dtype=np.float32)),
         torch.from_numpy(np.ascontiguousarray(cloud.features, dtype=np.float32)),
     )

@@ -14,7 +14,7 @@ _EPS = 1e-12
 """Norm floor: an all-zero feature has similarity 0 to everything (distance √2)."""
 
 
-def similarity(template_features: torch.Tensor, cloud_features: torch.Tensor) -> torch.Tensor:
+def cosine_similarity(template_features: torch.Tensor, cloud_features: torch.Tensor) -> torch.Tensor:
     """Cosine similarity of every keypoint to every cloud point.
 
     Two passes over the (N, D) cloud features, the least raw features allow: one for
@@ -47,7 +47,7 @@ def rank(sim: torch.Tensor, depth: int) -> tuple[torch.Tensor, torch.Tensor]:
     (the whole pool), so the (K, N) similarity is scanned once.
 
     Args:
-        sim: (K, N) cosine similarity from :func:`similarity`, N >= 1.
+        sim: (K, N) cosine similarity from :func:`cosine_similarity`, N >= 1.
         depth: points kept per keypoint (at most N are).
 
     Returns:
