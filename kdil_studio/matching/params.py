@@ -48,17 +48,19 @@ class MatchParams:
     """Allowed scale of a hypothesis relative to the template; category instances
     differ by less than 1.5x, and the bound rejects collapsed fits."""
     n_hypotheses: int = 2048
-    """Triplet hypotheses sampled per call (one torch batch). 512 already gave the same
-    errors on 20 synthetic scenes; 2048 keeps a 4x margin for real clouds with more
-    look-alike candidates. ~85 % are rejected by the side-length test before the SVD."""
+    """Triplet hypotheses sampled per call (one torch batch). Synthetic scenes need far
+    fewer, rendered ones do not: on 12 scenes per category with kdil-dense (3 refits), 1024 raised
+    the FPS-template coarse+fine error from 4.2 to 5.7 cm (tool) and 2.5 to 3.9 cm
+    (drawer). ~85 % are rejected by the side-length test before the SVD."""
     refine_top: int = 8
     """The best hypotheses refit together in one batch (local optimisation); the best
     refit wins. On 20 synthetic scenes the worst coarse error was 21 mm refitting 1 or 2,
     6.5 mm with 4 and 5.9 mm with 8; batched, 8 cost little more than 1."""
-    max_refits: int = 5
-    """Most refit rounds after RANSAC. On 20 synthetic scenes (N = 50k, K = 12) a cap of
-    10 used 5-10 rounds, and a cap of 5 gave the same errors to 0.01 mm (mean 2.17,
-    worst 4.82 mm; 3 rounds: 2.34 / 4.86) at half the refit time."""
+    max_refits: int = 3
+    """Most refit rounds after RANSAC (each ~100 small tensor ops). On 36 synthetic scenes
+    (N = 50k, K = 12, 72 matches) 3, 5 and 10 rounds give the same errors (coarse mean
+    2.33 vs 2.36 mm); on 12 rendered scenes per category with kdil-dense, 3 rounds match
+    5 to 0.1 cm in every row (tool fps coarse+fine 4.16 vs 4.21 cm)."""
     min_triangle_ratio: float = 0.1
     """A template triplet is degenerate when 2·area / (longest side)² is below this
     (a needle-like triangle leaves the rotation about its long side undetermined)."""
