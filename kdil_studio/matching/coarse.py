@@ -55,7 +55,9 @@ class CoarseFit:
     """(K,) float32 feature distance at that candidate; NaN for non-inliers."""
 
 
-def find_candidates(ranking: tuple[torch.Tensor, torch.Tensor], points: torch.Tensor, params: MatchParams) -> Candidates:
+def find_candidates(
+    ranking: tuple[torch.Tensor, torch.Tensor], points: torch.Tensor, params: MatchParams
+) -> Candidates:
     """Candidates per keypoint: feature distance <= δ_f, greedy NMS, the best M kept.
 
     Only the ranked pool is considered (``params.candidate_pool`` most similar points
