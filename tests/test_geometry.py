@@ -435,27 +435,32 @@ def test_voxel_downsample_is_deterministic_on_a_plane() -> None:
     assert len(np.unique(keys, axis=0)) == len(a)
 
 
-def test_lift_views_samples_features_at_each_voxels_source_pixel():
-    from kdil_studio.geometry.cloud import View, lift_views, sample_feature_map
+def test_lift_views_averages_every_pixels_features_per_voxel(monkeypatch):
+    import kdil_studio.geometry.cloud as cloud_module
+    from kdil_studio.geometry.cloud import View, lift_views
 
     cam = Camera("c", 32, 24, 100.0, 100.0, 15.5, 11.5, np.eye(4, dtype=np.float32))
+    moved = np.eye(4, dtype=np.float32)
+    moved[0, 3] = 0.05  # the second camera's points overlap the first's half way
+    cam2 = Camera("c2", 32, 24, 100.0, 100.0, 15.5, 11.5, moved)
     rng = np.random.default_rng(3)
     rgb = rng.integers(0, 256, (24, 32, 3), dtype=np.uint8)
-    depth = np.full((24, 32), 1000, dtype=np.uint16)
+    depth = rng.integers(950, 1050, (24, 32)).astype(np.uint16)
     depth[:4] = 0  # invalid rows
     fmap = rng.normal(size=(6, 8, 5)).astype(np.float32)
-    moved = np.eye(4, dtype=np.float32)
-    moved[0, 3] = 1.0  # the second camera sees a disjoint patch of points
-    cam2 = Camera("c2", 32, 24, 100.0, 100.0, 15.5, 11.5, moved)
     views = [View(rgb, depth, cam, 0, features=fmap), View(rgb, depth, cam2, 3, features=-fmap)]
-    cloud = lift_views(views, workspace=None, voxel_size=0.02)
-    assert 0 < len(cloud) < 2 * 20 * 32 and set(np.unique(cloud.camera_index)) == {0, 3}
-    for index, sign in ((0, 1.0), (3, -1.0)):
-        sel = cloud.camera_index == index
-        expected = sign * sample_feature_map(fmap, cloud.pixels[sel], (32, 24))
-        np.testing.assert_allclose(cloud.features[sel], expected, rtol=1e-6)
-    assert cloud.pixels[:, 1].min() >= 4
-    geometry = lift_views([View(rgb, depth, cam, 0), View(rgb, depth, cam2, 3)], workspace=None, voxel_size=0.02)
+    monkeypatch.setattr(cloud_module, "FEATURE_BLOCK", 37)  # many blocks per view
+    cloud = lift_views(views, workspace=None, voxel_size=0.01)
+    per_pixel = fuse([lift(v.rgb, v.depth, v.camera, features=v.features, camera_index=v.camera_index) for v in views])
+    expected = voxel_downsample(per_pixel, 0.01)
+    assert 0 < len(cloud) < len(per_pixel) and set(np.unique(cloud.camera_index)) == {0, 3}
+    np.testing.assert_array_equal(cloud.points, expected.points)
+    np.testing.assert_array_equal(cloud.pixels, expected.pixels)
+    np.testing.assert_allclose(cloud.features, expected.features, atol=1e-6)
+    np.testing.assert_array_equal(lift_views(views, None, None).features, per_pixel.features)
+    geometry = lift_views([View(rgb, depth, cam, 0), View(rgb, depth, cam2, 3)], workspace=None, voxel_size=0.01)
     assert geometry.features is None and np.array_equal(geometry.points, cloud.points)
     with pytest.raises(InputError, match="every view"):
         lift_views([View(rgb, depth, cam, 0, features=fmap), View(rgb, depth, cam, 1)], None, None)
+    with pytest.raises(InputError, match="own camera_index"):
+        lift_views([View(rgb, depth, cam, 0), View(rgb, depth, cam2, 0)], None, None)

@@ -4,7 +4,7 @@ A scene is one reset of a :class:`~kdil_studio.sim.world.SimEnv` rendered by bot
 depth noise on (D435-like, :func:`~kdil_studio.sim.cameras.add_depth_noise`), features from
 one extractor, both views lifted into the :data:`WORKSPACE` box, fused and voxel-downsampled
 by :func:`~kdil_studio.geometry.cloud.lift_views`, the studio's and the policy's own cloud
-build (features sampled at each voxel's source pixel).
+build (each voxel's feature is the mean over its pixels).
 Every point keeps its source pixel, so its ground truth is read at that pixel from the
 noise-free render: the geom it hit, the object it belongs to, and the exact surface point,
 in world and in its body's frame (the closed-drawer frame for the drawer's tray, which is

@@ -226,26 +226,47 @@ def voxel_downsample(cloud: SemanticCloud, voxel_size: float) -> SemanticCloud:
         raise InputError(f"voxel_size must be > 0 metres, got {voxel_size}")
     if len(cloud) == 0:
         return cloud
-    keys = np.floor(cloud.points / np.float32(voxel_size)).astype(np.int64)
+    groups = _voxel_groups(cloud.points, voxel_size)
+    features = None
+    if cloud.features is not None:
+        sums = torch.zeros((len(groups[0]), cloud.features.shape[1]), dtype=torch.float32)
+        sums.index_add_(0, torch.from_numpy(groups[1]), torch.from_numpy(np.ascontiguousarray(cloud.features, np.float32)))
+        features = _divide_rows(sums, groups[2])
+    return _merge_voxels(cloud, groups, features)
+
+
+def _voxel_groups(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Voxels of (N, 3) points: first point index (V,), voxel of each point (N,) and counts (V,).
+
+    Voxels are in lexicographic order of their indices (ix, iy, iz); a voxel's first point
+    is its earliest in input order.
+    """
+    keys = np.floor(points / np.float32(voxel_size)).astype(np.int64)
     order = np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))  # stable: ties keep input order
     sorted_keys = keys[order]
     is_start = np.ones(len(order), dtype=bool)
     is_start[1:] = np.any(sorted_keys[1:] != sorted_keys[:-1], axis=1)
     inverse = np.empty(len(order), dtype=np.int64)
     inverse[order] = np.cumsum(is_start) - 1
-    first = order[is_start]
-    counts = np.bincount(inverse)
+    return order[is_start], inverse, np.bincount(inverse)
+
+
+def _divide_rows(sums: torch.Tensor, counts: np.ndarray) -> np.ndarray:
+    """(V, D) float32 means from per-voxel sums (torch's ``index_add_``, deterministic on CPU
+    and 5-10x faster than ``np.add.at`` for (N, D) rows) and (V,) counts."""
+    return (sums / torch.from_numpy(counts.astype(np.float32))[:, None]).numpy()
+
+
+def _merge_voxels(
+    cloud: SemanticCloud, groups: tuple[np.ndarray, np.ndarray, np.ndarray], features: np.ndarray | None
+) -> SemanticCloud:
+    """The voxel cloud of ``groups`` (see :func:`_voxel_groups`): mean positions and colors, the
+    first point's pixel and camera, and the given (V, D) features."""
+    first, inverse, counts = groups
 
     def mean3(values: np.ndarray) -> np.ndarray:
         return np.stack([np.bincount(inverse, weights=values[:, i]) for i in range(3)], axis=1) / counts[:, None]
 
-    features = None
-    if cloud.features is not None:
-        # torch's index_add_ (deterministic on CPU) is 5-10x faster than np.add.at or
-        # np.add.reduceat for (N, D) float32 rows.
-        sums = torch.zeros((len(first), cloud.features.shape[1]), dtype=torch.float32)
-        sums.index_add_(0, torch.from_numpy(inverse), torch.from_numpy(np.ascontiguousarray(cloud.features, np.float32)))
-        features = (sums / torch.from_numpy(counts.astype(np.float32))[:, None]).numpy()
     return SemanticCloud(
         points=mean3(cloud.points).astype(np.float32),
         colors=np.clip(np.floor(mean3(cloud.colors) + 0.5), 0, 255).astype(np.uint8),
@@ -253,6 +274,10 @@ def voxel_downsample(cloud: SemanticCloud, voxel_size: float) -> SemanticCloud:
         pixels=cloud.pixels[first],
         camera_index=cloud.camera_index[first],
     )
+
+
+FEATURE_BLOCK = 16384
+"""Pixels whose features :func:`lift_views` samples at once (16384 x 384 float32 = 25 MB)."""
 
 
 @dataclass(frozen=True)
@@ -273,16 +298,16 @@ class View:
 
 
 def lift_views(views: Sequence[View], workspace: Box | None, voxel_size: float | None) -> SemanticCloud:
-    """The scene cloud of several views: lift, fuse, crop, voxel-downsample, then features.
+    """The scene cloud of several views: lift, fuse, crop, voxel-downsample.
 
-    Geometry and colors come first (:func:`lift` without features, :func:`fuse`,
-    :func:`voxel_downsample` when ``voxel_size`` is given); each output point then takes
-    the feature bilinearly sampled at its source pixel (a voxel's first point's), so
-    features are those of one pixel (unit length up to the bilinear interpolation
-    between cells), not voxel averages, and only N_out samples are taken.
+    The same cloud as ``voxel_downsample(fuse([lift(..., features=...) for each view]))``:
+    each voxel's feature is the mean of the bilinear samples at all its pixels. The
+    samples are taken and summed per view in blocks of :data:`FEATURE_BLOCK` pixels, so
+    memory is O(voxels × D), never O(pixels × D) (a DINOv2 map has D = 384).
 
     Args:
-        views: at least one view; all with a feature map or all without.
+        views: at least one view, distinct ``camera_index``; all with a feature map or
+            all without.
         workspace: crop box, base frame, or None.
         voxel_size: voxel edge, metres, or None to keep every pixel.
 
@@ -291,19 +316,27 @@ def lift_views(views: Sequence[View], workspace: Box | None, voxel_size: float |
     """
     if not views:
         raise InputError("lift_views needs at least one view")
+    if len({v.camera_index for v in views}) != len(views):
+        raise InputError("every view needs its own camera_index")
     with_features = {v.features is not None for v in views}
     if len(with_features) != 1:
         raise InputError("either every view has a feature map or none has")
+    if voxel_size is None or with_features == {False}:
+        cloud = fuse([lift(v.rgb, v.depth, v.camera, features=v.features, mask=v.mask, workspace=workspace,
+                           camera_index=v.camera_index) for v in views])
+        return cloud if voxel_size is None else voxel_downsample(cloud, voxel_size)
+    if not voxel_size > 0:
+        raise InputError(f"voxel_size must be > 0 metres, got {voxel_size}")
     cloud = fuse([lift(v.rgb, v.depth, v.camera, mask=v.mask, workspace=workspace, camera_index=v.camera_index)
                   for v in views])
-    if voxel_size is not None:
-        cloud = voxel_downsample(cloud, voxel_size)
-    if with_features == {False}:
-        return cloud
-    features = np.zeros((len(cloud), views[0].features.shape[-1]), dtype=np.float32)
+    if len(cloud) == 0:
+        return empty_cloud(views[0].features.shape[-1])
+    groups = _voxel_groups(cloud.points, voxel_size)
+    sums = torch.zeros((len(groups[0]), views[0].features.shape[-1]), dtype=torch.float32)
     for v in views:
-        sel = np.flatnonzero(cloud.camera_index == v.camera_index)
-        if len(sel):
-            features[sel] = sample_feature_map(v.features, cloud.pixels[sel], (v.camera.width, v.camera.height))
-    return SemanticCloud(points=cloud.points, colors=cloud.colors, features=features, pixels=cloud.pixels,
-                         camera_index=cloud.camera_index)
+        mine = np.flatnonzero(cloud.camera_index == v.camera_index)
+        for start in range(0, len(mine), FEATURE_BLOCK):
+            block = mine[start : start + FEATURE_BLOCK]
+            samples = sample_feature_map(v.features, cloud.pixels[block], (v.camera.width, v.camera.height))
+            sums.index_add_(0, torch.from_numpy(groups[1][block]), torch.from_numpy(samples))
+    return _merge_voxels(cloud, groups, _divide_rows(sums, groups[2]))
