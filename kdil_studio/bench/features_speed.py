@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from kdil_studio.bench.host import StealMeter, describe_steal
 from kdil_studio.errors import NotFoundError
 from kdil_studio.features.dense import DenseConfig, DenseExtractor, DenseNet, fused_for_inference
 
@@ -60,7 +61,9 @@ def run(repeats: int = 10, threads: int | None = None) -> dict[str, Any]:
     if threads is not None:
         torch.set_num_threads(threads)
     try:
-        return _run(repeats)
+        with StealMeter() as steal:
+            result = _run(repeats)
+        return {**result, "steal_percent": steal.percent}
     finally:
         torch.set_num_threads(default_threads)
 
@@ -118,5 +121,6 @@ def format_table(result: dict[str, Any]) -> str:
         f"{'dinov2-vits14':<16}{'x'.join(map(str, vit['input'])):>10}{vit['ms_per_frame']:>10.1f}"
         f"{vit['params']:>11,}{vit['dim']:>5}{vit['stride']:>8}",
         f"kdil-dense goal <= {dense['goal_ms']:.0f} ms: {verdict}",
+        describe_steal(result.get("steal_percent")),
     ]
     return "\n".join(rows)

@@ -22,6 +22,7 @@ import numpy as np
 import open3d as o3d
 import torch
 
+from kdil_studio.bench.host import StealMeter, describe_steal
 from kdil_studio.data import synthetic
 from kdil_studio.matching.coarse import find_candidates
 from kdil_studio.matching.params import MatchParams
@@ -96,19 +97,21 @@ def run_case(n_points: int, k: int, dim: int, repeats: int, seed: int = 0) -> tu
 
 
 def run(quick: bool = False, repeats: int = 7, seed: int = 0) -> dict:
-    """The whole grid: ``{"cases": [...], "peer": [...], "peak_rss_mb", "threads"}``.
+    """The whole grid: ``{"cases": [...], "peer": [...], "peak_rss_mb", "threads", "steal_percent"}``.
 
     ``peak_rss_mb`` is the process's high-water mark over the whole grid, so it bounds the
     largest case (N = 200k, D = 384 in the full grid): one scene, its template and matching.
     """
     grid = QUICK_GRID if quick else FULL_GRID
     cases, peer = [], []
-    for n_points, k, dim in product(grid["n_points"], grid["k"], grid["dim"]):
-        rows, peer_row = run_case(n_points, k, dim, repeats, seed)
-        cases += rows
-        peer.append(peer_row)
+    with StealMeter() as steal:
+        for n_points, k, dim in product(grid["n_points"], grid["k"], grid["dim"]):
+            rows, peer_row = run_case(n_points, k, dim, repeats, seed)
+            cases += rows
+            peer.append(peer_row)
     peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return {"cases": cases, "peer": peer, "peak_rss_mb": peak_kb / 1024.0, "threads": torch.get_num_threads()}
+    return {"cases": cases, "peer": peer, "peak_rss_mb": peak_kb / 1024.0, "threads": torch.get_num_threads(),
+            "steal_percent": steal.percent}
 
 
 def format_table(result: dict) -> str:
@@ -127,5 +130,6 @@ def format_table(result: dict) -> str:
     for (n, k, d), rows in by_case.items():
         cells = " | ".join(cell(rows[m]) for m in (*METHODS, PEER))
         lines.append(f"| {n} | {k} | {d} | {cells} |")
-    lines.append(f"\npeak RSS {result['peak_rss_mb']:.0f} MB; torch threads {result['threads']}")
+    lines.append(f"\npeak RSS {result['peak_rss_mb']:.0f} MB; torch threads {result['threads']}; "
+                 + describe_steal(result.get("steal_percent")))
     return "\n".join(lines)
