@@ -48,6 +48,15 @@ def wait_for(cond, timeout: float = 30.0, what: str = "condition"):
     raise AssertionError(f"timed out waiting for {what}")
 
 
+def open_studio(p, url: str, height: int):
+    """Chromium (the module's flags) with one 1280 x ``height`` page on the studio, its canvas up."""
+    browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+    page = browser.new_page(viewport={"width": 1280, "height": height})
+    page.goto(url)
+    page.wait_for_selector("canvas", timeout=60_000)
+    return browser, page
+
+
 def to_canvas(camera, points: np.ndarray) -> np.ndarray:
     """(N, 2) CSS pixels of base-frame points in a viser client's view (OpenCV pinhole, vertical fov)."""
     import viser.transforms as vtf
@@ -68,10 +77,7 @@ def test_studio_in_a_real_browser(tmp_path, studio_data, extractor):  # noqa: F8
     st = app.studio
     try:
         with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-            page = browser.new_page(viewport={"width": 1280, "height": 800})
-            page.goto(app.url)
-            page.wait_for_selector("canvas", timeout=60_000)
+            browser, page = open_studio(p, app.url, 800)
             client = wait_for(lambda: next(iter(app.server.get_clients().values()), None), what="a client")
             wait_for(lambda: client.camera.image_width > 0, what="the browser camera")
             # A known view: the server sets the browser camera, the browser reports it back.
@@ -160,10 +166,7 @@ def test_training_from_the_train_tab(tmp_path, studio_data, extractor, monkeypat
     app = serve("demo", port=free_port(), root=tmp_path, block=False, extractor=extractor)
     try:
         with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-            page = browser.new_page(viewport={"width": 1280, "height": 900})
-            page.goto(app.url)
-            page.wait_for_selector("canvas", timeout=60_000)
+            browser, page = open_studio(p, app.url, 900)
             page.get_by_role("tab", name="Train").click()
             app.jobs.train.obs.value, app.jobs.train.steps.value = "oracle", 600
             app.jobs.train.tiny.value = True  # `kdil-studio train --tiny`: seconds, not minutes
