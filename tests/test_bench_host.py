@@ -1,7 +1,11 @@
-"""The steal-time meter the timing benchmarks report, and the matching-speed bench on a tiny case."""
+"""What timings depend on: numpy's BLAS kept to one thread, the steal-time meter the timing
+benchmarks report, and the matching-speed bench on a tiny case."""
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -10,6 +14,20 @@ from kdil_studio.bench import matching_speed
 from kdil_studio.bench.host import StealMeter, cpu_ticks, describe_steal
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def test_importing_the_package_puts_numpy_blas_on_one_thread_and_leaves_torch_alone():
+    probe = (
+        "import json, numpy, torch; torch.set_num_threads(2); import kdil_studio; "
+        "from threadpoolctl import threadpool_info; "
+        "print(json.dumps([[i['filepath'], i['num_threads']] for i in threadpool_info() if i['user_api'] == 'blas']"
+        " + [['torch', torch.get_num_threads()]]))"
+    )
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout
+    threads = dict(json.loads(out))
+    assert threads.pop("torch") == 2
+    numpy_blas = [n for path, n in threads.items() if "numpy" in path]
+    assert numpy_blas == [1]
 
 
 def _stat(path: Path, user: int, idle: int, steal: int) -> None:
