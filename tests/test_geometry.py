@@ -408,6 +408,7 @@ def test_voxel_downsample_averages() -> None:
         features=[[1, 0], [1, 0], [0, 1], [3, 3], [0, 1]],
         camera=0,
     )
+    assert not cloud.unit_features
     cloud = SemanticCloud(cloud.points, cloud.colors, cloud.features, cloud.pixels,
                           np.array([5, 6, 7, 8, 9], dtype=np.int16))
     down = voxel_downsample(cloud, 0.1)
@@ -415,7 +416,9 @@ def test_voxel_downsample_averages() -> None:
     assert len(down) == 3
     np.testing.assert_allclose(down.points, [[-0.01, 0.02, 0.03], [0.02, 0.03, 0.04], [0.16, 0.02, 0.03]], atol=1e-7)
     np.testing.assert_array_equal(down.colors, [[1, 2, 3], [11, 21, 30], [11, 0, 255]])  # 10.5 -> 11, 254.5 -> 255
-    np.testing.assert_allclose(down.features, [[3, 3], [0.5, 0.5], [0.5, 0.5]])  # not renormalised
+    half = np.sqrt(0.5)  # the means (3, 3), (0.5, 0.5), (0.5, 0.5) in unit length
+    np.testing.assert_allclose(down.features, [[half, half]] * 3, rtol=1e-6)
+    assert down.unit_features and down.select(np.array([0, 2])).unit_features
     assert down.features.dtype == np.float32 and down.points.dtype == np.float32 and down.colors.dtype == np.uint8
     np.testing.assert_array_equal(down.pixels, [[3, 103], [1, 101], [0, 100]])  # first point of each voxel
     np.testing.assert_array_equal(down.camera_index, [8, 6, 5])
@@ -457,9 +460,13 @@ def test_lift_views_averages_every_pixels_features_per_voxel(monkeypatch):
     np.testing.assert_array_equal(cloud.points, expected.points)
     np.testing.assert_array_equal(cloud.pixels, expected.pixels)
     np.testing.assert_allclose(cloud.features, expected.features, atol=1e-6)
-    np.testing.assert_array_equal(lift_views(views, None, None).features, per_pixel.features)
+    assert cloud.unit_features and expected.unit_features
+    np.testing.assert_allclose(np.linalg.norm(cloud.features, axis=1), 1.0, rtol=1e-6)
+    unvoxelised = lift_views(views, None, None)
+    np.testing.assert_array_equal(unvoxelised.features, per_pixel.features)
+    assert not unvoxelised.unit_features  # bilinear samples of unit cells are shorter
     geometry = lift_views([View(rgb, depth, cam, 0), View(rgb, depth, cam2, 3)], workspace=None, voxel_size=0.01)
-    assert geometry.features is None and np.array_equal(geometry.points, cloud.points)
+    assert geometry.features is None and np.array_equal(geometry.points, cloud.points) and not geometry.unit_features
     with pytest.raises(InputError, match="every view"):
         lift_views([View(rgb, depth, cam, 0, features=fmap), View(rgb, depth, cam, 1)], None, None)
     with pytest.raises(InputError, match="own camera_index"):

@@ -153,6 +153,21 @@ def test_result_to_dict_is_strict_json(results):
     assert None in coarse["feature_distance"] and coarse["transform"]["scale"] > 0
 
 
+def test_unit_feature_clouds_skip_the_norms_and_match_the_same(cases):
+    """A cloud flagged unit_features matches exactly like the same cloud with rows of other
+    lengths (cosine similarity ignores them), unflagged so the norms are computed."""
+    c = cases[0]
+    cloud = c.scene.cloud
+    assert cloud.unit_features and np.allclose(np.linalg.norm(cloud.features, axis=1), 1.0, atol=1e-6)
+    lengths = np.random.default_rng(0).uniform(0.2, 3.0, (len(cloud), 1)).astype(np.float32)
+    scaled = dataclasses.replace(cloud, features=cloud.features * lengths, unit_features=False)
+    for method in ("top1", "fine"):
+        a, b = match(c.template, cloud, method), match(c.template, scaled, method)
+        np.testing.assert_array_equal(a.point_index, b.point_index)
+        np.testing.assert_allclose(a.positions, b.positions, atol=1e-5)
+        np.testing.assert_allclose(a.feature_distance, b.feature_distance, atol=1e-5)
+
+
 def test_synthetic_scene_answer_is_in_the_cloud(cases):
     for c in cases:
         cloud = c.scene.cloud

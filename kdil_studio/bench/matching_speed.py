@@ -41,7 +41,8 @@ the scene at every N and the table the rest."""
 def _peer(template: KnowledgeTemplate, cloud, params: MatchParams, seed: int) -> tuple[np.ndarray, float]:
     """open3d's correspondence RANSAC on our candidates: (K, 3) predictions and ms."""
     start = time.perf_counter()
-    sim = cosine_similarity(torch.from_numpy(template.features), torch.from_numpy(cloud.features))
+    sim = cosine_similarity(torch.from_numpy(template.features), torch.from_numpy(cloud.features),
+                            cloud_unit=cloud.unit_features)
     candidates = find_candidates(rank(sim, params.candidate_pool), torch.from_numpy(cloud.points), params)
     index = candidates.index.numpy()
     keypoint, slot = np.nonzero(index >= 0)

@@ -19,6 +19,7 @@ with random weights (the cost does not depend on the weights).
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 import tempfile
 import time
@@ -52,7 +53,6 @@ def _extractor(weights: Path | None) -> tuple[Any, str]:
 def run(session: str = "demo", root: Path = Path("sessions"), repeats: int = 10, weights: Path | None = None,
         dataset: str | None = None) -> dict[str, Any]:
     """Median latencies (ms) of click, heatmap repaint (100k points) and frame switch."""
-    from kdil_studio.geometry.cloud import SemanticCloud
     from kdil_studio.studio.app import StudioServer
     from kdil_studio.studio.scene import FrameScene, pick
     from kdil_studio.studio.state import Studio, open_or_create
@@ -103,7 +103,7 @@ def run(session: str = "demo", root: Path = Path("sessions"), repeats: int = 10,
             idx = np.random.default_rng(0).choice(n, HEATMAP_POINTS, replace=n < HEATMAP_POINTS)
             big = scene.cloud.select(idx)
             jitter = np.random.default_rng(1).normal(0, 0.001, big.points.shape).astype(np.float32)
-            big = SemanticCloud(big.points + jitter, big.colors, big.features, big.pixels, big.camera_index)
+            big = dataclasses.replace(big, points=big.points + jitter)
             studio._scene = FrameScene(key=scene.key, cloud=big, labels=scene.labels[idx], roles=scene.roles,
                                        cameras=scene.cameras, camera_indices=scene.camera_indices,
                                        from_segmentation=scene.from_segmentation)

@@ -25,7 +25,7 @@ from typing import NamedTuple
 import numpy as np
 
 from kdil_studio.errors import InputError
-from kdil_studio.geometry.cloud import SemanticCloud
+from kdil_studio.geometry.cloud import SemanticCloud, unit_rows
 from kdil_studio.geometry.transforms import Sim3, random_rotation, rotation_about_z
 from kdil_studio.template.model import FeatureBackend, KnowledgeTemplate, Keypoint, Provenance
 from kdil_studio.template.sampling import farthest_point_sampling
@@ -155,10 +155,10 @@ def make_object(rng: np.random.Generator, n_points: int = 20_000, dim: int = 384
     )
     folded[handle] = np.abs(points[handle] - [0.0, 0.0, MUG_HEIGHT / 2])
 
-    part_dirs = _unit_rows(rng.standard_normal((len(PARTS), rank)))
+    part_dirs = unit_rows(rng.standard_normal((len(PARTS), rank)))
     freqs = rng.standard_normal((3, rank)) / LENGTH_SCALE
     phases = rng.uniform(0, 2 * np.pi, rank)
-    smooth = _unit_rows(np.cos(folded @ freqs + phases))
+    smooth = unit_rows(np.cos(folded @ freqs + phases))
     latent = PART_WEIGHT * part_dirs[part_ids] + SMOOTH_WEIGHT * smooth
     latent += OBJECT_FEATURE_NOISE / np.sqrt(rank) * rng.standard_normal(latent.shape)
     features = latent.astype(np.float32) @ _embedding(rng, rank, dim)
@@ -194,7 +194,9 @@ def make_scene(
       5 cm stain on it whose features copy one random mug point's feature.
 
     Every point gets N(0, ``noise_mm``) position noise per axis and fresh feature noise
-    of expected norm ``feature_noise`` (rank ``NOISE_RANK``, so 200k points take < 1 s).
+    of expected norm ``feature_noise`` (rank ``NOISE_RANK``, so 200k points take < 1 s);
+    the features are then scaled to unit length, as a voxelised lift makes them
+    (:attr:`SemanticCloud.unit_features`).
 
     Args:
         rng: source of all randomness.
@@ -225,7 +227,7 @@ def make_scene(
     obj_points = canonical * instance_stretch
 
     scale = float(rng.uniform(0.8, 1.25))
-    axis = np.array([*_unit_rows(rng.standard_normal((1, 2)))[0], 0.0])
+    axis = np.array([*unit_rows(rng.standard_normal((1, 2)))[0], 0.0])
     tilt = _axis_angle(axis, np.deg2rad(rng.uniform(0.0, max_tilt_deg)))
     rotation = (rotation_about_z(rng.uniform(0, 2 * np.pi)) @ tilt).astype(np.float32)
     placed = Sim3(scale, rotation, np.zeros(3, dtype=np.float32)).apply(obj_points)
@@ -233,7 +235,7 @@ def make_scene(
     transform = Sim3(scale, rotation, shift)
     placed += shift
 
-    view = np.array([*_unit_rows(rng.standard_normal((1, 2)))[0], 0.0])
+    view = np.array([*unit_rows(rng.standard_normal((1, 2)))[0], 0.0])
     depth = placed @ view
     visible = depth >= np.quantile(depth, occlusion) if occlusion > 0 else np.ones(n_obj, dtype=bool)
     centre = placed[:, :2].mean(0)
@@ -255,7 +257,7 @@ def make_scene(
 
     table = np.zeros((n_table, 3), dtype=np.float32)
     table[:, :2] = centre + rng.uniform(-0.4, 0.4, (n_table, 2))
-    stain_centre = centre + 0.2 * _unit_rows(rng.standard_normal((1, 2)))[0]
+    stain_centre = centre + 0.2 * unit_rows(rng.standard_normal((1, 2)))[0]
     stain = np.linalg.norm(table[:, :2] - stain_centre, axis=1) < 0.05
     source = np.concatenate(sources)
     n_src = len(source)
@@ -263,7 +265,7 @@ def make_scene(
     coeff *= np.float32(feature_noise / np.sqrt(NOISE_RANK))
     coeff[:, NOISE_RANK] = 0.0
     coeff[n_src:, NOISE_RANK] = np.where(stain, 0.0, 1.0)
-    table_feature = _unit_rows(rng.standard_normal((1, dim))).astype(np.float32)
+    table_feature = unit_rows(rng.standard_normal((1, dim))).astype(np.float32)
     features = coeff @ np.concatenate([_embedding(rng, NOISE_RANK, dim), table_feature])
     features[:n_src] += obj_features[source]
     features[n_src + np.flatnonzero(stain)] += obj_features[rng.integers(n_obj)]
@@ -275,9 +277,10 @@ def make_scene(
     cloud = SemanticCloud(
         points=points,
         colors=np.concatenate([PART_COLORS[obj_parts[source]], np.full((n_table, 3), 150, dtype=np.uint8)]),
-        features=features,
+        features=unit_rows(features, out=features),
         pixels=np.full((n_points, 2), -1, dtype=np.int32),
         camera_index=np.full(n_points, -1, dtype=np.int16),
+        unit_features=True,
     )
     return SyntheticScene(
         cloud=cloud, transform=transform, object_index=object_index, visible=visible, stretch=instance_stretch
@@ -310,11 +313,6 @@ def make_template(
         keypoints=keypoints,
         provenance=Provenance(session=None, episode=None, frame=None, created="2025-01-01T00:00:00+00:00"),
     )
-
-
-def _unit_rows(a: np.ndarray) -> np.ndarray:
-    """Rows of ``a`` scaled to unit L2 norm."""
-    return a / np.linalg.norm(a, axis=1, keepdims=True)
 
 
 def _latent_rank(dim: int) -> int:

@@ -14,18 +14,12 @@ import cv2
 import numpy as np
 
 from kdil_studio.errors import InputError
-from kdil_studio.geometry.cloud import SemanticCloud
+from kdil_studio.geometry.cloud import SemanticCloud, unit_rows
 
 CHUNK = 16384
 """Rows per block of the distance computation (bounds temporaries to CHUNK x D floats)."""
 COLORMAPS = {"turbo": cv2.COLORMAP_TURBO, "viridis": cv2.COLORMAP_VIRIDIS}
 """Colormap name -> OpenCV's 256-entry LUT id."""
-
-
-def _unit_rows(x: np.ndarray) -> np.ndarray:
-    """(N, D) float32 rows scaled to unit length; zero rows stay zero."""
-    norm = np.sqrt(np.einsum("nd,nd->n", x, x))[:, None]
-    return np.divide(x, norm, out=np.zeros_like(x), where=norm > 0)
 
 
 def similarity(feature: np.ndarray, cloud_or_features: SemanticCloud | np.ndarray) -> np.ndarray:
@@ -46,10 +40,10 @@ def similarity(feature: np.ndarray, cloud_or_features: SemanticCloud | np.ndarra
         raise InputError(f"need feature (D,) and features (N, D) of one D, got {f.shape} and {g.shape}")
     if not np.all(np.isfinite(f)) or not np.any(f):
         raise InputError("the query feature must be finite and nonzero")
-    f_unit = _unit_rows(f[None])[0]
+    f_unit = unit_rows(f[None])[0]
     out = np.empty(len(g), dtype=np.float32)
     for start in range(0, len(g), CHUNK):
-        diff = _unit_rows(g[start : start + CHUNK]) - f_unit
+        diff = unit_rows(g[start : start + CHUNK]) - f_unit
         out[start : start + CHUNK] = np.sqrt(np.einsum("nd,nd->n", diff, diff))
     return np.clip(1 - out / 2, 0, 1, out=out)
 

@@ -44,6 +44,9 @@ class SemanticCloud:
     """(N, 2) int32 source pixel (u = column, v = row); -1 where a point has no pixel."""
     camera_index: np.ndarray
     """(N,) int16 index of the source camera; -1 where a point has no camera."""
+    unit_features: bool = False
+    """Every feature row has unit L2 norm or is all zero, as :func:`voxel_downsample` and
+    :func:`lift_views` make them; matching then skips a pass over the (N, D) features."""
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
@@ -56,7 +59,21 @@ class SemanticCloud:
             features=None if self.features is None else self.features[index],
             pixels=self.pixels[index],
             camera_index=self.camera_index[index],
+            unit_features=self.unit_features,
         )
+
+
+def unit_rows(x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """(N, D) float rows scaled to unit L2 norm, dtype kept; zero rows stay zero.
+
+    ``out`` may be ``x`` itself (in place, no (N, D) temporary)."""
+    x = np.asarray(x)
+    norm = np.sqrt(np.einsum("nd,nd->n", x, x))[:, None]
+    if out is None:
+        out = np.zeros_like(x)
+    elif out is not x:
+        out[:] = 0
+    return np.divide(x, norm, out=out, where=norm > 0)
 
 
 def empty_cloud(dim: int | None) -> SemanticCloud:
@@ -201,6 +218,7 @@ def fuse(clouds: Sequence[SemanticCloud]) -> SemanticCloud:
         features=None if dims == {None} else np.concatenate([c.features for c in clouds]),
         pixels=np.concatenate([c.pixels for c in clouds]),
         camera_index=np.concatenate([c.camera_index for c in clouds]),
+        unit_features=all(c.unit_features for c in clouds),
     )
 
 
@@ -213,8 +231,10 @@ def voxel_downsample(cloud: SemanticCloud, voxel_size: float) -> SemanticCloud:
     """One point per occupied voxel of a grid aligned with the base-frame origin.
 
     Each output point has the mean position, the mean color (rounded half up to uint8)
-    and the mean feature of its voxel; the mean feature is NOT renormalised (unit
-    features average to a shorter vector). Pixel and camera index are those of the
+    and the direction of the mean feature of its voxel, scaled to unit length (zero
+    stays zero), so the cloud has :attr:`~SemanticCloud.unit_features`; cosine
+    similarity, the only way features are compared, is that of the mean feature.
+    Pixel and camera index are those of the
     voxel's first input point. Output order is the lexicographic order of the voxel
     indices (ix, iy, iz), so it is deterministic.
 
@@ -231,7 +251,7 @@ def voxel_downsample(cloud: SemanticCloud, voxel_size: float) -> SemanticCloud:
     if cloud.features is not None:
         sums = torch.zeros((len(groups[0]), cloud.features.shape[1]), dtype=torch.float32)
         sums.index_add_(0, torch.from_numpy(groups[1]), torch.from_numpy(np.ascontiguousarray(cloud.features, np.float32)))
-        features = _divide_rows(sums, groups[2])
+        features = unit_rows(sums.numpy())
     return _merge_voxels(cloud, groups, features)
 
 
@@ -251,17 +271,11 @@ def _voxel_groups(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np
     return order[is_start], inverse, np.bincount(inverse)
 
 
-def _divide_rows(sums: torch.Tensor, counts: np.ndarray) -> np.ndarray:
-    """(V, D) float32 means from per-voxel sums (torch's ``index_add_``, deterministic on CPU
-    and 5-10x faster than ``np.add.at`` for (N, D) rows) and (V,) counts."""
-    return (sums / torch.from_numpy(counts.astype(np.float32))[:, None]).numpy()
-
-
 def _merge_voxels(
     cloud: SemanticCloud, groups: tuple[np.ndarray, np.ndarray, np.ndarray], features: np.ndarray | None
 ) -> SemanticCloud:
     """The voxel cloud of ``groups`` (see :func:`_voxel_groups`): mean positions and colors, the
-    first point's pixel and camera, and the given (V, D) features."""
+    first point's pixel and camera, and the given (V, D) unit features (or None)."""
     first, inverse, counts = groups
 
     def mean3(values: np.ndarray) -> np.ndarray:
@@ -273,6 +287,7 @@ def _merge_voxels(
         features=features,
         pixels=cloud.pixels[first],
         camera_index=cloud.camera_index[first],
+        unit_features=features is not None,
     )
 
 
@@ -301,8 +316,9 @@ def lift_views(views: Sequence[View], workspace: Box | None, voxel_size: float |
     """The scene cloud of several views: lift, fuse, crop, voxel-downsample.
 
     The same cloud as ``voxel_downsample(fuse([lift(..., features=...) for each view]))``:
-    each voxel's feature is the mean of the bilinear samples at all its pixels. The
-    samples are taken and summed per view in blocks of :data:`FEATURE_BLOCK` pixels, so
+    each voxel's feature is the unit direction of the mean of the bilinear samples at
+    all its pixels (torch's ``index_add_`` sums them: deterministic on CPU and 5-10x
+    faster than ``np.add.at`` for (N, D) rows). The samples are taken and summed per view in blocks of :data:`FEATURE_BLOCK` pixels, so
     memory is O(voxels × D), never O(pixels × D) (a DINOv2 map has D = 384).
 
     Args:
@@ -312,7 +328,7 @@ def lift_views(views: Sequence[View], workspace: Box | None, voxel_size: float |
         voxel_size: voxel edge, metres, or None to keep every pixel.
 
     Returns:
-        The cloud, features (N, D) float32 or None.
+        The cloud, features (N, D) float32 or None; unit features when voxelised.
     """
     if not views:
         raise InputError("lift_views needs at least one view")
@@ -339,4 +355,4 @@ def lift_views(views: Sequence[View], workspace: Box | None, voxel_size: float |
             block = mine[start : start + FEATURE_BLOCK]
             samples = sample_feature_map(v.features, cloud.pixels[block], (v.camera.width, v.camera.height))
             sums.index_add_(0, torch.from_numpy(groups[1][block]), torch.from_numpy(samples))
-    return _merge_voxels(cloud, groups, _divide_rows(sums, groups[2]))
+    return _merge_voxels(cloud, groups, unit_rows(sums.numpy()))

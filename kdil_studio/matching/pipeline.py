@@ -98,6 +98,7 @@ class MatchResult:
         }
 
 
+@torch.inference_mode()  # no autograd bookkeeping: RANSAC's hundreds of small ops run ~10 % faster
 def match(
     template: KnowledgeTemplate,
     cloud: SemanticCloud,
@@ -159,6 +160,7 @@ def match(
     sim = cosine_similarity(
         torch.from_numpy(np.ascontiguousarray(template.features, dtype=np.float32)),
         torch.from_numpy(np.ascontiguousarray(cloud.features, dtype=np.float32)),
+        cloud_unit=cloud.unit_features,
     )
     lap("normalise")
     ranking = rank(sim, 1 if method == "top1" else params.candidate_pool)

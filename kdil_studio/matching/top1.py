@@ -14,24 +14,31 @@ _EPS = 1e-12
 """Norm floor: an all-zero feature has similarity 0 to everything (distance √2)."""
 
 
-def cosine_similarity(template_features: torch.Tensor, cloud_features: torch.Tensor) -> torch.Tensor:
+def cosine_similarity(
+    template_features: torch.Tensor, cloud_features: torch.Tensor, cloud_unit: bool = False
+) -> torch.Tensor:
     """Cosine similarity of every keypoint to every cloud point.
 
-    Two passes over the (N, D) cloud features, the least raw features allow: one for
-    their (N,) norms, one (N, D) @ (D, K) product, the layout BLAS runs about twice as
-    fast as (K, D) @ (D, N) at this shape. No normalised (N, D) copy is made; the
-    (N, K) product is scaled and written transposed into the (K, N) result.
+    At most two passes over the (N, D) cloud features: one for their (N,) norms (skipped
+    when ``cloud_unit``), one (N, D) @ (D, K) product written transposed into the (K, N)
+    result. No normalised (N, D) copy is made. At N = 50k, D = 384 on 2 cores the norms
+    take ~5.6 ms and the product ~10 ms.
 
     Args:
         template_features: (K, D) float32 keypoint features (any norm).
-        cloud_features: (N, D) float32 cloud features (any norm), same device.
+        cloud_features: (N, D) float32 cloud features, same device: any norm, or unit
+            rows (or zero rows) when ``cloud_unit``.
+        cloud_unit: the cloud rows are already unit length
+            (:attr:`~kdil_studio.geometry.cloud.SemanticCloud.unit_features`).
 
     Returns:
         (K, N) float32 contiguous cosine similarity, in [-1, 1].
     """
     t = template_features / torch.linalg.vector_norm(template_features, dim=1, keepdim=True).clamp_min(_EPS)
-    inverse_norm = 1.0 / torch.linalg.vector_norm(cloud_features, dim=1).clamp_min(_EPS)
     out = torch.empty((t.shape[0], cloud_features.shape[0]), dtype=t.dtype, device=t.device)
+    if cloud_unit:
+        return torch.mm(cloud_features, t.T, out=out.T).T
+    inverse_norm = 1.0 / torch.linalg.vector_norm(cloud_features, dim=1).clamp_min(_EPS)
     return torch.mul(torch.mm(cloud_features, t.T).T, inverse_norm, out=out)
 
 
