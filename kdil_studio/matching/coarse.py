@@ -21,6 +21,8 @@ Fit = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 """B similarity transforms: scale (B,), rotation (B, 3, 3), translation (B, 3)."""
 _SETTLED = 1e-4
 """Metres: refits stop once no keypoint prediction moves more than this (and pairs hold)."""
+_OUT_OF_REACH = 1e9
+"""Pairing cost added for a candidate farther than ε (a feature distance is at most 2)."""
 
 
 @dataclass(frozen=True)
@@ -77,10 +79,12 @@ def find_candidates(
     k, pool = top_sim.shape
     n_slots = min(params.max_candidates, pool)
     top_distance = feature_distance(top_sim)
-    alive = (top_distance <= params.feature_threshold).to(torch.uint8)
+    alive = (top_distance <= params.feature_threshold).float()
     pos = points[top_index]
     local = pos - pos[:, :1]
-    near = (torch.cdist(local, local) <= params.nms_radius).view(k * pool, pool)
+    # 1.0 where two pool points are farther apart than the NMS radius: an in-place compare
+    # into the float distances, 2x faster than a new bool tensor at (K, 256, 256)
+    far = torch.cdist(local, local).gt_(params.nms_radius).view(k * pool, pool)
     rows = torch.arange(k, device=points.device)
     row_start = rows * pool
     firsts, kept = [], []
@@ -88,7 +92,7 @@ def find_candidates(
         has, first = alive.max(dim=1)
         firsts.append(first)
         kept.append(has)
-        alive.masked_fill_(near.index_select(0, row_start + first), 0)
+        alive.mul_(far.index_select(0, row_start + first))
     slots = torch.stack(firsts, dim=1)
     used = torch.stack(kept, dim=1).bool()
     return Candidates(
@@ -134,9 +138,10 @@ def ransac(
     reach = _Reach.of(candidates)
     predicted = _apply(*hypotheses, template_positions)
     inliers, gap, slot = _pair(predicted, reach, candidates, eps, params.beta)
-    top = torch.topk(_support(gap, inliers, eps), min(params.refine_top, gap.shape[0])).indices
+    weights = _weights(gap, inliers, eps)
+    top = torch.topk(weights.sum(dim=1), min(params.refine_top, gap.shape[0])).indices
     fit, inliers, slot, support = _refit(
-        tuple(x[top] for x in hypotheses), predicted[top], inliers[top], gap[top], slot[top], template_positions,
+        tuple(x[top] for x in hypotheses), predicted[top], inliers[top], weights[top], slot[top], template_positions,
         candidates, reach, params,
     )
     best = int(torch.argmax(support))
@@ -211,7 +216,7 @@ def _refit(
     fit: Fit,
     predicted: torch.Tensor,
     inliers: torch.Tensor,
-    gap: torch.Tensor,
+    weights: torch.Tensor,
     slot: torch.Tensor,
     template_positions: torch.Tensor,
     candidates: Candidates,
@@ -229,7 +234,8 @@ def _refit(
     Args:
         fit: B starting transforms.
         predicted: (B, K, 3) the template transformed by them, metres.
-        inliers, gap, slot: (B, K) their pairs, as from :func:`_pair`.
+        inliers, slot: (B, K) their pairs, as from :func:`_pair`.
+        weights: (B, K) the pairs' :func:`_weights`.
         template_positions, candidates, params: as in :func:`ransac`.
         reach: the candidates' :class:`_Reach`.
 
@@ -239,16 +245,16 @@ def _refit(
     """
     eps = params.inlier_threshold
     low, high = params.scale_bounds
-    src = template_positions.expand(gap.shape[0], -1, -1)
+    src = template_positions.expand(weights.shape[0], -1, -1)
     rows = torch.arange(template_positions.shape[0], device=template_positions.device)
-    support = _support(gap, inliers, eps)
+    support = weights.sum(dim=1)
     active = torch.ones_like(support, dtype=torch.bool)
     for _ in range(params.max_refits):
-        weights = torch.where(inliers, _tukey(gap, eps), 0.0)
         refit = umeyama_batched(src, candidates.positions[rows, slot], weights, with_scale=True)
         new_predicted = _apply(*refit, template_positions)
         new_inliers, new_gap, new_slot = _pair(new_predicted, reach, candidates, eps, params.beta)
-        new_support = _support(new_gap, new_inliers, eps)
+        new_weights = _weights(new_gap, new_inliers, eps)
+        new_support = new_weights.sum(dim=1)
         scale = refit[0]
         better = active & torch.isfinite(scale) & (scale >= low) & (scale <= high) & (new_support >= support)
         moved = torch.linalg.vector_norm(new_predicted - predicted, dim=2)
@@ -257,7 +263,7 @@ def _refit(
         fit = tuple(torch.where(better.view(-1, *[1] * (a.dim() - 1)), a, b) for a, b in zip(refit, fit))
         predicted = torch.where(better[:, None, None], new_predicted, predicted)
         inliers = torch.where(better[:, None], new_inliers, inliers)
-        gap = torch.where(better[:, None], new_gap, gap)
+        weights = torch.where(better[:, None], new_weights, weights)
         slot = torch.where(better[:, None], new_slot, slot)
         support = torch.where(better, new_support, support)
         active = better & ~settled
@@ -266,14 +272,10 @@ def _refit(
     return fit, inliers, slot, support
 
 
-def _tukey(gap: torch.Tensor, eps: float) -> torch.Tensor:
-    """Tukey's biweight ``(1 - (gap/ε)²)²`` of pair gaps (metres), 0 beyond ε."""
-    return (1.0 - (gap / eps) ** 2).clamp_min(0.0) ** 2
-
-
-def _support(gap: torch.Tensor, inliers: torch.Tensor, eps: float) -> torch.Tensor:
-    """(B,) soft inlier counts: the summed biweight of the (B, K) inlier gaps."""
-    return torch.where(inliers, _tukey(gap, eps), 0.0).sum(dim=1)
+def _weights(gap: torch.Tensor, inliers: torch.Tensor, eps: float) -> torch.Tensor:
+    """(B, K) Tukey's biweight ``(1 - (gap/ε)²)²`` of the inlier pairs' gaps (metres), 0 for
+    outliers; summed over K it is a transform's soft inlier count."""
+    return torch.where(inliers, (1.0 - (gap / eps) ** 2).clamp_min(0.0) ** 2, 0.0)
 
 
 def _apply(scale: torch.Tensor, rotation: torch.Tensor, translation: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -312,8 +314,8 @@ def _pair(
 
     The pair is the candidate within ``eps`` of the transformed keypoint of least
     ``feature distance + beta * gap`` (the fine-matching cost), so a refit is pulled
-    towards the best features rather than towards the current estimate; without one in
-    reach, the nearest candidate.
+    towards the best features rather than towards the current estimate. A keypoint with
+    no candidate in reach is not paired: callers read gap and slot only for inliers.
 
     Args:
         predicted: (B, K, 3) template positions transformed by each of B transforms, metres.
@@ -323,18 +325,19 @@ def _pair(
         beta: weight of the gap, per metre.
 
     Returns:
-        inlier (B, K) bool, gap (B, K) distance to the paired candidate (metres; inf when
-        the keypoint has no candidate) and slot (B, K) int64 its slot.
+        inlier (B, K) bool, gap (B, K) distance to the paired candidate (metres) and slot
+        (B, K) int64 its slot; gap and slot are meaningless where inlier is False.
     """
     # |p - c|² = |p|² + |c|² - 2 p·c about each keypoint's first candidate: a (B, K, M)
     # product instead of a (B, K, M, 3) difference; centred, the coordinates are object
     # sized, so float32 cancellation stays below 0.1 mm
     p = predicted - reach.centre
     squared = (p * p).sum(dim=2)[..., None] + reach.squared
-    squared -= 2.0 * torch.einsum("bkd,kmd->bkm", p, reach.local)
+    squared -= 2.0 * torch.bmm(p.transpose(0, 1), reach.local.transpose(1, 2)).transpose(0, 1)
     gap = squared.clamp_min_(0.0).sqrt_()
-    cost = torch.where(gap <= eps, candidates.distance[None] + beta * gap, torch.inf)
-    best_cost, best_slot = cost.min(dim=2)
-    inlier = torch.isfinite(best_cost)
-    slot = torch.where(inlier, best_slot, gap.argmin(dim=2))
-    return inlier, gap.gather(2, slot[..., None])[..., 0], slot
+    # out of reach adds _OUT_OF_REACH to the cost, so in-reach costs (<= 2 + beta * eps) win;
+    # a float-valued compare and adds are 2x faster here than torch.where on a bool mask
+    cost = torch.add(candidates.distance[None], gap, alpha=beta)
+    cost.add_(torch.gt(gap, eps, out=torch.empty_like(gap)), alpha=_OUT_OF_REACH)
+    best_cost, slot = cost.min(dim=2)
+    return best_cost < _OUT_OF_REACH, gap.gather(2, slot[..., None])[..., 0], slot

@@ -57,8 +57,8 @@ def refine(predictions: torch.Tensor, points: torch.Tensor, sim: torch.Tensor, p
             index=np.full(k, -1, dtype=np.int64),
             feature_distance=np.full(k, np.nan, dtype=np.float32),
         )
-    local = points[nearby]
-    distance = feature_distance(sim[:, nearby])
+    local = points.index_select(0, nearby)
+    distance = feature_distance(sim.index_select(1, nearby))
     centre = predictions.mean(dim=0)
     gap = torch.cdist(predictions - centre, local - centre)
     near = (gap <= reach) & (distance <= params.feature_threshold)
