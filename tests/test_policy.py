@@ -54,6 +54,9 @@ def test_normalizer_round_trip_and_state_dict():
     assert np.allclose(y[:, [0, 1, 2, 3, 5]].min(0).values.numpy(), -1, atol=1e-5)
     assert np.allclose(y[:, [0, 1, 2, 3, 5]].max(0).values.numpy(), 1, atol=1e-5)
     assert float(y[:, 4].abs().max()) < 1e-6  # constant dim maps to 0, no blow-up
+    off = torch.from_numpy(x[:2].copy())
+    off[:, 4] += 1e-3  # a constant seen 1 mm off at execution stays 1e-3 off (DP), not 20
+    assert torch.allclose(norm.normalize(off)[:, 4], torch.full((2,), 1e-3), atol=1e-6)
     back = norm.unnormalize(y).numpy()
     assert np.abs(back - x).max() < 1e-5 * max(1.0, np.abs(x).max())
     other = Normalizer(6)

@@ -2,9 +2,12 @@
 
 Follows the "limits" mode of Diffusion Policy's ``LinearNormalizer`` (Chi et al.): each
 dimension is mapped affinely so that the training minimum goes to -1 and the maximum to
-+1. A dimension whose range is below ``range_floor`` (constant, e.g. a gripper that never
-moves) uses the floor as its range, centred on its value, so it maps to ~0 and never
-blows up.
++1. A dimension whose range is below ``range_floor`` (constant in the data, e.g. a 6D
+rotation component the demonstrations never change) is only shifted, centred on its
+value, with scale 1, as DP does. Scaling it by 2 / range_floor instead turned the 0.001
+that closed-loop physics adds to such a rotation component into an input of 20, far
+outside anything trained on: a tool policy that failed every rollout, in its own
+demonstration worlds too, succeeded in 2 of 3 of those with that one input unscaled.
 """
 
 from __future__ import annotations
@@ -37,8 +40,9 @@ class Normalizer(nn.Module):
     def fit(self, data: np.ndarray | torch.Tensor, range_floor: float = 1e-4) -> Normalizer:
         """Fit from samples ``data`` (..., D); returns self.
 
-        ``range_floor``: a dimension with ``max - min < range_floor`` uses ``range_floor``
-        as its range (centred on its mean of min/max), so constants map to 0.
+        ``range_floor``: a dimension with ``max - min < range_floor`` keeps scale 1 and is
+        centred on the mean of its min and max, so it maps to ~0 and a deviation passes
+        through unamplified.
         """
         x = torch.as_tensor(np.asarray(data, dtype=np.float32)).reshape(-1, self.dim)
         if x.shape[0] == 0:
@@ -46,8 +50,8 @@ class Normalizer(nn.Module):
         if not torch.isfinite(x).all():
             raise InputError("normalizer data contains NaN or inf")
         lo, hi = x.min(0).values, x.max(0).values
-        rng = torch.clamp(hi - lo, min=range_floor)
-        self.scale.copy_(2.0 / rng)
+        spread = hi - lo
+        self.scale.copy_(torch.where(spread < range_floor, 1.0, 2.0 / spread.clamp_min(range_floor)))
         self.offset.copy_((hi + lo) / 2.0)
         self.fitted.fill_(True)
         return self
