@@ -57,6 +57,9 @@ def test_normalizer_round_trip_and_state_dict():
     off = torch.from_numpy(x[:2].copy())
     off[:, 4] += 1e-3  # a constant seen 1 mm off at execution stays 1e-3 off (DP), not 20
     assert torch.allclose(norm.normalize(off)[:, 4], torch.full((2,), 1e-3), atol=1e-6)
+    pinned = Normalizer(6).fit(x, pin_constants=True)  # an output: any prediction stays at the constant
+    assert torch.allclose(pinned.unnormalize(torch.ones(1, 6))[0, 4], torch.tensor(0.25), atol=1e-4)
+    assert torch.equal(pinned.normalize(torch.from_numpy(x))[:, [0, 1, 2, 3, 5]], y[:, [0, 1, 2, 3, 5]])
     back = norm.unnormalize(y).numpy()
     assert np.abs(back - x).max() < 1e-5 * max(1.0, np.abs(x).max())
     other = Normalizer(6)

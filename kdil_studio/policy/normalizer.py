@@ -3,11 +3,15 @@
 Follows the "limits" mode of Diffusion Policy's ``LinearNormalizer`` (Chi et al.): each
 dimension is mapped affinely so that the training minimum goes to -1 and the maximum to
 +1. A dimension whose range is below ``range_floor`` (constant in the data, e.g. a 6D
-rotation component the demonstrations never change) is only shifted, centred on its
-value, with scale 1, as DP does. Scaling it by 2 / range_floor instead turned the 0.001
-that closed-loop physics adds to such a rotation component into an input of 20, far
-outside anything trained on: a tool policy that failed every rollout, in its own
-demonstration worlds too, succeeded in 2 of 3 of those with that one input unscaled.
+rotation component the demonstrations never change) is handled by its role:
+
+- an input (observation) is only shifted, centred on its value, with scale 1, as DP
+  does. Scaling it by 2 / range_floor instead turned the 0.001 that closed-loop physics
+  adds to such a rotation component into an input of 20, far outside anything trained
+  on: a tool policy that failed every rollout, in its own demonstration worlds too,
+  succeeded in 2 of 3 of those with that one input unscaled;
+- an output (action) is pinned: scaled by 2 / range_floor, so whatever the network
+  predicts there unnormalises to within range_floor / 2 of the demonstrated value.
 """
 
 from __future__ import annotations
@@ -37,12 +41,14 @@ class Normalizer(nn.Module):
         return int(self.scale.shape[0])
 
     @torch.no_grad()
-    def fit(self, data: np.ndarray | torch.Tensor, range_floor: float = 1e-4) -> Normalizer:
+    def fit(self, data: np.ndarray | torch.Tensor, range_floor: float = 1e-4, pin_constants: bool = False
+            ) -> Normalizer:
         """Fit from samples ``data`` (..., D); returns self.
 
-        ``range_floor``: a dimension with ``max - min < range_floor`` keeps scale 1 and is
-        centred on the mean of its min and max, so it maps to ~0 and a deviation passes
-        through unamplified.
+        A dimension with ``max - min < range_floor`` is centred on the mean of its min
+        and max and keeps scale 1 (inputs: it maps to ~0 and a deviation passes through
+        unamplified), or with ``pin_constants`` gets scale 2 / range_floor (outputs: see
+        the module docstring).
         """
         x = torch.as_tensor(np.asarray(data, dtype=np.float32)).reshape(-1, self.dim)
         if x.shape[0] == 0:
@@ -51,7 +57,8 @@ class Normalizer(nn.Module):
             raise InputError("normalizer data contains NaN or inf")
         lo, hi = x.min(0).values, x.max(0).values
         spread = hi - lo
-        self.scale.copy_(torch.where(spread < range_floor, 1.0, 2.0 / spread.clamp_min(range_floor)))
+        scale = 2.0 / spread.clamp_min(range_floor)
+        self.scale.copy_(scale if pin_constants else torch.where(spread < range_floor, 1.0, scale))
         self.offset.copy_((hi + lo) / 2.0)
         self.fitted.fill_(True)
         return self

@@ -122,7 +122,7 @@ def fit_normalizers(policy: KeypointDiffusionPolicy, sampler: WindowSampler, con
     obs = policy.obs_vector(torch.from_numpy(np.concatenate(kps)), torch.from_numpy(np.concatenate(sts)),
                             torch.from_numpy(np.concatenate(prs)))
     policy.obs_normalizer.fit(obs)
-    policy.action_normalizer.fit(np.concatenate(acs).reshape(-1, acs[0].shape[-1]))
+    policy.action_normalizer.fit(np.concatenate(acs).reshape(-1, acs[0].shape[-1]), pin_constants=True)
 
 
 def _truncate_metrics(path: Path, step: int) -> None:
