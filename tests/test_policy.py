@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 import torch
 
-from kdil_studio.errors import InputError
+from kdil_studio.errors import FormatError, InputError
 from kdil_studio.geometry.transforms import random_rotation, rotation_from_6d, rotation_to_6d
 from kdil_studio.policy.augment import augment_batch, sample_rigid, transform_points, transform_poses
 from kdil_studio.policy.config import PolicyConfig, tiny_config
 from kdil_studio.policy.dataset import WindowSampler, from_arrays, oracle_episode
 from kdil_studio.policy.diffusion import KeypointDiffusionPolicy, load_policy
 from kdil_studio.policy.normalizer import Normalizer
-from kdil_studio.policy.train import read_checkpoint, train
+from kdil_studio.policy.train import CHECKPOINT_FORMAT, read_checkpoint, train
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -234,3 +234,9 @@ def test_tiny_train_and_rollout_in_the_simulator(tmp_path):
     assert result["steps"] <= int(np.ceil(1.5 * info["mean_length"]))
     assert result["actions"].shape == (result["steps"], 10)
     assert np.all(np.isfinite(result["actions"]))
+
+
+def test_checkpoints_of_the_old_normalizer_are_refused(tmp_path):
+    torch.save({"format": CHECKPOINT_FORMAT, "version": 1}, tmp_path / "old.pt")
+    with pytest.raises(FormatError, match="retrain"):
+        read_checkpoint(tmp_path / "old.pt")

@@ -42,7 +42,9 @@ from kdil_studio.policy.dataset import PolicyEpisode, WindowSampler
 from kdil_studio.policy.diffusion import KeypointDiffusionPolicy
 
 CHECKPOINT_FORMAT = "kdil-policy-checkpoint"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
+"""2: observation normalizers leave constant dimensions unscaled (version 1 scaled them by
+2e4, which broke closed-loop rollouts; such runs must be retrained)."""
 NORMALIZER_AUG_SAMPLES = 4096
 """Augmented windows added to the data the normalizers are fit on, so that augmented
 keypoints and actions stay inside [-1, 1] (``clip_sample`` clips there at inference)."""
@@ -72,7 +74,8 @@ def read_checkpoint(path: str | Path) -> dict:
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise FormatError(f"{path} is not a kdil-studio policy checkpoint")
     if ckpt.get("version") != CHECKPOINT_VERSION:
-        raise FormatError(f"{path}: checkpoint version {ckpt.get('version')} is not {CHECKPOINT_VERSION}")
+        hint = "; version 1 normalised observations wrongly: retrain the run" if ckpt.get("version") == 1 else ""
+        raise FormatError(f"{path}: checkpoint version {ckpt.get('version')} is not {CHECKPOINT_VERSION}{hint}")
     return ckpt
 
 
