@@ -234,9 +234,8 @@ def voxel_downsample(cloud: SemanticCloud, voxel_size: float) -> SemanticCloud:
     and the direction of the mean feature of its voxel, scaled to unit length (zero
     stays zero), so the cloud has :attr:`~SemanticCloud.unit_features`; cosine
     similarity, the only way features are compared, is that of the mean feature.
-    Pixel and camera index are those of the
-    voxel's first input point. Output order is the lexicographic order of the voxel
-    indices (ix, iy, iz), so it is deterministic.
+    Pixel and camera index are those of the voxel's first input point. Output order is
+    the lexicographic order of the voxel indices (ix, iy, iz), so it is deterministic.
 
     Args:
         cloud: the input cloud.
@@ -318,8 +317,9 @@ def lift_views(views: Sequence[View], workspace: Box | None, voxel_size: float |
     The same cloud as ``voxel_downsample(fuse([lift(..., features=...) for each view]))``:
     each voxel's feature is the unit direction of the mean of the bilinear samples at
     all its pixels (torch's ``index_add_`` sums them: deterministic on CPU and 5-10x
-    faster than ``np.add.at`` for (N, D) rows). The samples are taken and summed per view in blocks of :data:`FEATURE_BLOCK` pixels, so
-    memory is O(voxels × D), never O(pixels × D) (a DINOv2 map has D = 384).
+    faster than ``np.add.at`` for (N, D) rows). The samples are taken and summed per
+    view in blocks of :data:`FEATURE_BLOCK` pixels, so memory is O(voxels × D), never
+    O(pixels × D) (a DINOv2 map has D = 384).
 
     Args:
         views: at least one view, distinct ``camera_index``; all with a feature map or
