@@ -277,7 +277,7 @@ def make_scene(
     cloud = SemanticCloud(
         points=points,
         colors=np.concatenate([PART_COLORS[obj_parts[source]], np.full((n_table, 3), 150, dtype=np.uint8)]),
-        features=unit_rows(features, out=features),
+        features=unit_rows(features, in_place=True),
         pixels=np.full((n_points, 2), -1, dtype=np.int32),
         camera_index=np.full(n_points, -1, dtype=np.int16),
         unit_features=True,

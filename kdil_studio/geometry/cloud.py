@@ -63,17 +63,13 @@ class SemanticCloud:
         )
 
 
-def unit_rows(x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+def unit_rows(x: np.ndarray, in_place: bool = False) -> np.ndarray:
     """(N, D) float rows scaled to unit L2 norm, dtype kept; zero rows stay zero.
 
-    ``out`` may be ``x`` itself (in place, no (N, D) temporary)."""
+    ``in_place`` overwrites ``x`` (no (N, D) temporary)."""
     x = np.asarray(x)
     norm = np.sqrt(np.einsum("nd,nd->n", x, x))[:, None]
-    if out is None:
-        out = np.zeros_like(x)
-    elif out is not x:
-        out[:] = 0
-    return np.divide(x, norm, out=out, where=norm > 0)
+    return np.divide(x, norm, out=x if in_place else np.zeros_like(x), where=norm > 0)
 
 
 def empty_cloud(dim: int | None) -> SemanticCloud:
