@@ -72,6 +72,8 @@ def train_cmd(
 
     from kdil_studio.policy.commands import train_session
     from kdil_studio.policy.config import tiny_config
+    from kdil_studio.policy.fitcheck import describe_fit, latest_fit
+    from kdil_studio.studio.jobs import read_metrics
 
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                TextColumn("{task.fields[loss]}"), TimeRemainingColumn())
@@ -89,6 +91,9 @@ def train_cmd(
                                 root=root, progress=on_progress, run=run, max_demos=demos,
                                 config=tiny_config() if tiny else None)
     typer.echo(f"run: {run_dir}")
+    fit = latest_fit(read_metrics(run_dir / "metrics.jsonl"))
+    if fit is not None:
+        typer.echo(describe_fit(fit))
 
 
 @app.command("rollout")

@@ -58,6 +58,12 @@ def test_train_resume_and_rollout(session_root):
     part = train_session("tiny", "drawer", obs="oracle", steps=20, seed=3, root=session_root, config=cfg,
                          run="cut", resume=True)
     assert _losses(part) == pytest.approx(full, rel=0, abs=0)
+    # the checkpoints' first-chunk errors (steps 10 and 20) agree too: measuring them draws
+    # from no training generator
+    fits = [[{k: v for k, v in r.items() if k != "elapsed_s"} for r in map(json.loads, ln)]
+            for ln in ((d / "metrics.jsonl").read_text().splitlines() for d in (run, part))]
+    assert [r["step"] for r in fits[0] if "t0_pos_mm" in r] == [10, 20]
+    assert fits[0] == fits[1]
 
     res = rollout_run(run, episodes=1, instances="seen", seed=7, time_limit=16)
     (row,) = res["episodes"]

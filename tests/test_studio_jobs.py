@@ -62,6 +62,8 @@ def test_train_job_finishes_then_rollouts_record_every_episode(tmp_path, studio_
     assert progress.step.tolist() == [10, 20, 30]  # tiny_config logs every 10 steps
     assert np.all(np.isfinite(progress.loss)) and progress.loss.min() > 0
     assert progress.seconds_per_step is not None and progress.seconds_per_step > 0
+    assert progress.first_chunk is not None and progress.first_chunk["t0_pos_mm"] > 0  # the final checkpoint's
+    assert "first chunk on the demos:" in jobs.log_tail(done)  # the train command's last line
     assert json.loads((folder / "jobs" / f"{job.id}.json").read_text())["status"] == "finished"
     with pytest.raises(InputError, match="already holds a checkpoint"):
         jobs.start_train("mug", "oracle", steps=30, seed=0)

@@ -83,7 +83,7 @@ class KeypointDiffusionPolicy(nn.Module):
         """DDIM sampling: keypoints (B, K, 3), state (B, 10), progress (B,) -> actions (B, H, 10) raw."""
         cond = self.encode_obs(keypoints, state, progress)
         B, H = cond.shape[0], self.config.horizon
-        x = torch.randn((B, H, STATE_DIM), generator=generator, dtype=cond.dtype)
+        x = torch.randn((B, H, STATE_DIM), generator=generator, dtype=cond.dtype, device=cond.device)
         sched = self.infer_scheduler
         for k in sched.timesteps:
             eps = self.net(x, k.expand(B), cond)

@@ -4,7 +4,10 @@
 
 - ``run_dir/config.json``: the :class:`PolicyConfig` (with ``n_keypoints`` set from data)
   plus the run's ``steps`` and ``seed``;
-- ``run_dir/metrics.jsonl``: one line ``{"step", "loss", "lr"}`` every ``log_every`` steps;
+- ``run_dir/metrics.jsonl``: one line ``{"step", "loss", "lr", "elapsed_s"}`` every
+  ``log_every`` steps; at checkpoint steps it also holds the first-chunk error on the
+  demonstrations (:func:`kdil_studio.policy.fitcheck.first_chunk_error`, of the EMA
+  weights when EMA is on): ``t0_pos_mm``, ``t0_rot_deg``, ``t0_rot_deg_max``;
 - ``run_dir/checkpoints/latest.pt``: every ``checkpoint_every`` steps and at the end,
   written atomically (``torch.save`` to bytes + :func:`kdil_studio.io.atomic_write_bytes`).
   It holds the model (with both normalizers), the EMA weights, optimizer, LR scheduler,
@@ -40,6 +43,7 @@ from kdil_studio.policy.augment import augment_batch
 from kdil_studio.policy.config import PolicyConfig
 from kdil_studio.policy.dataset import PolicyEpisode, WindowSampler
 from kdil_studio.policy.diffusion import KeypointDiffusionPolicy
+from kdil_studio.policy.fitcheck import first_chunk_error
 
 CHECKPOINT_FORMAT = "kdil-policy-checkpoint"
 CHECKPOINT_VERSION = 2
@@ -248,11 +252,14 @@ def train(episodes: list[PolicyEpisode], config: PolicyConfig, steps: int, seed:
         step += 1
         value = float(loss.detach())
         result.losses.append(value)
-        if step % config.log_every == 0 or step == end:
+        checkpoint_due = step % config.checkpoint_every == 0 or step == end
+        if checkpoint_due or step % config.log_every == 0:
+            row = {"step": step, "loss": value, "lr": lr, "elapsed_s": round(time.perf_counter() - t0, 3)}
+            if checkpoint_due:
+                row.update(first_chunk_error(ema.model if ema is not None else policy, episodes))
             with metrics_path.open("a") as f:
-                f.write(json.dumps({"step": step, "loss": value, "lr": lr,
-                                    "elapsed_s": round(time.perf_counter() - t0, 3)}) + "\n")
-        if step % config.checkpoint_every == 0 or step == end:
+                f.write(json.dumps(row) + "\n")
+        if checkpoint_due:
             result.checkpoint = save()
         result.step = step
         if progress is not None:

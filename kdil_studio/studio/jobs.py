@@ -37,6 +37,7 @@ import numpy as np
 
 from kdil_studio.errors import FormatError, InputError, KdilError, NotFoundError
 from kdil_studio.io import atomic_write_json, read_json
+from kdil_studio.policy.fitcheck import latest_fit
 
 CLI: tuple[str, ...] = (sys.executable, "-m", "kdil_studio.cli")
 """The ``kdil-studio`` command line of this environment (the default :attr:`JobManager.cli`)."""
@@ -95,6 +96,9 @@ class TrainProgress:
     """(M,) float64 loss at those steps."""
     seconds_per_step: float | None
     """Wall time per step between the last two log lines; None before there are two."""
+    first_chunk: dict[str, float] | None = None
+    """The last checkpoint's first-chunk error on the demonstrations (``t0_pos_mm``,
+    ``t0_rot_deg``, ``t0_rot_deg_max``; :mod:`kdil_studio.policy.fitcheck`); None before one."""
 
     @property
     def done(self) -> int:
@@ -205,7 +209,8 @@ class JobManager:
         if len(rows) >= 2 and "elapsed_s" in rows[-1] and "elapsed_s" in rows[-2]:
             dt, ds = rows[-1]["elapsed_s"] - rows[-2]["elapsed_s"], rows[-1]["step"] - rows[-2]["step"]
             rate = dt / ds if dt > 0 and ds > 0 else None  # not across a resume, where elapsed restarts
-        return TrainProgress(steps=int(job.params["steps"]), step=step, loss=loss, seconds_per_step=rate)
+        return TrainProgress(steps=int(job.params["steps"]), step=step, loss=loss, seconds_per_step=rate,
+                             first_chunk=latest_fit(rows))
 
     def rollout_progress(self, job: Job) -> RolloutProgress:
         """The episodes the rollout ``job`` has written (none while its result file is missing or older)."""

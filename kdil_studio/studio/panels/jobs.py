@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from kdil_studio.errors import InputError
+from kdil_studio.policy.fitcheck import describe_fit
 from kdil_studio.studio.jobs import Job, JobManager
 
 NONE = "-"
@@ -159,6 +160,8 @@ class TrainPanel(_JobPanel):
         self._plot(p.step, p.loss)
         where = f"`runs/{job.run}` ({job.params['task']}, {job.params['obs']})"
         at = f"step {p.done} / {p.steps}" + (f", loss {p.loss[-1]:.4f}" if len(p.loss) else "")
+        if p.first_chunk is not None:
+            at += f", {describe_fit(p.first_chunk)}"
         if job.status == "running":
             if not len(p.step):
                 self.status.content = f"**running** {where}: loading the demonstrations and matching first frames"
