@@ -284,6 +284,25 @@ def test_mug_lifted_by_its_body_is_not_a_handle_grasp():
     assert not env.task.grasp_ok
 
 
+@pytest.mark.parametrize("task", ["mug", "tool"])
+def test_top_down_grasp_yaw_follows_the_object_continuously(task):
+    """The grasp frame's x axis is the object's x axis (handle / tool direction) at every
+    object yaw, including yaws more than 90 degrees from the gripper's home yaw, where the
+    nearer of the two symmetric grasps would flip by a half turn."""
+    yaws = []
+    for seed in range(8):
+        env = SimEnv(task, list_instances(task)["seen"][0], seed=seed)
+        x_obj = env.body_pose(task)[:3, 0].copy()
+        x_obj[2] = 0
+        x_obj /= np.linalg.norm(x_obj)
+        actions = itertools.islice(EXPERTS[task](env), 30)  # the approach above the grasp (22 steps) is done
+        x_grip = rotation_from_6d(np.asarray(list(actions)[-1][3:9], float))[:, 0]
+        assert x_grip @ x_obj > 0.999, (task, seed)
+        yaws.append(np.degrees(np.arctan2(x_obj[1], x_obj[0])))
+        env.close()
+    assert max(abs(y) for y in yaws) > 90  # the seeds include a yaw beyond a quarter turn from home
+
+
 def test_experts_cover_every_task():
     assert set(EXPERTS) == {"mug", "tool", "drawer"}
     assert rotation_to_6d(np.eye(3)).shape == (6,)

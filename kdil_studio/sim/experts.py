@@ -37,6 +37,20 @@ def _frame(z_axis, y_axis) -> np.ndarray:
     return np.stack([np.cross(y, z), y, z], axis=1)
 
 
+def _grasp_yaw_frame(direction: np.ndarray) -> np.ndarray:
+    """Top-down grasp frame (z down) whose x axis is the horizontal unit ``direction``.
+
+    The gripper is symmetric under a half turn, so the frame with x = -direction grasps
+    the same; the experts still always take x = +direction rather than the nearer of the
+    two. The target orientation is then a continuous function of the object's yaw (the
+    nearer-of-two choice jumps by 180 degrees where the object's yaw is 90 degrees from
+    the gripper's), and a policy has to read it from the keypoints: a mug policy trained
+    on demonstrations with the jump turned its gripper to nearly arbitrary yaws even on
+    its own demonstrations (first-chunk rotation error 27 degrees median, 87 worst).
+    """
+    return _frame([0, 0, -1], np.cross([0, 0, -1], direction))
+
+
 def _closest_of(rot_candidates: list[np.ndarray], ref: np.ndarray) -> np.ndarray:
     return max(rot_candidates, key=lambda R: np.trace(ref.T @ R))
 
@@ -78,9 +92,8 @@ def mug_expert(env: SimEnv) -> Iterator[np.ndarray]:
     d = mug[:3, 0].copy()
     d[2] = 0
     d /= np.linalg.norm(d)
-    # z down; fingers close along the handle's normal (mug y): x_g = +-d
-    cands = [_frame([0, 0, -1], np.cross([0, 0, -1], s * d)) for s in (1, -1)]
-    rot = _closest_of(cands, cmd.rot)
+    # z down; fingers close along the handle's normal (mug y); x_g = d (see _grasp_yaw_frame)
+    rot = _grasp_yaw_frame(d)
     grasp = kp["mug/handle_outer"].copy()
     grasp[2] -= PAD_CENTRE_BEHIND_TCP  # pad centre at the handle's outer strut
     grasp[2] = max(grasp[2], 0.012)
@@ -116,8 +129,7 @@ def tool_expert(env: SimEnv) -> Iterator[np.ndarray]:
     u = tool[:3, 0].copy()
     u[2] = 0
     u /= np.linalg.norm(u)
-    cands = [_frame([0, 0, -1], np.cross([0, 0, -1], s * u)) for s in (1, -1)]
-    rot = _closest_of(cands, cmd.rot)
+    rot = _grasp_yaw_frame(u)
     centre = tool[:3, 3] + tool[:3, :3] @ np.array([-0.006, 0.0, 0.0])
     grasp = np.array([centre[0], centre[1], 0.009])
     yield from cmd.move(grasp + [0, 0, 0.12], rot, MAX_WIDTH, n=22)
