@@ -48,7 +48,10 @@ class TrainConfig:
     """Everything that determines the trained weights (saved in the checkpoint)."""
 
     seed: int = 0
-    steps: int = 2800
+    steps: int = 8000
+    """On 2 threads of this 2-core CPU: 0.29-0.38 s a step, 45 min with the data (the
+    shipped weights: 186 s rendering, 2349 s training). 2800 steps on 1 thread gave
+    validation mug / tool / drawer 9.6 / 11.6 / 23.1 cm mean, 8000 give 5.4 / 7.0 / 24.6."""
     scenes_per_category: int = 200
     views_per_scene: int = 3
     store_crop: int = 256
@@ -66,7 +69,8 @@ class TrainConfig:
     same_instance_prob: float = 0.15
     val_scenes: int = 12
     val_views: int = 2
-    threads: int = 1
+    threads: int = 2
+    """torch threads; the result is deterministic for a given thread count."""
     dim: int = 32
 
 
