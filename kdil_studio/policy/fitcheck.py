@@ -6,7 +6,8 @@ can lean on the robot state (the gripper already points the right way from t ~ 2
 in the mug demonstrations), and they dominate the training loss; a policy can reach a
 low loss while it still ignores the keypoints. The error of the t = 0 chunk on the
 training demonstrations, without augmentation, measures exactly that reading of the
-keypoints; a policy that misses here cannot succeed open loop.
+keypoints. It does not predict success on its own: later re-plans, with the state,
+correct part of a first-chunk error (see the README's "Reading a run").
 """
 
 from __future__ import annotations
