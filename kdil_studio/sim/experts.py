@@ -41,12 +41,13 @@ def _grasp_yaw_frame(direction: np.ndarray) -> np.ndarray:
     """Top-down grasp frame (z down) whose x axis is the horizontal unit ``direction``.
 
     The gripper is symmetric under a half turn, so the frame with x = -direction grasps
-    the same; the experts still always take x = +direction rather than the nearer of the
-    two. The target orientation is then a continuous function of the object's yaw (the
-    nearer-of-two choice jumps by 180 degrees where the object's yaw is 90 degrees from
-    the gripper's), and a policy has to read it from the keypoints: a mug policy trained
-    on demonstrations with the jump turned its gripper to nearly arbitrary yaws even on
-    its own demonstrations (first-chunk rotation error 27 degrees median, 87 worst).
+    the same; the experts nevertheless always take x = +direction rather than the nearer
+    of the two. The target orientation is then a continuous function of the object's yaw
+    (the nearer-of-two choice jumps by 180 degrees where the object's yaw is 90 degrees
+    from the gripper's), which a policy can read from the keypoints. Trained on
+    demonstrations with the jump, a mug policy came down 26-89 degrees off the handle
+    and succeeded 4/20 (fine keypoints, 12000 steps); on demonstrations with this frame
+    and the same training, 18/20.
     """
     return _frame([0, 0, -1], np.cross([0, 0, -1], direction))
 
