@@ -45,9 +45,9 @@ def _grasp_yaw_frame(direction: np.ndarray) -> np.ndarray:
     of the two. The target orientation is then a continuous function of the object's yaw
     (the nearer-of-two choice jumps by 180 degrees where the object's yaw is 90 degrees
     from the gripper's), which a policy can read from the keypoints. Trained on
-    demonstrations with the jump, a mug policy came down 26-89 degrees off the handle
-    and succeeded 4/20 (fine keypoints, 12000 steps); on demonstrations with this frame
-    and the same training, 18/20.
+    demonstrations with the jump, mug policies came down 26-89 degrees off the handle
+    (oracle keypoints, 6/20) and succeeded 4/20 (fine keypoints, 12000 steps); on
+    demonstrations with this frame and the same training, 18/20.
     """
     return _frame([0, 0, -1], np.cross([0, 0, -1], direction))
 
