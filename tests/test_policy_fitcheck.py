@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from kdil_studio.geometry.transforms import random_rotation, rotation_to_6d
 from kdil_studio.policy.config import tiny_config
-from kdil_studio.policy.dataset import from_arrays
+from kdil_studio.policy.dataset import WindowSampler, from_arrays
 from kdil_studio.policy.fitcheck import FIT_KEYS, first_chunk_error, latest_fit, rotation_angle_deg
 from kdil_studio.policy.train import train
 
@@ -60,14 +60,15 @@ def test_first_chunk_error_measures_a_known_offset_and_turn():
     rng = np.random.default_rng(0)
     episodes = [_episode(rng, T=t) for t in (25, 12, 30)]  # one shorter than the horizon (padded)
     fake = _OffsetPolicy(episodes, horizon=16, offset=np.array([0.003, -0.004, 0.0]), yaw_deg=30.0)
-    fit = first_chunk_error(fake, episodes)
+    windows = WindowSampler(episodes, horizon=16)
+    fit = first_chunk_error(fake, windows)
     assert set(fit) == set(FIT_KEYS)
     assert fit["t0_pos_mm"] == pytest.approx(5.0, abs=1e-3)
     assert fit["t0_rot_deg"] == pytest.approx(30.0, abs=1e-3)
     assert fit["t0_rot_deg_max"] == pytest.approx(30.0, abs=1e-3)
-    exact = first_chunk_error(_OffsetPolicy(episodes, 16, np.zeros(3), 0.0), episodes)
+    exact = first_chunk_error(_OffsetPolicy(episodes, 16, np.zeros(3), 0.0), windows)
     assert exact["t0_pos_mm"] < 1e-3 and exact["t0_rot_deg"] < 0.05
-    assert first_chunk_error(fake, episodes, max_episodes=1)["t0_rot_deg"] == pytest.approx(30.0, abs=1e-3)
+    assert first_chunk_error(fake, windows, max_episodes=1)["t0_rot_deg"] == pytest.approx(30.0, abs=1e-3)
 
 
 def test_training_logs_the_first_chunk_error_at_checkpoints(tmp_path):

@@ -95,6 +95,10 @@ class WindowSampler:
         """Mean episode length in steps: the "total steps" of progress at execution [paper]."""
         return float(np.mean([e.length for e in self.episodes]))
 
+    def episode_starts(self) -> np.ndarray:
+        """(E,) int64 index of each episode's t = 0 window, in episode order."""
+        return np.flatnonzero(self._t == 0)
+
     def window(self, index: int) -> dict[str, np.ndarray]:
         """Sample ``index`` in [0, len): keypoints (K, 3), state (10,), progress (), actions (H, 10)."""
         b = self.gather(np.array([index]))

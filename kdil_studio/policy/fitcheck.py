@@ -12,12 +12,16 @@ correct part of a first-chunk error (see the README's "Reading a run").
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import torch
 
 from kdil_studio.geometry.transforms import rotation_from_6d
-from kdil_studio.policy.dataset import PolicyEpisode
-from kdil_studio.policy.diffusion import KeypointDiffusionPolicy
+
+if TYPE_CHECKING:  # pragma: no cover  (the log readers below need no diffusers import)
+    from kdil_studio.policy.dataset import WindowSampler
+    from kdil_studio.policy.diffusion import KeypointDiffusionPolicy
 
 FIT_KEYS = ("t0_pos_mm", "t0_rot_deg", "t0_rot_deg_max")
 """The keys :func:`first_chunk_error` returns (and ``metrics.jsonl`` holds at checkpoints)."""
@@ -30,13 +34,14 @@ def rotation_angle_deg(a6: np.ndarray, b6: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
-def first_chunk_error(policy: KeypointDiffusionPolicy, episodes: list[PolicyEpisode], max_episodes: int = 16,
+def first_chunk_error(policy: KeypointDiffusionPolicy, sampler: WindowSampler, max_episodes: int = 16,
                       seed: int = 0) -> dict[str, float]:
     """Error of the policy's t = 0 chunk against the demonstrations' actions 0..H-1.
 
     Args:
         policy: the policy (its device is used; the call does not touch any training RNG).
-        episodes: demonstrations; the first ``max_episodes`` are used.
+        sampler: the demonstrations' windows (horizon = the policy's); the t = 0 windows
+            of the first ``max_episodes`` episodes are used, actions padded as in training.
         seed: seeds the denoising noise.
 
     Returns:
@@ -44,14 +49,12 @@ def first_chunk_error(policy: KeypointDiffusionPolicy, episodes: list[PolicyEpis
         steps of the position error (mm) and of the rotation angle error (degrees), and
         ``"t0_rot_deg_max"``, the largest per-episode mean rotation error.
     """
-    eps = episodes[:max_episodes]
-    H = policy.config.horizon
+    first = sampler.gather(sampler.episode_starts()[:max_episodes])
     device = next(policy.parameters()).device
-    kp = torch.from_numpy(np.stack([e.keypoints for e in eps])).to(device)
-    state = torch.from_numpy(np.stack([e.states[0] for e in eps])).to(device)
+    kp, state, progress = (torch.from_numpy(first[k]).to(device) for k in ("keypoints", "state", "progress"))
     gen = torch.Generator(device=device).manual_seed(int(seed))
-    pred = policy.predict_action_batch(kp, state, torch.zeros(len(eps), device=device), generator=gen).cpu().numpy()
-    target = np.stack([e.actions[np.minimum(np.arange(H), e.length - 1)] for e in eps])
+    pred = policy.predict_action_batch(kp, state, progress, generator=gen).cpu().numpy()
+    target = first["actions"]
     pos = np.linalg.norm(pred[..., :3] - target[..., :3], axis=-1).mean(axis=1) * 1000.0
     rot = rotation_angle_deg(pred[..., 3:9], target[..., 3:9]).mean(axis=1)
     return dict(zip(FIT_KEYS, (float(np.median(pos)), float(np.median(rot)), float(rot.max()))))

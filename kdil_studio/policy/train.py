@@ -256,7 +256,7 @@ def train(episodes: list[PolicyEpisode], config: PolicyConfig, steps: int, seed:
         if checkpoint_due or step % config.log_every == 0:
             row = {"step": step, "loss": value, "lr": lr, "elapsed_s": round(time.perf_counter() - t0, 3)}
             if checkpoint_due:
-                row.update(first_chunk_error(ema.model if ema is not None else policy, episodes))
+                row.update(first_chunk_error(ema.model if ema is not None else policy, sampler))
             with metrics_path.open("a") as f:
                 f.write(json.dumps(row) + "\n")
         if checkpoint_due:
