@@ -303,6 +303,20 @@ def test_top_down_grasp_yaw_follows_the_object_continuously(task):
     assert max(abs(y) for y in yaws) > 90  # the seeds include a yaw beyond a quarter turn from home
 
 
+@pytest.mark.parametrize("task", ["mug", "tool", "drawer"])
+def test_expert_never_returns_to_an_earlier_gripper_pose(task):
+    """Open loop, a policy sees the first frame's keypoints and the live robot state: two
+    demo states with the same TCP position and gripper width far apart in time differ only
+    in progress. The drawer expert used to release the handle 1 cm from its pre-grasp pose."""
+    ep = run_expert_episode(task, list_instances(task)["seen"][0], seed=3, render=False)
+    s = ep.frames["state"]
+    dist = np.linalg.norm(s[:, None, :3] - s[None, :, :3], axis=-1)
+    same_width = np.abs(s[:, None, 9] - s[None, :, 9]) < 0.01
+    t = np.arange(len(s))
+    far_in_time = np.abs(t[:, None] - t[None, :]) > 15
+    assert dist[same_width & far_in_time].min() > 0.04, task
+
+
 def test_experts_cover_every_task():
     assert set(EXPERTS) == {"mug", "tool", "drawer"}
     assert rotation_to_6d(np.eye(3)).shape == (6,)

@@ -171,7 +171,15 @@ def tool_expert(env: SimEnv) -> Iterator[np.ndarray]:
 
 
 def drawer_expert(env: SimEnv) -> Iterator[np.ndarray]:
-    """Approach the handle horizontally, pinch it vertically, pull 10 cm, release."""
+    """Approach the handle horizontally, pinch it vertically, pull 11 cm and hold it.
+
+    The demonstration ends holding the handle: it does not release and back off. Released
+    11 cm out, the open gripper stood 1 cm from its pre-grasp pose, 50 steps later. The
+    keypoints are the first frame's, so only the progress feature told the two apart.
+    Policies trained on those demonstrations stopped at the pre-grasp pose in 6 of 20
+    seen rollouts and backed off without grasping, as after a release. This happened with
+    oracle keypoints too. The task succeeds at 3 cm, during the pull.
+    """
     cmd = _Cmd(env)
     cab = env.body_pose("drawer")
     p = env.instance.params
@@ -189,9 +197,6 @@ def drawer_expert(env: SimEnv) -> Iterator[np.ndarray]:
     yield from cmd.move(width=0.0, n=7)
     yield from cmd.hold(3)
     yield from cmd.move(grasp + 0.11 * n, n=20)
-    yield from cmd.hold(2)
-    yield from cmd.move(width=MAX_WIDTH, n=6)
-    yield from cmd.move(cmd.pos + 0.06 * n + [0, 0, 0.06], n=10)
     yield from cmd.hold(4)
 
 
