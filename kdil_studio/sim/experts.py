@@ -178,7 +178,9 @@ def drawer_expert(env: SimEnv) -> Iterator[np.ndarray]:
     keypoints are the first frame's, so only the progress feature told the two apart.
     Policies trained on those demonstrations stopped at the pre-grasp pose in 6 of 20
     seen rollouts and backed off without grasping, as after a release. This happened with
-    oracle keypoints too. The task succeeds at 3 cm, during the pull.
+    oracle keypoints too. Trained the same way on demonstrations that end holding, fine
+    and top-1 policies succeeded 20/20 seen and 10/10 unseen. The task succeeds at 3 cm,
+    during the pull.
     """
     cmd = _Cmd(env)
     cab = env.body_pose("drawer")
