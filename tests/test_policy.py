@@ -199,6 +199,28 @@ def test_predict_action_is_seeded_and_checks_shapes():
         PolicyConfig(obs_source="magic")
 
 
+def test_sampler_batches_the_modulations_of_all_steps_exactly():
+    """predict_action_batch computes the FiLM modulations of all denoising steps in one
+    batch; its chunks equal the plain loop over net(x, k, cond) for each observation."""
+    cfg = tiny_config(down_dims=(16, 32), step_embed_dim=16, n_keypoints=4)
+    torch.manual_seed(0)
+    policy = KeypointDiffusionPolicy(cfg).eval()
+    rng = np.random.default_rng(1)
+    kp = torch.from_numpy(rng.normal(size=(3, 4, 3)).astype(np.float32))
+    state = torch.from_numpy(rng.normal(size=(3, 10)).astype(np.float32))
+    progress = torch.tensor([0.0, 0.4, 0.9])
+    got = policy.predict_action_batch(kp, state, progress, generator=torch.Generator().manual_seed(3))
+    sched = policy.infer_scheduler
+    with torch.no_grad():
+        cond = policy.encode_obs(kp, state, progress)
+        x = torch.randn((3, cfg.horizon, 10), generator=torch.Generator().manual_seed(3))
+        for k in sched.timesteps:
+            x = sched.step(policy.net(x, k.expand(3), cond), k, x).prev_sample
+        want = policy.action_normalizer.unnormalize(x)
+    assert (want[0] - want[1]).abs().max() > 1e-2  # the three observations give different chunks
+    assert torch.allclose(got, want, atol=1e-5)
+
+
 # ---------------------------------------------------------------------- end to end
 def test_tiny_train_and_rollout_in_the_simulator(tmp_path):
     from kdil_studio.policy.rollout import oracle_keypoints, rollout

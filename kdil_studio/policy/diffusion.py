@@ -77,20 +77,27 @@ class KeypointDiffusionPolicy(nn.Module):
         return F.mse_loss(self.net(xk, k, cond), noise)
 
     # ------------------------------------------------------------------ inference
-    @torch.no_grad()
+    @torch.inference_mode()
     def predict_action_batch(self, keypoints: torch.Tensor, state: torch.Tensor, progress: torch.Tensor,
                              generator: torch.Generator | None = None) -> torch.Tensor:
-        """DDIM sampling: keypoints (B, K, 3), state (B, 10), progress (B,) -> actions (B, H, 10) raw."""
+        """DDIM sampling: keypoints (B, K, 3), state (B, 10), progress (B,) -> actions (B, H, 10) raw.
+
+        The FiLM modulations of all denoising steps are computed in one batch before the
+        loop (they do not depend on the sample); the loop runs only the convolutions.
+        """
         cond = self.encode_obs(keypoints, state, progress)
         B, H = cond.shape[0], self.config.horizon
         x = torch.randn((B, H, STATE_DIM), generator=generator, dtype=cond.dtype, device=cond.device)
         sched = self.infer_scheduler
-        for k in sched.timesteps:
-            eps = self.net(x, k.expand(B), cond)
+        steps = sched.timesteps.to(cond.device)
+        mods = self.net.modulations(steps.repeat_interleave(B), cond.repeat(len(steps), 1))
+        for i, k in enumerate(sched.timesteps):
+            rows = slice(i * B, (i + 1) * B)
+            eps = self.net.denoise(x, [(scale[rows], bias[rows]) for scale, bias in mods])
             x = sched.step(eps, k, x).prev_sample
         return self.action_normalizer.unnormalize(x)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def predict_action(self, keypoints: np.ndarray, state: np.ndarray, progress: float, seed: int = 0) -> np.ndarray:
         """One action chunk (horizon, 10) float32 from keypoints (K, 3), state (10,), progress.
 

@@ -49,7 +49,9 @@ class ConvNormMish(nn.Sequential):
 class FiLMResidualBlock(nn.Module):
     """Two conv blocks; the conditioning vector scales and shifts the first one's output.
 
-    ``x`` (B, C_in, T), ``cond`` (B, cond_dim) -> (B, C_out, T).
+    :meth:`modulation` maps the conditioning (N, cond_dim) to the FiLM scale and bias;
+    :meth:`forward` applies them: ``x`` (B, C_in, T), scale and bias (B, C_out, 1) ->
+    (B, C_out, T).
     """
 
     def __init__(self, c_in: int, c_out: int, cond_dim: int, kernel_size: int, n_groups: int) -> None:
@@ -60,12 +62,14 @@ class FiLMResidualBlock(nn.Module):
         self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
         self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        h = self.conv1(x)
+    def modulation(self, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """FiLM (scale, bias), each (N, C_out, 1), of conditioning vectors (N, cond_dim)."""
         scale, bias = self.film(cond).unsqueeze(-1).chunk(2, dim=1)
-        h = scale * h + bias
-        h = self.conv2(h)
-        return h + self.skip(x)
+        return scale, bias
+
+    def forward(self, x: torch.Tensor, scale: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+        h = scale * self.conv1(x) + bias
+        return self.conv2(h) + self.skip(x)
 
 
 class ConditionalUnet1D(nn.Module):
@@ -124,16 +128,35 @@ class ConditionalUnet1D(nn.Module):
         if not torch.is_tensor(timestep):
             timestep = torch.tensor([timestep], device=sample.device)
         timestep = timestep.reshape(-1).to(sample.device).expand(B)
+        return self.denoise(sample, self.modulations(timestep, global_cond))
+
+    def modulations(self, timestep: torch.Tensor, global_cond: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """FiLM (scale, bias) of every residual block, in :meth:`denoise` order, each (N, C, 1),
+        for steps ``timestep`` (N,) paired with observations ``global_cond`` (N, G).
+
+        A sampler can compute those of all its denoising steps in one batch: the
+        modulation depends on the step and the observation only, not on the sample.
+        """
         cond = torch.cat([self.step_encoder(timestep), global_cond], dim=-1)
+        return [block.modulation(cond) for block in self._blocks()]
+
+    def denoise(self, sample: torch.Tensor, mods: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+        """The noise prediction (B, T, A) of ``sample`` (B, T, A) under :meth:`modulations` (B rows each)."""
+        mod = iter(mods)
         x = sample.transpose(1, 2)
         skips = []
         for b1, b2, down in self.down:
-            x = b2(b1(x, cond), cond)
+            x = b2(b1(x, *next(mod)), *next(mod))
             skips.append(x)
             x = down(x)
         for b in self.mid:
-            x = b(x, cond)
+            x = b(x, *next(mod))
         for b1, b2, up in self.up:
             x = torch.cat([x, skips.pop()], dim=1)
-            x = up(b2(b1(x, cond), cond))
+            x = up(b2(b1(x, *next(mod)), *next(mod)))
         return self.head(x).transpose(1, 2)
+
+    def _blocks(self) -> list[FiLMResidualBlock]:
+        """The residual blocks in the order :meth:`denoise` applies them."""
+        return ([b for b1, b2, _ in self.down for b in (b1, b2)] + list(self.mid)
+                + [b for b1, b2, _ in self.up for b in (b1, b2)])
