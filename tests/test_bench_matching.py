@@ -100,21 +100,27 @@ def test_table_removal_drops_exactly_the_table(envs):
 
 def test_row_schema_and_table():
     tally = ma._Tally()
-    tally.add(("mug", "kdil-dense", "fps", "coarse+fine", "in"), np.array([0.01, 0.02, 0.05]), 12.0)
-    tally.add(("mug", "kdil-dense", "fps", "coarse+fine", "in"), np.array([0.0, 0.01, 0.01]), 14.0)
+    tally.add(("mug", "kdil-dense", "fps", "coarse+fine", "in"), np.array([0.01, 0.02, 0.05]), 12.0, "mug_a")
+    tally.add(("mug", "kdil-dense", "fps", "coarse+fine", "in"), np.array([0.0, 0.01, 0.01]), 14.0, "mug_b")
+    tally.add(("mug", "kdil-dense", "fps", "coarse+fine", "in"), np.array([0.0, 0.0, 0.03]), 16.0, "mug_b")
     rows = tally.rows(ma.ROW_FIELDS)
     assert len(rows) == 1
     row = rows[0]
     for key in ("category", "backend", "method", "table", "mean_error_cm", "matched_rate", "median_ms"):
         assert key in row
-    assert row["mean_error_cm"] == pytest.approx(100 * 0.1 / 6)
-    assert row["matched_rate"] == pytest.approx(5 / 6)
-    assert row["median_ms"] == pytest.approx(13.0)
-    result = {"rows": rows, "goal": {"target": ma.GOAL, "met": {"mug/fps": True}}, "notes": [],
+    assert row["mean_error_cm"] == pytest.approx(100 * 0.13 / 9)
+    assert row["matched_rate"] == pytest.approx(7 / 9)
+    assert row["median_ms"] == pytest.approx(14.0)
+    by_instance = {r["instance"]: r for r in tally.instance_rows(ma.ROW_FIELDS)}
+    assert by_instance["mug_a"]["mean_error_cm"] == pytest.approx(100 * 0.08 / 3)
+    assert by_instance["mug_b"]["mean_error_cm"] == pytest.approx(100 * 0.05 / 6)
+    assert by_instance["mug_b"]["matched_rate"] == pytest.approx(5 / 6) and by_instance["mug_b"]["n_scenes"] == 2
+    result = {"rows": rows, "instance_rows": tally.instance_rows(ma.ROW_FIELDS), "goal": {"target": ma.GOAL, "met": {"mug/fps": True}}, "notes": [],
               "settings": {"n_scenes": 2}, "wall_s": 1.0, "peak_rss_mb": 1.0, "threads": 1}
     json.dumps(result)
     table = ma.format_table(result)
-    assert "| mug | kdil-dense | fps | in | - | - | 1.67 / 83% / 13 |" in table
+    assert "| mug | kdil-dense | fps | in | - | - | 1.44 / 78% / 14 |" in table
+    assert "- mug | kdil-dense | fps: mug_a 2.67 / 67%, mug_b 0.83 / 83%" in table
 
 
 @pytest.mark.skipif(scans.meshes_root() is None, reason=f"no meshes at {scans.MESHES_DIR}")

@@ -89,17 +89,21 @@ def oracle_template(template: KnowledgeTemplate, parts: np.ndarray) -> Knowledge
 
 
 class _Tally:
-    """Errors (m) and times (ms) per row key."""
+    """Errors (m) and times (ms) per row key, and the errors per (row key, instance)."""
 
     def __init__(self) -> None:
         self.errors: dict[tuple, list[np.ndarray]] = {}
         self.times: dict[tuple, list[float]] = {}
         self.scenes: dict[tuple, int] = {}
+        self.by_instance: dict[tuple, list[np.ndarray]] = {}
 
-    def add(self, key: tuple, errors: np.ndarray, ms: float) -> None:
-        self.errors.setdefault(key, []).append(np.asarray(errors, dtype=np.float64))
+    def add(self, key: tuple, errors: np.ndarray, ms: float, instance: str | None = None) -> None:
+        errors = np.asarray(errors, dtype=np.float64)
+        self.errors.setdefault(key, []).append(errors)
         self.times.setdefault(key, []).append(float(ms))
         self.scenes[key] = self.scenes.get(key, 0) + 1
+        if instance is not None:
+            self.by_instance.setdefault((*key, instance), []).append(errors)
 
     def rows(self, fields: tuple[str, ...]) -> list[dict]:
         out = []
@@ -116,21 +120,31 @@ class _Tally:
             })
         return out
 
+    def instance_rows(self, fields: tuple[str, ...]) -> list[dict]:
+        """Per (row key, instance): mean error (cm), matched rate and scene count."""
+        out = []
+        for key, errs in self.by_instance.items():
+            e = np.concatenate(errs) * 100.0
+            out.append({**dict(zip((*fields, "instance"), key)), "mean_error_cm": float(e.mean()),
+                        "matched_rate": float(np.mean(e < MATCHED_CM)), "n_scenes": len(errs)})
+        return out
+
 
 ROW_FIELDS = ("category", "backend", "template", "method", "table")
 
 
 def match_all(tally: _Tally, category: str, backend_name: str, templates: dict[str, KnowledgeTemplate],
               truths: dict[str, np.ndarray], scene: EvalScene, params: MatchParams, seed: int,
-              tables: tuple[str, ...] = ("in", "removed")) -> None:
-    """Match every template by every method on ``scene`` with the table in and/or removed; tally errors."""
+              tables: tuple[str, ...] = ("in", "removed"), instance: str | None = None) -> None:
+    """Match every template by every method on ``scene`` with the table in and/or removed; tally
+    errors (also under ``instance`` when given)."""
     for table in tables:
         s = scene if table == "in" else scene.without_table()
         for tname, template in templates.items():
             for method, label in METHODS:
                 result = match(template, s.cloud, method=method, params=params, seed=seed)
                 err = np.linalg.norm(result.positions - truths[tname], axis=1)
-                tally.add((category, backend_name, tname, label, table), err, result.timings_ms["total"])
+                tally.add((category, backend_name, tname, label, table), err, result.timings_ms["total"], instance)
 
 
 def run_category(
@@ -178,10 +192,11 @@ def run_category(
         reset_scene(env, scene_seed)
         scene = render_scene(env, extractor, np.random.default_rng([seed, scene_seed]), seed=scene_seed)
         truths = {k: atlas.world(q, scene.body_poses) for k, q in parts.items()}
-        match_all(tally, category, backend.name, templates, truths, scene, params, seed=scene_seed)
+        match_all(tally, category, backend.name, templates, truths, scene, params, seed=scene_seed, instance=inst)
         oscene = scene.with_features(oracle_features(env, scene, env.roles.index(category)))
         # oracle features put the table at distance √2 from every keypoint: removing it changes nothing
-        match_all(tally, category, ORACLE, oracles, truths, oscene, params, seed=scene_seed, tables=("in",))
+        match_all(tally, category, ORACLE, oracles, truths, oscene, params, seed=scene_seed, tables=("in",),
+                  instance=inst)
         echo(f"{category}: scene {j + 1}/{n_scenes} ({inst})")
     for env, _ in envs.values():
         env.close()
@@ -199,10 +214,13 @@ def run(
     templates_dir: Path | None = Path("templates"),
     echo: Callable[[str], None] = lambda s: None,
 ) -> dict:
-    """The whole benchmark: ``{"rows": [...], "goal": {...}, "settings": {...}, "notes": [...]}``.
+    """The whole benchmark: ``{"rows": [...], "instance_rows": [...], "goal": {...}, "settings": {...},
+    "notes": [...]}``.
 
     Rows have ``category, backend, template, method, table, mean_error_cm,
-    median_error_cm, matched_rate, median_ms, n_scenes, n_keypoints``.
+    median_error_cm, matched_rate, median_ms, n_scenes, n_keypoints``; instance rows split
+    the simulated categories' rows by unseen instance (``instance, mean_error_cm,
+    matched_rate, n_scenes``), so a miss can be traced to the instance that causes it.
     """
     from kdil_studio.features.registry import get_extractor
 
@@ -237,6 +255,7 @@ def run(
                                                    and r["matched_rate"] >= GOAL["matched_rate"])
     return {
         "rows": rows,
+        "instance_rows": tally.instance_rows(ROW_FIELDS),
         "goal": {"target": GOAL, "met": goal},
         "templates": templates,
         "scans": scan_info,
@@ -276,6 +295,14 @@ def format_table(result: dict) -> str:
         t = result["goal"]["target"]
         lines.append(f"\ngoal (coarse+fine, table in: mean ≤ {t['mean_error_cm']} cm, matched ≥ {t['matched_rate']:.0%}): "
                      + ", ".join(f"{k} {'met' if v else 'NOT met'}" for k, v in met.items()))
+    by_row: dict[tuple, list[str]] = {}
+    for r in result.get("instance_rows", []):
+        if r["method"] == "coarse+fine" and r["table"] == "in":
+            by_row.setdefault((r["category"], r["backend"], r["template"]), []).append(
+                f"{r['instance']} {r['mean_error_cm']:.2f} / {r['matched_rate']:.0%}")
+    if by_row:
+        lines.append("\nper unseen instance (coarse+fine, table in, cm / <3cm):")
+        lines += [f"- {cat} | {backend} | {tname}: " + ", ".join(cells) for (cat, backend, tname), cells in by_row.items()]
     for note in result.get("notes", []):
         lines.append(note)
     lines.append(f"{result['settings']['n_scenes']} scenes per category; wall {result['wall_s']:.0f} s; "
