@@ -58,10 +58,7 @@ def test_make_config_overrides_and_errors():
     assert make_config(augment=False, lr=1e-3).policy.augment is False
     assert make_config(augment=False, lr=1e-3).policy.lr == 1e-3
     assert make_config(ema=True).policy.use_ema and not make_config().policy.use_ema
-    assert make_config(keypoint_noise=0.01).policy.aug_keypoint_noise == 0.01
-    assert make_config().policy.aug_keypoint_noise == 0.0
-    for bad in (dict(tasks="cup"), dict(down_dims="a,b"), dict(steps=0), dict(obs="depth"), dict(lr=0.0),
-                dict(keypoint_noise=-0.01), dict(keypoint_noise=0.2)):
+    for bad in (dict(tasks="cup"), dict(down_dims="a,b"), dict(steps=0), dict(obs="depth"), dict(lr=0.0)):
         with pytest.raises(InputError):
             make_config(**bad)
 

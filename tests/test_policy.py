@@ -111,25 +111,6 @@ def test_augmentation_is_one_consistent_rigid_transform():
     assert not np.allclose(kp3, kp)
 
 
-def test_keypoint_noise_moves_only_the_keypoints_by_sigma():
-    rng = np.random.default_rng(4)
-    B, K, H = 400, 6, 20
-    kp = rng.uniform(-0.4, 0.4, size=(B, K, 3)).astype(np.float32)
-    state = _random_poses(rng, B)
-    actions = _random_poses(rng, B * H).reshape(B, H, 10)
-    clean = augment_batch(np.random.default_rng(5), kp, state, actions)
-    noisy = augment_batch(np.random.default_rng(5), kp, state, actions, keypoint_noise=0.01)
-    # the same rigid transform: state and actions identical, keypoints off by N(0, 1 cm) per coordinate
-    assert np.array_equal(noisy[1], clean[1]) and np.array_equal(noisy[2], clean[2])
-    dev = (noisy[0] - clean[0]).ravel()
-    assert abs(dev.mean()) < 5e-4 and 0.0095 < dev.std() < 0.0105
-    # no noise draws nothing: the random stream is the same as without the option
-    assert all(np.array_equal(a, b) for a, b in zip(augment_batch(np.random.default_rng(5), kp, state, actions,
-                                                                  keypoint_noise=0.0), clean))
-    with pytest.raises(InputError, match="keypoint_noise"):
-        augment_batch(rng, kp, state, actions, keypoint_noise=-0.01)
-
-
 def test_window_sampler_progress_and_padding():
     ep = _synthetic_episode(np.random.default_rng(0), T=30)
     s = WindowSampler([ep], horizon=20)

@@ -80,7 +80,7 @@ def quick_config() -> PolicyBenchConfig:
 def make_config(quick: bool = False, tasks: str | None = None, steps: int | None = None,
                 down_dims: str | None = None, seen_trials: int | None = None, unseen_trials: int | None = None,
                 efficiency: bool = True, lr: float | None = None, obs: str | None = None,
-                augment: bool = True, ema: bool = False, keypoint_noise: float | None = None) -> PolicyBenchConfig:
+                augment: bool = True, ema: bool = False) -> PolicyBenchConfig:
     """The full (paper) or quick configuration with the CLI's overrides applied and checked.
 
     ``tasks`` and ``obs`` are comma-separated ("mug,drawer", "oracle,fine"); ``down_dims``
@@ -122,10 +122,6 @@ def make_config(quick: bool = False, tasks: str | None = None, steps: int | None
         changes["policy"] = changes.get("policy", cfg.policy).replace(augment=False)
     if ema:
         changes["policy"] = changes.get("policy", cfg.policy).replace(use_ema=True)
-    if keypoint_noise is not None:
-        if not 0 <= keypoint_noise <= 0.05:
-            raise InputError(f"--keypoint-noise must be in [0, 0.05] metres, got {keypoint_noise}")
-        changes["policy"] = changes.get("policy", cfg.policy).replace(aug_keypoint_noise=keypoint_noise)
     return dataclasses.replace(cfg, **changes)
 
 

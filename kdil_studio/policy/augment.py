@@ -8,12 +8,6 @@ default (``pivot="keypoints"``) so the scene stays near the workspace, or throug
 base origin (``pivot="base"``). The same transform moves the keypoints, the robot
 state's pose and every action's pose of the sample; gripper widths are untouched.
 
-[ours] Optionally, independent Gaussian noise on every keypoint coordinate after the
-rigid transform (``keypoint_noise``, σ in metres), on the observation only: matched
-keypoints of an unseen instance deviate from the seen instance's by about a centimetre
-each (shape differences and matching error), and a policy trained on one instance
-otherwise learns to trust each keypoint exactly.
-
 Poses use the state/action layout: position (3) + 6D rotation (6, the first two
 columns of the rotation matrix) + gripper width (1). A rigid map x -> R x + t sends a
 pose (p, [c1, c2], w) to (R p + t, [R c1, R c2], w).
@@ -68,7 +62,7 @@ def transform_poses(R: np.ndarray, t: np.ndarray, poses: np.ndarray) -> np.ndarr
 
 def augment_batch(rng: np.random.Generator, keypoints: np.ndarray, state: np.ndarray, actions: np.ndarray,
                   translation: float = 0.2, rotation_deg: float = 30.0,
-                  pivot: str = "keypoints", keypoint_noise: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  pivot: str = "keypoints") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One random rigid transform per sample applied to keypoints, state and actions.
 
     Args:
@@ -77,8 +71,6 @@ def augment_batch(rng: np.random.Generator, keypoints: np.ndarray, state: np.nda
         state: (B, 10) robot states.
         actions: (B, H, 10) action chunks.
         pivot: "keypoints" (vertical axis through each sample's keypoint centroid) or "base".
-        keypoint_noise: σ (metres) of Gaussian noise added to each keypoint coordinate
-            after the transform; 0 draws nothing (the random stream is as without it).
 
     Returns:
         keypoints (B, K, 3), state (B, 10), actions (B, H, 10), all float32.
@@ -90,12 +82,7 @@ def augment_batch(rng: np.random.Generator, keypoints: np.ndarray, state: np.nda
         pivots = None
     else:
         raise InputError(f"pivot must be 'keypoints' or 'base', got {pivot!r}")
-    if keypoint_noise < 0:
-        raise InputError(f"keypoint_noise must be >= 0 metres, got {keypoint_noise}")
     R, t = sample_rigid(rng, B, translation, rotation_deg, pivots)
-    moved = transform_points(R, t, keypoints)
-    if keypoint_noise > 0:
-        moved = (moved + rng.normal(0.0, keypoint_noise, size=moved.shape)).astype(np.float32)
-    return (moved,
+    return (transform_points(R, t, keypoints),
             transform_poses(R, t, state[:, None, :])[:, 0],
             transform_poses(R, t, actions))

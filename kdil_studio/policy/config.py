@@ -80,9 +80,6 @@ class PolicyConfig:
     aug_pivot: Literal["keypoints", "base"] = "keypoints"
     """Where the vertical rotation axis passes: the sample's keypoint centroid (default,
     keeps the scene in the workspace) or the base origin. [ours]"""
-    aug_keypoint_noise: float = 0.0
-    """σ, metres, of Gaussian noise on each observed keypoint coordinate (not the actions);
-    0 = none, as the paper. [ours]"""
     augment: bool = True
 
     # ---- training bookkeeping [ours]

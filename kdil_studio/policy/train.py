@@ -124,7 +124,7 @@ def fit_normalizers(policy: KeypointDiffusionPolicy, sampler: WindowSampler, con
         rng = np.random.default_rng([seed, 1])
         b = sampler.sample(rng, NORMALIZER_AUG_SAMPLES)
         kp, st, ac = augment_batch(rng, b["keypoints"], b["state"], b["actions"], config.aug_translation,
-                                   config.aug_rotation_deg, config.aug_pivot, config.aug_keypoint_noise)
+                                   config.aug_rotation_deg, config.aug_pivot)
         kps.append(kp), sts.append(st), prs.append(b["progress"]), acs.append(ac)
     obs = policy.obs_vector(torch.from_numpy(np.concatenate(kps)), torch.from_numpy(np.concatenate(sts)),
                             torch.from_numpy(np.concatenate(prs)))
@@ -238,7 +238,7 @@ def train(episodes: list[PolicyEpisode], config: PolicyConfig, steps: int, seed:
         if config.augment:
             b["keypoints"], b["state"], b["actions"] = augment_batch(
                 rng, b["keypoints"], b["state"], b["actions"], config.aug_translation,
-                config.aug_rotation_deg, config.aug_pivot, config.aug_keypoint_noise)
+                config.aug_rotation_deg, config.aug_pivot)
         loss = policy.compute_loss(_to_torch(b, dev), generator=gen)
         opt.zero_grad(set_to_none=True)
         loss.backward()
