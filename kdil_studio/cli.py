@@ -363,6 +363,21 @@ def bench_policy(
     _write_json(json_path, result)
 
 
+@bench_app.command("latency")
+def bench_latency(
+    run: Path = typer.Argument(..., help="A run folder (sessions/<name>/runs/<run>/) or its checkpoint."),
+    json_path: Path = typer.Option(None, "--json", help="Write the result here as JSON."),
+    repeats: int = typer.Option(60, help="Timed chunks (the median is reported)."),
+    threads: int = typer.Option(1, help="torch threads for the measurement."),
+) -> None:
+    """Median ms of one DDIM action chunk of a trained run, alone (goal <= 30 ms on CPU)."""
+    from kdil_studio.bench.policy import format_latency, latency
+
+    result = latency(run, repeats=repeats, threads=threads)
+    typer.echo(format_latency(result))
+    _write_json(json_path, result)
+
+
 @bench_app.command("sim")
 def bench_sim(
     json_path: Path = typer.Option(None, "--json", help="Write the results here as JSON."),

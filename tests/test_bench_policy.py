@@ -7,8 +7,9 @@ import json
 import pytest
 from typer.testing import CliRunner
 
-from kdil_studio.bench.policy import PolicyBenchConfig, format_tables, make_config, quick_config, run
-from kdil_studio.errors import InputError
+from kdil_studio.bench.policy import (PolicyBenchConfig, format_latency, format_tables, latency, make_config,
+                                      quick_config, run)
+from kdil_studio.errors import InputError, NotFoundError
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -42,6 +43,20 @@ def test_quick_bench_trains_rolls_out_and_resumes(tmp_path):
     assert set(again["train_minutes_per_run"]) == {f"mug_{o}_d3_s0" for o in cfg.obs} | {"mug_fine_d2_s0"}
     assert [r["successes"] for r in again["rows"]] == [r["successes"] for r in rows]
     assert any("reused" in line for line in lines)
+
+    # the standalone chunk latency of a trained run, with the host's load beside it
+    import torch
+
+    threads = torch.get_num_threads()
+    lat = latency(session / "runs" / "mug_fine_d3_s0", repeats=5, threads=2)
+    assert 0 < lat["p10_ms"] <= lat["median_ms"] <= lat["p90_ms"] and lat["repeats"] == 5
+    assert lat["threads"] == 2 and torch.get_num_threads() == threads  # restored
+    assert lat["met"] == (lat["median_ms"] <= 30.0) and lat["load_avg_1min"] >= 0
+    assert "goal <= 30 ms" in format_latency(lat) and "load average" in format_latency(lat)
+    with pytest.raises(NotFoundError):
+        latency(tmp_path / "no-such-run")
+    with pytest.raises(InputError, match="--repeats"):
+        latency(session / "runs" / "mug_fine_d3_s0", repeats=0)
 
     # a run of another configuration in the same session is refused, not silently reused
     with pytest.raises(InputError, match="another configuration"):

@@ -207,8 +207,9 @@ def evaluate(run_dir: Path, split: str, trials: int, cfg: PolicyBenchConfig,
     return res
 
 
-def inference_ms(run_dir: Path, repeats: int = 20) -> float:
-    """Median wall ms of one DDIM action chunk of a trained run (batch 1, this process's threads)."""
+def chunk_times_ms(run_dir: Path, repeats: int = 20) -> np.ndarray:
+    """(repeats,) wall ms of one DDIM action chunk each (``predict_action``, batch 1, this
+    process's torch threads) of a trained run, on random observations, after 2 untimed chunks."""
     from kdil_studio.policy.diffusion import load_policy
 
     policy, _ = load_policy(run_dir)
@@ -220,7 +221,64 @@ def inference_ms(run_dir: Path, repeats: int = 20) -> float:
         start = time.perf_counter()
         policy.predict_action(kp, st, 0.5, seed=i)
         times.append(time.perf_counter() - start)
-    return float(np.median(times[2:]) * 1000)
+    return np.asarray(times[2:]) * 1000
+
+
+def inference_ms(run_dir: Path, repeats: int = 20) -> float:
+    """Median wall ms of one DDIM action chunk of a trained run (:func:`chunk_times_ms`)."""
+    return float(np.median(chunk_times_ms(run_dir, repeats)))
+
+
+LATENCY_GOAL_MS = 30.0
+"""Issue goal: median DDIM-20 chunk on CPU."""
+
+
+def latency(run_dir: Path, repeats: int = 60, threads: int | None = 1) -> dict:
+    """``bench latency``: the chunk latency of one run alone, with the host's load beside it.
+
+    ``threads`` sets torch's intra-op threads for the measurement (restored afterwards;
+    None keeps the default). The 1-minute load average before the run and the CPU steal
+    during it say whether other work shared the cores: the figure is the run's own only
+    when the load is well below the core count.
+    """
+    import os
+
+    import torch
+
+    from kdil_studio.bench.host import StealMeter
+    from kdil_studio.errors import InputError
+
+    if repeats < 1:
+        raise InputError(f"--repeats must be >= 1, got {repeats}")
+    if threads is not None and threads < 1:
+        raise InputError(f"--threads must be >= 1, got {threads}")
+    load = os.getloadavg()[0]
+    default_threads = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        with StealMeter() as steal:
+            ms = chunk_times_ms(run_dir, repeats)
+        used = torch.get_num_threads()
+    finally:
+        torch.set_num_threads(default_threads)
+    median = float(np.median(ms))
+    return {"run": str(run_dir), "median_ms": median, "p10_ms": float(np.percentile(ms, 10)),
+            "p90_ms": float(np.percentile(ms, 90)), "repeats": int(repeats), "threads": used,
+            "cpus": os.cpu_count(), "load_avg_1min": load, "steal_percent": steal.percent,
+            "goal_ms": LATENCY_GOAL_MS, "met": median <= LATENCY_GOAL_MS}
+
+
+def format_latency(result: dict) -> str:
+    """Two lines: the chunk latency against the goal, and how busy the host was."""
+    from kdil_studio.bench.host import describe_steal
+
+    verdict = "met" if result["met"] else "NOT met"
+    return (f"DDIM chunk of {result['run']}: median {result['median_ms']:.1f} ms (p10 {result['p10_ms']:.1f}, "
+            f"p90 {result['p90_ms']:.1f}) over {result['repeats']}, {result['threads']} torch thread(s); "
+            f"goal <= {result['goal_ms']:.0f} ms {verdict}\n"
+            f"load average before the run {result['load_avg_1min']:.2f} on {result['cpus']} CPUs; "
+            f"{describe_steal(result['steal_percent'])}")
 
 
 def run(cfg: PolicyBenchConfig, root: Path = Path("sessions"), session: str = "bench-policy",
