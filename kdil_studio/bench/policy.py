@@ -13,7 +13,9 @@ first N of the same demonstrations.
 Everything is resumable: datasets are topped up, a finished run (checkpoint at the full
 step count) is reused, a cut one resumes, and rollout results are read back when they
 exist for the same checkpoint. ``inference_ms`` is the median wall time of one DDIM
-action chunk (``predict_action``) of the first trained policy, timed after training.
+action chunk (``predict_action``) of the first trained policy, timed after training;
+:func:`latency` (``kdil-studio bench latency RUN``) times one run alone and reports how
+busy the host was.
 """
 
 from __future__ import annotations
@@ -237,9 +239,10 @@ def latency(run_dir: Path, repeats: int = 60, threads: int | None = 1) -> dict:
     """``bench latency``: the chunk latency of one run alone, with the host's load beside it.
 
     ``threads`` sets torch's intra-op threads for the measurement (restored afterwards;
-    None keeps the default). The 1-minute load average before the run and the CPU steal
-    during it say whether other work shared the cores: the figure is the run's own only
-    when the load is well below the core count.
+    None keeps the default). The 1-minute load average before the timed chunks (this
+    process, busy loading, counts for about 1 of it) and the CPU steal during them say
+    whether other work shared the cores: with a training beside it on a 2-core machine the
+    chunk takes 2-3 times as long.
     """
     import os
 
