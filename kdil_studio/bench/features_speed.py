@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from kdil_studio.bench.host import StealMeter, describe_steal
+from kdil_studio.bench.host import StealMeter, describe_steal, torch_threads
 from kdil_studio.errors import NotFoundError
 from kdil_studio.features.dense import DenseConfig, DenseExtractor, DenseNet, fused_for_inference
 
@@ -57,15 +57,9 @@ def run(repeats: int = 10, threads: int | None = None) -> dict[str, Any]:
     None keeps the default. On a CPU shared with other busy processes, 1 thread can be
     far faster than the default: OpenMP workers wait for each other at every op.
     """
-    default_threads = torch.get_num_threads()
-    if threads is not None:
-        torch.set_num_threads(threads)
-    try:
-        with StealMeter() as steal:
-            result = _run(repeats)
-        return {**result, "steal_percent": steal.percent}
-    finally:
-        torch.set_num_threads(default_threads)
+    with torch_threads(threads), StealMeter() as steal:
+        result = _run(repeats)
+    return {**result, "steal_percent": steal.percent}
 
 
 def _run(repeats: int) -> dict[str, Any]:

@@ -1,4 +1,5 @@
-"""How busy the host was during a benchmark: CPU steal time from ``/proc/stat`` (Linux).
+"""The host under a timing benchmark: CPU steal time from ``/proc/stat`` (Linux), and
+torch's thread count for the timed block.
 
 On a shared virtual machine the hypervisor gives the vCPUs' time to other guests
 ("steal"); wall-clock timings then grow with it. Timing benchmarks report the share of
@@ -7,6 +8,8 @@ CPU time stolen while they ran, so a slow figure says whether the machine was.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 PROC_STAT = Path("/proc/stat")
@@ -51,3 +54,18 @@ def describe_steal(percent: float | None) -> str:
     """``"CPU steal during the run 12 % (timings grow with it)"``, or ``n/a`` without a reading."""
     host = "n/a" if percent is None else f"{percent:.0f} %"
     return f"CPU steal during the run {host} (timings grow with it)"
+
+
+@contextmanager
+def torch_threads(threads: int | None) -> Iterator[int]:
+    """Run the block with torch's intra-op thread count set to ``threads`` (None: leave it),
+    restored afterwards; yields the count in effect."""
+    import torch
+
+    before = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        yield torch.get_num_threads()
+    finally:
+        torch.set_num_threads(before)

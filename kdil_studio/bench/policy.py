@@ -246,9 +246,7 @@ def latency(run_dir: Path, repeats: int = 60, threads: int | None = 1) -> dict:
     """
     import os
 
-    import torch
-
-    from kdil_studio.bench.host import StealMeter
+    from kdil_studio.bench.host import StealMeter, torch_threads
     from kdil_studio.errors import InputError
 
     if repeats < 1:
@@ -256,15 +254,8 @@ def latency(run_dir: Path, repeats: int = 60, threads: int | None = 1) -> dict:
     if threads is not None and threads < 1:
         raise InputError(f"--threads must be >= 1, got {threads}")
     load = os.getloadavg()[0]
-    default_threads = torch.get_num_threads()
-    if threads is not None:
-        torch.set_num_threads(threads)
-    try:
-        with StealMeter() as steal:
-            ms = chunk_times_ms(run_dir, repeats)
-        used = torch.get_num_threads()
-    finally:
-        torch.set_num_threads(default_threads)
+    with torch_threads(threads) as used, StealMeter() as steal:
+        ms = chunk_times_ms(run_dir, repeats)
     median = float(np.median(ms))
     return {"run": str(run_dir), "median_ms": median, "p10_ms": float(np.percentile(ms, 10)),
             "p90_ms": float(np.percentile(ms, 90)), "repeats": int(repeats), "threads": used,
