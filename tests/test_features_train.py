@@ -98,7 +98,7 @@ def test_loss_prefers_true_correspondences(views):
     assert aug.shape == x.shape and float(aug.min()) >= 0 and float(aug.max()) <= 1
 
 
-def test_train_three_steps_writes_loadable_weights(tmp_path):
+def test_train_three_steps_writes_loadable_weights_and_reproduces_them(tmp_path):
     cfg = TrainConfig(scenes_per_category=2, views_per_scene=2, store_crop=128, train_crop=96,
                       pairs_per_step=2, queries=16, candidates=256, val_scenes=2, val_views=1)
     lines = []
@@ -109,6 +109,13 @@ def test_train_three_steps_writes_loadable_weights(tmp_path):
     assert set(training["validation_cm"]) == set(CATEGORIES)
     assert (tmp_path / "w.pt.sha256").read_text().split()[0] == digest.removeprefix("sha256:")
     assert any(line.startswith("step 3/3") for line in lines)
+    # the same seed trains the same weights (what `features train` reproducing the shipped file rests on);
+    # the files differ only in the recorded wall times
+    train(tmp_path / "again.pt", seed=3, steps=3, minutes=None, progress=lambda _: None, config=cfg)
+    again, training_again, _ = load_weights(tmp_path / "again.pt")
+    for (name, a), (_, b) in zip(net.state_dict().items(), again.state_dict().items(), strict=True):
+        assert torch.equal(a, b), name
+    assert training_again["final_loss"] == training["final_loss"]
 
 
 @pytest.mark.skipif(not SHIPPED_WEIGHTS.is_file(), reason="shipped weights not built")
