@@ -204,3 +204,34 @@ def test_refine_box_prefilter_matches_an_exhaustive_search():
 
     nothing = refine(torch.from_numpy(predictions[3:]), torch.from_numpy(points), sim[3:], params)
     assert nothing.index.tolist() == [-1] and np.isnan(nothing.feature_distance).all()
+
+
+def test_coarse_score_weighs_inliers_by_feature_similarity():
+    import torch
+
+    from kdil_studio.matching.coarse import Candidates, ransac
+
+    template = torch.tensor([[0.0, 0.0, 0.0], [0.10, 0.0, 0.0], [0.0, 0.07, 0.0], [0.0, 0.0, 0.05],
+                             [0.08, 0.06, 0.02], [0.03, 0.09, 0.06]])
+    decoy = template + torch.tensor([0.3, 0.0, 0.0])
+    # keypoints 0-3: the true place (feature distance 0.2, similarity 0.9) and a decoy copy of the
+    # template 30 cm away (distance 1.1, similarity 0.45); keypoints 4-5: only the decoy
+    positions = torch.zeros(6, 2, 3)
+    distance = torch.full((6, 2), torch.inf)
+    positions[:4, 0], distance[:4, 0] = template[:4], 0.2
+    positions[:4, 1], distance[:4, 1] = decoy[:4], 1.1
+    positions[4:, 0], distance[4:, 0] = decoy[4:], 1.1
+    counts = torch.tensor([2, 2, 2, 2, 1, 1])
+    index = torch.where(torch.isfinite(distance), torch.arange(12).view(6, 2), -1)
+    candidates = Candidates(index=index, distance=distance, positions=positions, counts=counts)
+
+    def fit(power: float):
+        return ransac(template, candidates, MatchParams(similarity_power=power), torch.Generator().manual_seed(0))
+
+    geometry_only, weighted = fit(0.0), fit(4.0)
+    # counting inliers alone, the decoy's six beat the true four; weighing them by similarity, the true pose wins
+    np.testing.assert_allclose(geometry_only.transform.translation, [0.3, 0.0, 0.0], atol=1e-5)
+    assert geometry_only.inliers.all()
+    np.testing.assert_allclose(weighted.transform.translation, [0.0, 0.0, 0.0], atol=1e-5)
+    assert weighted.inliers.tolist() == [True] * 4 + [False] * 2
+    np.testing.assert_allclose(weighted.feature_distance[:4], 0.2)

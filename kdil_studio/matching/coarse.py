@@ -108,10 +108,11 @@ def ransac(
 ) -> CoarseFit:
     """Fit the template to the candidates: batched triplet RANSAC, then inlier refits.
 
-    Hypotheses come from :func:`_hypotheses`. Score: the soft inlier count, the summed
-    biweight ``(1 - (gap/ε)²)²`` over inliers (MSAC-like: it counts inliers and prefers
-    tight ones over loose ones; see :func:`_pair` for how a keypoint is paired). The best
-    is refined by :func:`_refit`.
+    Hypotheses come from :func:`_hypotheses`. Score: the soft inlier count, summed over
+    inliers of the biweight ``(1 - (gap/ε)²)²`` times the pair's feature similarity to
+    the power ``params.similarity_power`` (MSAC-like: it counts inliers and prefers tight,
+    well-matched ones over loose or poorly matched ones; see :func:`_pair` for how a
+    keypoint is paired and :func:`_weights`). The best is refined by :func:`_refit`.
 
     Args:
         template_positions: (K, 3) float32 template keypoint positions, metres.
@@ -138,7 +139,7 @@ def ransac(
     reach = _Reach.of(candidates)
     predicted = _apply(*hypotheses, template_positions)
     inliers, gap, slot = _pair(predicted, reach, candidates, eps, params.beta)
-    weights = _weights(gap, inliers, eps)
+    weights = _weights(gap, inliers, slot, candidates, params)
     top = torch.topk(weights.sum(dim=1), min(params.refine_top, gap.shape[0])).indices
     fit, inliers, slot, support = _refit(
         tuple(x[top] for x in hypotheses), predicted[top], inliers[top], weights[top], slot[top], template_positions,
@@ -226,7 +227,7 @@ def _refit(
     """Refit B transforms at once on their inliers until each settles (local optimisation).
 
     Each round fits Umeyama to every transform's inlier pairs weighted by their
-    biweight (a wrong pair near ε barely pulls), then re-pairs. A transform stops when
+    :func:`_weights` (a wrong pair near ε, or a poorly matched one, barely pulls), then re-pairs. A transform stops when
     its inlier set and pairs hold and no prediction moves more than 0.1 mm; a round that
     lowers its soft inlier count or leaves ``scale_bounds`` is discarded and stops it.
     At most ``params.max_refits`` rounds.
@@ -253,7 +254,7 @@ def _refit(
         refit = umeyama_batched(src, candidates.positions[rows, slot], weights, with_scale=True)
         new_predicted = _apply(*refit, template_positions)
         new_inliers, new_gap, new_slot = _pair(new_predicted, reach, candidates, eps, params.beta)
-        new_weights = _weights(new_gap, new_inliers, eps)
+        new_weights = _weights(new_gap, new_inliers, new_slot, candidates, params)
         new_support = new_weights.sum(dim=1)
         scale = refit[0]
         better = active & torch.isfinite(scale) & (scale >= low) & (scale <= high) & (new_support >= support)
@@ -272,10 +273,23 @@ def _refit(
     return fit, inliers, slot, support
 
 
-def _weights(gap: torch.Tensor, inliers: torch.Tensor, eps: float) -> torch.Tensor:
-    """(B, K) Tukey's biweight ``(1 - (gap/ε)²)²`` of the inlier pairs' gaps (metres), 0 for
-    outliers; summed over K it is a transform's soft inlier count."""
-    return torch.where(inliers, (1.0 - (gap / eps) ** 2).clamp_min(0.0) ** 2, 0.0)
+def _weights(
+    gap: torch.Tensor, inliers: torch.Tensor, slot: torch.Tensor, candidates: Candidates, params: MatchParams
+) -> torch.Tensor:
+    """(B, K) weight of each inlier pair, 0 for outliers; summed over K it is a transform's
+    soft inlier count.
+
+    The weight is Tukey's biweight ``(1 - (gap/ε)²)²`` of the pair's gap (metres, from
+    :func:`_pair`) times ``s^p``: s = 1 - d/2 is the paired candidate's feature similarity
+    (d its feature distance; the studio's heatmap value) and p =
+    ``params.similarity_power``. Without the similarity a transform that lines up many
+    poorly matched candidates can outscore the true one (see :class:`MatchParams`).
+    """
+    biweight = (1.0 - (gap / params.inlier_threshold) ** 2).clamp_min(0.0) ** 2
+    # slot (B, K) -> the pairs' feature distances (B, K); outliers' slots are arbitrary and masked below
+    distance = candidates.distance.gather(1, slot.T).T
+    similarity = (1.0 - 0.5 * distance).clamp_min(0.0)
+    return torch.where(inliers, biweight * similarity**params.similarity_power, 0.0)
 
 
 def _apply(scale: torch.Tensor, rotation: torch.Tensor, translation: torch.Tensor, x: torch.Tensor) -> torch.Tensor:

@@ -52,6 +52,17 @@ class MatchParams:
     fewer, rendered ones do not: on 12 scenes per category with kdil-dense (3 refits), 1024 raised
     the FPS-template coarse+fine error from 4.2 to 5.7 cm (tool) and 2.5 to 3.9 cm
     (drawer). ~85 % are rejected by the side-length test before the SVD."""
+    similarity_power: float = 4.0
+    """p: a coarse inlier pair counts its gap's biweight times s^p, s = 1 - d/2 its feature
+    similarity (see :func:`kdil_studio.matching.coarse._weights`); p = 0 counts geometry
+    only. The gross coarse misses on the scans (> 5 cm; 23 of 120 poses with p = 0) were
+    all transforms that paired more, but worse-matched, candidates than the true pose
+    scored after a refit. Mean coarse+fine error over 30 poses of the fork / spoon /
+    spatula / cabinet with p = 0, 1, 2, 4, 8: 2.28 / 4.22 / 4.17 / 6.63, 1.87 / 3.90 /
+    3.73 / 4.99, 1.83 / 3.90 / 3.79 / 5.13, 1.44 / 3.33 / 3.81 / 4.95 and 1.77 / 3.60 /
+    5.30 / 8.01 cm. On the 100 simulated scenes per category (not used to choose p), p = 4
+    against 0, coarse+fine, table in: mug named 0.94 vs 0.99 cm, fps 1.14 vs 1.13; tool
+    named 1.10 vs 1.14, fps 1.83 vs 2.03; drawer named 1.72 vs 1.81, fps 1.99 vs 1.93."""
     refine_top: int = 8
     """The best hypotheses refit together in one batch (local optimisation); the best
     refit wins. On 20 synthetic scenes the worst coarse error was 21 mm refitting 1 or 2,
@@ -75,8 +86,8 @@ class MatchParams:
                 raise InputError(f"MatchParams.{name} must be >= 1, got {getattr(self, name)}")
         if self.candidate_pool < self.max_candidates:
             raise InputError(f"MatchParams.candidate_pool ({self.candidate_pool}) must be >= max_candidates")
-        if self.beta < 0 or self.max_refits < 0:
-            raise InputError("MatchParams.beta and max_refits must be >= 0")
+        if self.beta < 0 or self.max_refits < 0 or self.similarity_power < 0:
+            raise InputError("MatchParams.beta, max_refits and similarity_power must be >= 0")
         low, high = self.scale_bounds
         if not 0 < low <= 1 <= high:
             raise InputError(f"MatchParams.scale_bounds must satisfy 0 < low <= 1 <= high, got {self.scale_bounds}")

@@ -28,6 +28,10 @@ from kdil_studio.template.model import FeatureBackend, KnowledgeTemplate
 
 METHODS = ("top1", "coarse", "fine")
 """Valid values of ``match(method=...)``."""
+VERSION = 2
+"""Bumped by a change that moves what :func:`match` returns for the same inputs, so that
+caches of matched keypoints (the policy's) are recomputed. 2: coarse inliers weighted by
+their feature similarity (``MatchParams.similarity_power``)."""
 TIMING_KEYS = ("normalise", "top1", "candidates", "ransac", "fine", "total")
 """Keys of :attr:`MatchResult.timings_ms`; stages a method does not run report 0.
 "normalise" is the (K, N) similarity, "top1" the ranking of it that top-1 and the

@@ -1,11 +1,12 @@
 """Per-session cache of first-frame matched keypoints for policy training.
 
 ``sessions/<name>/matches/policy_<source>.json`` holds, per (dataset, episode, templates
-hash), the (K, 3) keypoints :func:`kdil_studio.policy.observe.observe` found on that
-episode's first frame. An entry also records the episode's identity (instance, seed,
-length): an entry whose identity differs from the dataset's episode (the dataset was
-regenerated) or whose templates hash differs (a template file changed) is stale and is
-recomputed. The file is rewritten atomically (:func:`kdil_studio.io.atomic_write_json`)
+hash, matching version), the (K, 3) keypoints :func:`kdil_studio.policy.observe.observe`
+found on that episode's first frame. An entry also records the episode's identity
+(instance, seed, length): an entry whose identity differs from the dataset's episode (the
+dataset was regenerated), whose templates hash differs (a template file changed) or whose
+matching version differs (:data:`kdil_studio.matching.pipeline.VERSION`: the matching
+changed) is stale and is recomputed. The file is rewritten atomically (:func:`kdil_studio.io.atomic_write_json`)
 after every newly matched episode, so an interrupted matching pass keeps its work.
 """
 
@@ -19,6 +20,7 @@ import numpy as np
 
 from kdil_studio.errors import FormatError
 from kdil_studio.io import atomic_write_json
+from kdil_studio.matching.pipeline import VERSION as MATCHING_VERSION
 from kdil_studio.policy.observe import TEMPLATES_DIR, Observer, templates_hash
 
 CACHE_FORMAT = "kdil-policy-matches"
@@ -34,7 +36,7 @@ def _identity(meta: dict) -> dict:
 
 
 def _key(dataset: str, episode: int, thash: str) -> str:
-    return f"{dataset}#{episode}#{thash}"
+    return f"{dataset}#{episode}#{thash}#matching-v{MATCHING_VERSION}"
 
 
 def load_cache(path: str | Path) -> dict:
@@ -81,7 +83,7 @@ def first_frame_keypoints(session_dir: str | Path, dataset, dataset_name: str, r
             kp = np.asarray(observer(ep.frame(0), dataset.cameras), dtype=np.float32)
             out[i] = kp  # float32 -> JSON float -> float32 is exact: cached and fresh runs agree bit for bit
             entries[k] = {"dataset": dataset_name, "episode": i, "source": source, "templates_hash": thash,
-                          "identity": ident, "keypoints": kp.tolist()}
+                          "matching_version": MATCHING_VERSION, "identity": ident, "keypoints": kp.tolist()}
             atomic_write_json(path, {"format": CACHE_FORMAT, "version": CACHE_VERSION, "entries": entries})
         if progress is not None:
             progress(i + 1, n)
