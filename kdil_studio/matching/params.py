@@ -55,9 +55,9 @@ class MatchParams:
     similarity_power: float = 4.0
     """p: a coarse inlier pair counts its gap's biweight times s^p, s = 1 - d/2 its feature
     similarity (see :func:`kdil_studio.matching.coarse._weights`); p = 0 counts geometry
-    only. The gross coarse misses on the scans (> 5 cm; 23 of 120 poses with p = 0) were
-    all transforms that paired more, but worse-matched, candidates than the true pose
-    scored after a refit. Mean coarse+fine error over 30 poses of the fork / spoon /
+    only. Of the gross coarse misses on the scans with p = 0 (> 5 cm; 23 of 120 poses), 20
+    were transforms with a higher soft inlier count than the true pose refit from the
+    truth: more pairs, not better-matched ones; the other 3 (cabinet) were never sampled. Mean coarse+fine error over 30 poses of the fork / spoon /
     spatula / cabinet with p = 0, 1, 2, 4, 8: 2.28 / 4.22 / 4.17 / 6.63, 1.87 / 3.90 /
     3.73 / 4.99, 1.83 / 3.90 / 3.79 / 5.13, 1.44 / 3.33 / 3.81 / 4.95 and 1.77 / 3.60 /
     5.30 / 8.01 cm. On the 100 simulated scenes per category (not used to choose p), p = 4
