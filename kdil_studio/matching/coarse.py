@@ -229,9 +229,8 @@ def _refit(
     Each round fits Umeyama to every transform's inlier pairs weighted by their
     :func:`_weights` (a wrong pair near ε, or a poorly matched one, barely pulls), then
     re-pairs. A transform stops when its inlier set and pairs hold and no prediction
-    moves more than 0.1 mm; a round that
-    lowers its soft inlier count or leaves ``scale_bounds`` is discarded and stops it.
-    At most ``params.max_refits`` rounds.
+    moves more than 0.1 mm; a round that lowers its soft inlier count or leaves
+    ``scale_bounds`` is discarded and stops it. At most ``params.max_refits`` rounds.
 
     Args:
         fit: B starting transforms.
