@@ -218,8 +218,10 @@ def test_success_rejects_a_tipped_mug_on_the_coaster():
     env = SimEnv("mug", seed=0)
     c = env.keypoints_dict()["coaster/centre"]
     r = env.instance.params["radius"]
-    side = np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0]], float)  # mug axis along +x: lying
-    _set_free_pose(env, "mug", side, c + [-0.05, 0, r + 0.001])
+    # lying on its side across the coaster, axis along -x, handle up (a handle pointing
+    # down would start inside the coaster, and MuJoCo 4.1 resolves that by standing it up)
+    side = np.array([[0, 0, -1], [0, 1, 0], [1, 0, 0]], float)
+    _set_free_pose(env, "mug", side, c + [0.05, 0, r + 0.001])
     env.task.grasp_ok = True  # pretend it was grasped at the handle
     _idle(env, 10)
     assert env.touching("mug", "coaster")
