@@ -106,6 +106,8 @@ def rollout_cmd(
     record: bool = typer.Option(True, help="Record every episode to sessions/<name>/rollouts/<run>/*.rrd."),
     record_every: int = typer.Option(None, help="Recorded images every N steps (default: at every re-plan)."),
     time_limit: int = typer.Option(None, help="Max control steps per episode (default 1.5 x the mean demo length)."),
+    allow_changed_matching: bool = typer.Option(
+        False, help="Execute a run trained on keypoints of other templates or another matching version."),
 ) -> None:
     """Execute a trained policy open loop (keypoints from the first frame) and print a summary table."""
     from rich.progress import Progress
@@ -118,7 +120,7 @@ def rollout_cmd(
         bar = progress.add_task(f"rollouts ({instances})", total=episodes)
         result = rollout_run(run, episodes=episodes, instances=instances, seed=seed, device=device,
                              record=record, record_every=record_every, time_limit=time_limit,
-                             progress=lambda stage, done, total, row: progress.update(bar, completed=done))
+                             allow_changed_matching=allow_changed_matching, progress=lambda stage, done, total, row: progress.update(bar, completed=done))
     typer.echo(summary_table(result))
     typer.echo(f"wrote {rollout_result_path(run, instances, seed)}")
     if record:

@@ -291,3 +291,46 @@ def test_web_viewer_answers_on_its_port_then_stops(session):
     with pytest.raises(ConnectionRefusedError), socket.create_connection((HOST, port), timeout=2):
         pass  # nothing listens there any more
     open_viewer(path, web=True, port=port, browser=False).close()  # and the port can be served again
+
+
+def test_rollout_refuses_a_run_trained_on_other_keypoints(tmp_path, monkeypatch):
+    """run.json records the templates hash and matching version of the run's keypoints;
+    rollout (and resume) refuse a run when either changed, unless told to go on."""
+    import shutil
+
+    from kdil_studio.policy import commands
+    from kdil_studio.policy.observe import TEMPLATES_DIR
+
+    _demo_dataset(tmp_path / "tiny" / "drawer_seen.zarr", length=6)
+    templates = tmp_path / "templates"
+    shutil.copytree(TEMPLATES_DIR, templates)
+    run = train_session("tiny", "drawer", obs="top1", steps=2, root=tmp_path, config=tiny_config(), run="t",
+                        templates_dir=templates, only_successful=False)
+    info = json.loads((run / "run.json").read_text())
+    assert info["matching_version"] == commands.MATCHING_VERSION and info["templates_hash"].startswith("sha256:")
+
+    def go(**kw):
+        return rollout_run(run, episodes=1, seed=5, time_limit=2, record=False, write=False, **kw)
+
+    assert go(templates_dir=templates)["summary"]["episodes"] == 1
+    edited = json.loads((templates / "drawer.json").read_text())
+    edited["name"] += "-edited"
+    (templates / "drawer.json").write_text(json.dumps(edited))
+    with pytest.raises(InputError, match="trained on keypoints of templates sha256:.*, matching v.* now they come "
+                                         "from templates sha256:.*--allow-changed-matching"):
+        go(templates_dir=templates)
+    assert go()["summary"]["episodes"] == 1  # the shipped templates are the bytes it was trained on
+
+    monkeypatch.setattr(commands, "MATCHING_VERSION", commands.MATCHING_VERSION + 1)
+    with pytest.raises(InputError, match=f"now they come from templates .*matching v{commands.MATCHING_VERSION};"):
+        go()
+    assert go(allow_changed_matching=True)["summary"]["episodes"] == 1
+    with pytest.raises(InputError, match="cannot resume .*matching version changed"):
+        train_session("tiny", "drawer", obs="top1", steps=4, root=tmp_path, config=tiny_config(), run="t",
+                      resume=True, only_successful=False)
+    monkeypatch.undo()
+
+    del info["matching_version"]  # a run.json written before the version was recorded
+    (run / "run.json").write_text(json.dumps(info))
+    with pytest.raises(InputError, match="matching unrecorded"):
+        go()

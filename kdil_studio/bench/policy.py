@@ -11,7 +11,8 @@ used. The data-efficiency question (mug, ``fine``, 12 / 24 / 45 demos) trains on
 first N of the same demonstrations.
 
 Everything is resumable: datasets are topped up, a finished run (checkpoint at the full
-step count) is reused, a cut one resumes, and rollout results are read back when they
+step count) is reused, a cut one resumes (a run whose keypoints came from other templates
+or another matching version is refused), and rollout results are read back when they
 exist for the same checkpoint. ``inference_ms`` is the median wall time of one DDIM
 action chunk (``predict_action``) of the first trained policy, timed after training;
 :func:`latency` (``kdil-studio bench latency RUN``) times one run alone and reports how
@@ -160,11 +161,16 @@ def _checkpoint_step(run_dir: Path, cfg: PolicyBenchConfig | None = None) -> int
 def train_or_reuse(session_dir: Path, task: str, obs: str, n_demos: int, cfg: PolicyBenchConfig,
                    echo: Callable[[str], None]) -> Path:
     """Train run ``<task>_<obs>_d<n>_s<seed>`` (or reuse / resume it); returns its folder."""
-    from kdil_studio.policy.commands import train_session
+    from kdil_studio.errors import InputError
+    from kdil_studio.policy.commands import provenance_change, train_session
 
     run = f"{task}_{obs}_d{n_demos}_s{cfg.seed}"
     run_dir = session_dir / "runs" / run
     done = _checkpoint_step(run_dir, cfg)
+    run_json = run_dir / "run.json"
+    change = provenance_change(json.loads(run_json.read_text())) if done >= 0 and run_json.exists() else None
+    if change is not None:
+        raise InputError(f"{run_dir}: {change}; pass another --session")
     if done >= cfg.steps:
         echo(f"{run}: trained ({done} steps), reused")
         return run_dir

@@ -7,14 +7,18 @@ their first frames into keypoints for the observation source (matched once and c
 ``sessions/<name>/runs/<run>/`` holds
 
 - ``config.json`` (policy config, steps, seed, mean length; written by ``train``),
-- ``run.json`` (session, task, obs source, templates hash, the episodes trained on),
+- ``run.json`` (session, task, obs source, the episodes trained on, and the keypoints'
+  provenance: templates hash and matching version, :func:`observation_provenance`),
 - ``normalizer.json`` (the fitted observation / action normalizers, for reading),
 - ``checkpoints/latest.pt`` (atomic) and ``metrics.jsonl``.
 
 ``rollout_run`` executes a run's policy open loop in fresh simulator worlds
 (:func:`kdil_studio.policy.rollout.rollout`): the keypoints come from the first frame
 only, by the same :func:`kdil_studio.policy.observe.observe` code path as training; each
-episode is recorded for Rerun replay in ``sessions/<name>/rollouts/<run>/``.
+episode is recorded for Rerun replay in ``sessions/<name>/rollouts/<run>/``. A run
+whose keypoints came from other templates or another matching version than the current
+ones is refused (:func:`provenance_change`): its policy would see keypoints unlike those
+it was trained on.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ import numpy as np
 
 from kdil_studio.errors import InputError, NotFoundError
 from kdil_studio.io import atomic_write_json
+from kdil_studio.matching.pipeline import VERSION as MATCHING_VERSION
 from kdil_studio.policy.cache import first_frame_keypoints
 from kdil_studio.policy.config import OBS_SOURCES, PolicyConfig
 from kdil_studio.policy.dataset import PolicyEpisode, from_arrays
@@ -44,6 +49,32 @@ def default_run_name(task: str, obs: str, seed: int) -> str:
 def rollout_result_path(run_dir: str | Path, instances: str, seed: int) -> Path:
     """Where :func:`rollout_run` writes the result of ``instances`` from ``seed``: ``run_dir/rollouts/<instances>_s<seed>.json``."""
     return Path(run_dir) / "rollouts" / f"{instances}_s{seed}.json"
+
+
+def observation_provenance(roles: list[str], obs: str, templates_dir: str | Path = TEMPLATES_DIR) -> dict:
+    """What an obs source's first-frame keypoints depend on besides the frame:
+    ``{"templates_hash", "matching_version"}`` (:func:`kdil_studio.policy.observe.templates_hash`
+    of the roles' templates, :data:`kdil_studio.matching.pipeline.VERSION`); both None for
+    ``oracle``, which reads the simulator."""
+    if obs == "oracle":
+        return {"templates_hash": None, "matching_version": None}
+    return {"templates_hash": templates_hash(roles, templates_dir), "matching_version": MATCHING_VERSION}
+
+
+def provenance_change(info: dict, templates_dir: str | Path = TEMPLATES_DIR) -> str | None:
+    """None when a run's ``run.json`` ``info`` records the keypoint provenance that
+    ``templates_dir`` and this code give now; else a phrase saying what changed (a run.json
+    that records no matching version counts as another version)."""
+    now = observation_provenance(info["roles"], info["obs"], templates_dir)
+    then = {k: info.get(k) for k in now}
+    if then == now:
+        return None
+
+    def say(p: dict) -> str:
+        version = "unrecorded" if p["matching_version"] is None else f"v{p['matching_version']}"
+        return f"templates {str(p['templates_hash'])[:15]}…, matching {version}"
+
+    return f"it was trained on keypoints of {say(then)}, now they come from {say(now)}"
 
 
 def _session_datasets(session_dir: Path) -> list[Path]:
@@ -132,14 +163,15 @@ def train_session(session: str, task: str, obs: str = "fine", steps: int = 1000,
 
     keypoint_names = [f"{t.name}/{k.name}" for t in observer.templates for k in t.keypoints] \
         if observer is not None else list(chosen[0][1].episode(chosen[0][2][0]).meta.get("keypoint_names", []))
+    provenance = observation_provenance(roles, obs, templates_dir)
     run_info = {"session": session, "task": task, "obs": obs, "roles": roles, "device": device,
-                "templates_hash": templates_hash(roles, templates_dir) if obs != "oracle" else None,
-                "episodes": used}
+                **provenance, "episodes": used}
     run_json = run_dir / "run.json"
     if resume and run_json.exists():
         saved = json.loads(run_json.read_text())
-        if saved.get("episodes") != used or saved.get("templates_hash") != run_info["templates_hash"]:
-            raise InputError(f"cannot resume {run_dir}: the session's demonstrations or templates changed")
+        if saved.get("episodes") != used or {k: saved.get(k) for k in provenance} != provenance:
+            raise InputError(f"cannot resume {run_dir}: the session's demonstrations, the templates or the "
+                             f"matching version changed")
     if not resume:
         if (run_dir / "checkpoints" / "latest.pt").exists():
             raise InputError(f"{run_dir} already holds a run; pass --resume or pick another --run")
@@ -180,8 +212,13 @@ def _write_normalizer(run_dir: Path) -> None:
 
 def rollout_run(run_dir: str | Path, episodes: int = 20, instances: str = "seen", seed: int = 0,
                 progress: ProgressFn | None = None, device: str = "cpu", time_limit: int | None = None,
-                write: bool = True, record: bool = True, record_every: int | None = None) -> dict:
+                write: bool = True, record: bool = True, record_every: int | None = None,
+                templates_dir: str | Path = TEMPLATES_DIR, allow_changed_matching: bool = False) -> dict:
     """Evaluate a run open loop in ``episodes`` fresh worlds.
+
+    The keypoints are matched with the templates in ``templates_dir``; unless
+    ``allow_changed_matching``, a run trained on keypoints of other templates or another
+    matching version is refused (:func:`provenance_change`).
 
     Episode i resets ``SimEnv(task, instance_i, seed + i)`` (instances cycled from the
     split, or one named instance; cameras rendered when the obs source or the recording
@@ -215,15 +252,19 @@ def rollout_run(run_dir: str | Path, episodes: int = 20, instances: str = "seen"
     task, obs, roles = info["task"], info["obs"], info["roles"]
     if episodes < 1:
         raise InputError(f"--episodes must be >= 1, got {episodes}")
+    change = None if allow_changed_matching else provenance_change(info, templates_dir)
+    if change is not None:
+        raise InputError(f"{run_dir}: {change}; retrain the run, or pass --allow-changed-matching to execute it anyway")
     policy, pinfo = load_policy(run_dir)
-    observer = Observer(roles, obs, device=device)
+    observer = Observer(roles, obs, templates_dir=templates_dir, device=device)
     plan = episode_plan(task, instances, episodes, seed)
     if record:
         from kdil_studio.replay.matches import FrameMatcher
         from kdil_studio.replay.rollout import RolloutRecorder
 
         session_dir = run_dir.parent.parent
-        matcher = FrameMatcher(observer if obs != "oracle" else Observer(roles, "fine", device=device))
+        matcher = FrameMatcher(observer if obs != "oracle"
+                               else Observer(roles, "fine", templates_dir=templates_dir, device=device))
     head = {"run": str(run_dir), "task": task, "obs": obs, "instances": instances, "seed": int(seed),
             "checkpoint_step": int(pinfo.get("step", -1))}
     rows = []
