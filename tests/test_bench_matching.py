@@ -100,9 +100,11 @@ def test_table_removal_drops_exactly_the_table(envs):
 
 def test_row_schema_and_table():
     tally = ma._Tally()
-    tally.add(("mug", "kdil-dense", "fps", "coarse+fine", "in"), np.array([0.01, 0.02, 0.05]), 12.0, "mug_a")
-    tally.add(("mug", "kdil-dense", "fps", "coarse+fine", "in"), np.array([0.0, 0.01, 0.01]), 14.0, "mug_b")
-    tally.add(("mug", "kdil-dense", "fps", "coarse+fine", "in"), np.array([0.0, 0.0, 0.03]), 16.0, "mug_b")
+    names = ("rim", "handle", "base")
+    key = ("mug", "kdil-dense", "fps", "coarse+fine", "in")
+    tally.add(key, np.array([0.01, 0.02, 0.05]), 12.0, "mug_a", hidden=np.array([0, 0, 1], bool), names=names)
+    tally.add(key, np.array([0.0, 0.01, 0.01]), 14.0, "mug_b", hidden=np.array([0, 0, 0], bool), names=names)
+    tally.add(key, np.array([0.0, 0.0, 0.03]), 16.0, "mug_b", hidden=np.array([0, 0, 1], bool), names=names)
     rows = tally.rows(ma.ROW_FIELDS)
     assert len(rows) == 1
     row = rows[0]
@@ -111,16 +113,26 @@ def test_row_schema_and_table():
     assert row["mean_error_cm"] == pytest.approx(100 * 0.13 / 9)
     assert row["matched_rate"] == pytest.approx(7 / 9)
     assert row["median_ms"] == pytest.approx(14.0)
+    assert row["hidden_rate"] == pytest.approx(2 / 9)
+    assert row["visible_mean_error_cm"] == pytest.approx(100 * 0.05 / 7)
+    assert row["visible_matched_rate"] == pytest.approx(1.0)
+    by_kp = {r["keypoint"]: r for r in tally.keypoint_rows(ma.ROW_FIELDS)}
+    assert by_kp["base"]["mean_error_cm"] == pytest.approx(100 * 0.09 / 3)
+    assert by_kp["base"]["matched_rate"] == pytest.approx(1 / 3) and by_kp["base"]["hidden_rate"] == pytest.approx(2 / 3)
+    assert by_kp["rim"]["hidden_rate"] == 0 and by_kp["rim"]["n_scenes"] == 3
     by_instance = {r["instance"]: r for r in tally.instance_rows(ma.ROW_FIELDS)}
     assert by_instance["mug_a"]["mean_error_cm"] == pytest.approx(100 * 0.08 / 3)
     assert by_instance["mug_b"]["mean_error_cm"] == pytest.approx(100 * 0.05 / 6)
     assert by_instance["mug_b"]["matched_rate"] == pytest.approx(5 / 6) and by_instance["mug_b"]["n_scenes"] == 2
-    result = {"rows": rows, "instance_rows": tally.instance_rows(ma.ROW_FIELDS), "goal": {"target": ma.GOAL, "met": {"mug/fps": True}}, "notes": [],
+    result = {"rows": rows, "instance_rows": tally.instance_rows(ma.ROW_FIELDS),
+              "keypoint_rows": tally.keypoint_rows(ma.ROW_FIELDS), "goal": {"target": ma.GOAL, "met": {"mug/fps": True}}, "notes": [],
               "settings": {"n_scenes": 2}, "wall_s": 1.0, "peak_rss_mb": 1.0, "threads": 1}
     json.dumps(result)
     table = ma.format_table(result)
     assert "| mug | kdil-dense | fps | in | - | - | 1.44 / 78% / 14 |" in table
     assert "- mug | kdil-dense | fps: mug_a 2.67 / 67%, mug_b 0.83 / 83%" in table
+    assert "- mug | kdil-dense | fps: hidden 22%, visible 0.71 / 100%" in table
+    assert "- mug | kdil-dense | fps: rim 0.3 / 100%, handle 1.0 / 100%, base 3.0 / 33% (hidden 67%)" in table
 
 
 @pytest.mark.skipif(scans.meshes_root() is None, reason=f"no meshes at {scans.MESHES_DIR}")
@@ -154,3 +166,17 @@ def test_shipped_templates_build_and_validate(tmp_path):
         assert template.category == stem and template.name == f"{stem}-{info['kind']}"
         assert len(template.keypoints) >= 3
     assert report["mug"]["kind"] == "named" and "handle_outer" in report["mug"]["keypoints"]
+
+
+def test_hidden_keypoints_are_those_the_cloud_does_not_show(envs):
+    """On a rendered drawer scene: a cloud point is visible; points 5 cm beyond the cloud's top
+    and beyond its far side are hidden, and 5 mm off the surface still counts as visible."""
+    env = envs("drawer")
+    reset_scene(env, 0)
+    scene = render_scene(env, None, np.random.default_rng(0))
+    cabinet = scene.object_index == env.roles.index("drawer")
+    visible = scene.cloud.points[np.flatnonzero(cabinet)[0]]
+    top = scene.cloud.points[cabinet][np.argmax(scene.cloud.points[cabinet][:, 2])]
+    back = scene.cloud.points[cabinet][np.argmax(scene.cloud.points[cabinet][:, 0])] + np.array([0.05, 0, 0])
+    truth = np.stack([visible, top + np.array([0, 0, 0.05]), back, top + np.array([0, 0, 0.005])])
+    np.testing.assert_array_equal(ma.hidden_keypoints(truth, scene.cloud.points), [False, True, True, False])

@@ -48,6 +48,9 @@ METHODS = (("top1", "top1"), ("coarse", "coarse"), ("fine", "coarse+fine"))
 """(pipeline method, row label)."""
 MATCHED_CM = 3.0
 """A keypoint is matched when its error is below this (paper, Table IV)."""
+HIDDEN_M = 0.01
+"""A keypoint is hidden in a scene when no cloud point lies this close to its true position:
+only the coarse fit can place it (fine matching searches the visible cloud)."""
 GOAL = {"mean_error_cm": 1.5, "matched_rate": 0.9}
 """Issue goal for kdil-dense coarse+fine, unseen instances, table in, every category."""
 ORACLE = "oracle"
@@ -89,26 +92,37 @@ def oracle_template(template: KnowledgeTemplate, parts: np.ndarray) -> Knowledge
 
 
 class _Tally:
-    """Errors (m) and times (ms) per row key, and the errors per (row key, instance)."""
+    """Errors (m), hidden flags and times (ms) per row key; errors per (row key, instance) and
+    per (row key, keypoint name)."""
 
     def __init__(self) -> None:
         self.errors: dict[tuple, list[np.ndarray]] = {}
+        self.hidden: dict[tuple, list[np.ndarray]] = {}
         self.times: dict[tuple, list[float]] = {}
         self.scenes: dict[tuple, int] = {}
         self.by_instance: dict[tuple, list[np.ndarray]] = {}
+        self.by_keypoint: dict[tuple, list[tuple[float, bool]]] = {}
 
-    def add(self, key: tuple, errors: np.ndarray, ms: float, instance: str | None = None) -> None:
+    def add(self, key: tuple, errors: np.ndarray, ms: float, instance: str | None = None,
+            hidden: np.ndarray | None = None, names: tuple[str, ...] | None = None) -> None:
+        """One scene's (K,) errors (m) under ``key``; ``hidden`` (K,) bool marks keypoints whose
+        true position the cloud does not show (default: none), ``names`` the K keypoint names."""
         errors = np.asarray(errors, dtype=np.float64)
+        hidden = np.zeros(errors.shape, bool) if hidden is None else np.asarray(hidden, bool)
         self.errors.setdefault(key, []).append(errors)
+        self.hidden.setdefault(key, []).append(hidden)
         self.times.setdefault(key, []).append(float(ms))
         self.scenes[key] = self.scenes.get(key, 0) + 1
         if instance is not None:
             self.by_instance.setdefault((*key, instance), []).append(errors)
+        for name, e, h in zip(names or (), errors, hidden):
+            self.by_keypoint.setdefault((*key, name), []).append((float(e), bool(h)))
 
     def rows(self, fields: tuple[str, ...]) -> list[dict]:
         out = []
         for key, errs in self.errors.items():
             e = np.concatenate(errs) * 100.0
+            seen = ~np.concatenate(self.hidden[key])
             out.append({
                 **dict(zip(fields, key)),
                 "mean_error_cm": float(e.mean()),
@@ -117,6 +131,9 @@ class _Tally:
                 "median_ms": float(np.median(self.times[key])),
                 "n_scenes": self.scenes[key],
                 "n_keypoints": int(e.size),
+                "hidden_rate": float(1.0 - seen.mean()),
+                "visible_mean_error_cm": float(e[seen].mean()) if seen.any() else None,
+                "visible_matched_rate": float(np.mean(e[seen] < MATCHED_CM)) if seen.any() else None,
             })
         return out
 
@@ -129,22 +146,42 @@ class _Tally:
                         "matched_rate": float(np.mean(e < MATCHED_CM)), "n_scenes": len(errs)})
         return out
 
+    def keypoint_rows(self, fields: tuple[str, ...]) -> list[dict]:
+        """Per (row key, keypoint name): mean error (cm), matched rate, hidden rate, scene count."""
+        out = []
+        for key, pairs in self.by_keypoint.items():
+            e = np.array([p[0] for p in pairs]) * 100.0
+            out.append({**dict(zip((*fields, "keypoint"), key)), "mean_error_cm": float(e.mean()),
+                        "matched_rate": float(np.mean(e < MATCHED_CM)),
+                        "hidden_rate": float(np.mean([p[1] for p in pairs])), "n_scenes": len(pairs)})
+        return out
+
 
 ROW_FIELDS = ("category", "backend", "template", "method", "table")
+
+
+def hidden_keypoints(truth: np.ndarray, cloud_points: np.ndarray) -> np.ndarray:
+    """(K,) bool: true keypoint positions (K, 3) farther than :data:`HIDDEN_M` from every
+    cloud point (N, 3), i.e. on surfaces the cameras did not see (or cut by the voxel grid)."""
+    gap = torch.cdist(torch.from_numpy(np.asarray(truth, np.float32)),
+                      torch.from_numpy(np.asarray(cloud_points, np.float32))).min(dim=1).values
+    return (gap > HIDDEN_M).numpy()
 
 
 def match_all(tally: _Tally, category: str, backend_name: str, templates: dict[str, KnowledgeTemplate],
               truths: dict[str, np.ndarray], scene: EvalScene, params: MatchParams, seed: int,
               tables: tuple[str, ...] = ("in", "removed"), instance: str | None = None) -> None:
     """Match every template by every method on ``scene`` with the table in and/or removed; tally
-    errors (also under ``instance`` when given)."""
+    errors (also under ``instance`` when given, and per keypoint with its hidden flag)."""
+    hidden = {tname: hidden_keypoints(truths[tname], scene.cloud.points) for tname in templates}
     for table in tables:
         s = scene if table == "in" else scene.without_table()
         for tname, template in templates.items():
             for method, label in METHODS:
                 result = match(template, s.cloud, method=method, params=params, seed=seed)
                 err = np.linalg.norm(result.positions - truths[tname], axis=1)
-                tally.add((category, backend_name, tname, label, table), err, result.timings_ms["total"], instance)
+                tally.add((category, backend_name, tname, label, table), err, result.timings_ms["total"], instance,
+                          hidden=hidden[tname], names=template.names)
 
 
 def run_category(
@@ -214,13 +251,17 @@ def run(
     templates_dir: Path | None = Path("templates"),
     echo: Callable[[str], None] = lambda s: None,
 ) -> dict:
-    """The whole benchmark: ``{"rows": [...], "instance_rows": [...], "goal": {...}, "settings": {...},
-    "notes": [...]}``.
+    """The whole benchmark: ``{"rows": [...], "instance_rows": [...], "keypoint_rows": [...],
+    "goal": {...}, "settings": {...}, "notes": [...]}``.
 
     Rows have ``category, backend, template, method, table, mean_error_cm,
-    median_error_cm, matched_rate, median_ms, n_scenes, n_keypoints``; instance rows split
+    median_error_cm, matched_rate, median_ms, n_scenes, n_keypoints`` and the share of
+    hidden keypoints (:func:`hidden_keypoints`) with the error of the visible ones
+    (``hidden_rate, visible_mean_error_cm, visible_matched_rate``); instance rows split
     the simulated categories' rows by unseen instance (``instance, mean_error_cm,
-    matched_rate, n_scenes``), so a miss can be traced to the instance that causes it.
+    matched_rate, n_scenes``) and keypoint rows by template keypoint (``keypoint,
+    mean_error_cm, matched_rate, hidden_rate, n_scenes``), so a miss can be traced to the
+    instance and the keypoints that cause it.
     """
     from kdil_studio.features.registry import get_extractor
 
@@ -256,6 +297,7 @@ def run(
     return {
         "rows": rows,
         "instance_rows": tally.instance_rows(ROW_FIELDS),
+        "keypoint_rows": tally.keypoint_rows(ROW_FIELDS),
         "goal": {"target": GOAL, "met": goal},
         "templates": templates,
         "scans": scan_info,
@@ -303,6 +345,22 @@ def format_table(result: dict) -> str:
     if by_row:
         lines.append("\nper unseen instance (coarse+fine, table in, cm / <3cm):")
         lines += [f"- {cat} | {backend} | {tname}: " + ", ".join(cells) for (cat, backend, tname), cells in by_row.items()]
+    final = [r for r in result["rows"] if r["method"] == "coarse+fine" and r["table"] == "in" and "hidden_rate" in r]
+    if final:
+        lines.append(f"\nhidden keypoints (true position > {100 * HIDDEN_M:.0f} cm from the cloud) and the visible ones "
+                     "(coarse+fine, table in, cm / <3cm):")
+        lines += [f"- {r['category']} | {r['backend']} | {r['template']}: hidden {r['hidden_rate']:.0%}"
+                  + ("" if r["visible_mean_error_cm"] is None else
+                     f", visible {r['visible_mean_error_cm']:.2f} / {r['visible_matched_rate']:.0%}") for r in final]
+    by_kp: dict[tuple, list[str]] = {}
+    for r in result.get("keypoint_rows", []):
+        if r["method"] == "coarse+fine" and r["table"] == "in" and r["backend"] != ORACLE:
+            by_kp.setdefault((r["category"], r["backend"], r["template"]), []).append(
+                f"{r['keypoint']} {r['mean_error_cm']:.1f} / {r['matched_rate']:.0%}"
+                + (f" (hidden {r['hidden_rate']:.0%})" if r["hidden_rate"] > 0 else ""))
+    if by_kp:
+        lines.append("\nper keypoint (coarse+fine, table in, cm / <3cm):")
+        lines += [f"- {cat} | {backend} | {tname}: " + ", ".join(cells) for (cat, backend, tname), cells in by_kp.items()]
     for note in result.get("notes", []):
         lines.append(note)
     lines.append(f"{result['settings']['n_scenes']} scenes per category; wall {result['wall_s']:.0f} s; "
