@@ -1,7 +1,8 @@
 # Two entry points for a fresh machine: `make demo` and `make test`.
 # Both create .venv when missing, install torch first (the CPU wheel pinned here;
-# pyproject asks only for a range), then the package with its dev extras, and the
-# Debian packages the project needs when they are missing.
+# pyproject asks only for a range), then the package with its dev extras at the
+# versions of constraints.txt (the last set the suite passed on), and the Debian
+# packages the project needs when they are missing.
 
 VENV    := .venv
 PY      := $(VENV)/bin/python
@@ -21,12 +22,12 @@ test: $(STAMP)
 
 venv: $(STAMP)
 
-$(STAMP): pyproject.toml Makefile
+$(STAMP): pyproject.toml Makefile constraints.txt
 	@$(MAKE) --no-print-directory apt
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PIP) install -q --upgrade pip
-	$(PIP) show torch >/dev/null 2>&1 || $(PIP) install -q $(TORCH)
-	$(PIP) install -q -e '.[dev]'
+	$(PIP) show torch >/dev/null 2>&1 || $(PIP) install -q $(TORCH) -c constraints.txt
+	$(PIP) install -q -e '.[dev]' -c constraints.txt
 	touch $(STAMP)
 
 apt:
