@@ -120,7 +120,8 @@ def rollout_cmd(
         bar = progress.add_task(f"rollouts ({instances})", total=episodes)
         result = rollout_run(run, episodes=episodes, instances=instances, seed=seed, device=device,
                              record=record, record_every=record_every, time_limit=time_limit,
-                             allow_changed_matching=allow_changed_matching, progress=lambda stage, done, total, row: progress.update(bar, completed=done))
+                             allow_changed_matching=allow_changed_matching,
+                             progress=lambda stage, done, total, row: progress.update(bar, completed=done))
     typer.echo(summary_table(result))
     typer.echo(f"wrote {rollout_result_path(run, instances, seed)}")
     if record:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import math
 import socket
+import subprocess
+import sys
 import urllib.request
 
 import numpy as np
@@ -334,3 +336,8 @@ def test_rollout_refuses_a_run_trained_on_other_keypoints(tmp_path, monkeypatch)
     (run / "run.json").write_text(json.dumps(info))
     with pytest.raises(InputError, match="matching unrecorded"):
         go()
+    cli = subprocess.run([sys.executable, "-m", "kdil_studio.cli", "rollout", str(run), "--episodes", "1"],
+                         capture_output=True, text=True, timeout=300)
+    assert cli.returncode == 2 and "Traceback" not in cli.stderr
+    (line,) = cli.stderr.strip().splitlines()
+    assert line.startswith("error: ") and "matching unrecorded" in line and "--allow-changed-matching" in line

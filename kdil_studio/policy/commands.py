@@ -163,13 +163,12 @@ def train_session(session: str, task: str, obs: str = "fine", steps: int = 1000,
 
     keypoint_names = [f"{t.name}/{k.name}" for t in observer.templates for k in t.keypoints] \
         if observer is not None else list(chosen[0][1].episode(chosen[0][2][0]).meta.get("keypoint_names", []))
-    provenance = observation_provenance(roles, obs, templates_dir)
     run_info = {"session": session, "task": task, "obs": obs, "roles": roles, "device": device,
-                **provenance, "episodes": used}
+                **observation_provenance(roles, obs, templates_dir), "episodes": used}
     run_json = run_dir / "run.json"
     if resume and run_json.exists():
         saved = json.loads(run_json.read_text())
-        if saved.get("episodes") != used or {k: saved.get(k) for k in provenance} != provenance:
+        if saved.get("episodes") != used or provenance_change(saved, templates_dir) is not None:
             raise InputError(f"cannot resume {run_dir}: the session's demonstrations, the templates or the "
                              f"matching version changed")
     if not resume:
