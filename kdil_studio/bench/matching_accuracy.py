@@ -92,8 +92,8 @@ def oracle_template(template: KnowledgeTemplate, parts: np.ndarray) -> Knowledge
 
 
 class _Tally:
-    """Errors (m), hidden flags and times (ms) per row key; errors per (row key, instance) and
-    per (row key, keypoint name)."""
+    """Errors (m), hidden flags, times (ms) and keypoint names per row key, and the errors per
+    (row key, instance)."""
 
     def __init__(self) -> None:
         self.errors: dict[tuple, list[np.ndarray]] = {}
@@ -101,7 +101,7 @@ class _Tally:
         self.times: dict[tuple, list[float]] = {}
         self.scenes: dict[tuple, int] = {}
         self.by_instance: dict[tuple, list[np.ndarray]] = {}
-        self.by_keypoint: dict[tuple, list[tuple[float, bool]]] = {}
+        self.names: dict[tuple, tuple[str, ...]] = {}
 
     def add(self, key: tuple, errors: np.ndarray, ms: float, instance: str | None = None,
             hidden: np.ndarray | None = None, names: tuple[str, ...] | None = None) -> None:
@@ -115,8 +115,8 @@ class _Tally:
         self.scenes[key] = self.scenes.get(key, 0) + 1
         if instance is not None:
             self.by_instance.setdefault((*key, instance), []).append(errors)
-        for name, e, h in zip(names or (), errors, hidden):
-            self.by_keypoint.setdefault((*key, name), []).append((float(e), bool(h)))
+        if names is not None:
+            self.names[key] = tuple(names)
 
     def rows(self, fields: tuple[str, ...]) -> list[dict]:
         out = []
@@ -149,11 +149,13 @@ class _Tally:
     def keypoint_rows(self, fields: tuple[str, ...]) -> list[dict]:
         """Per (row key, keypoint name): mean error (cm), matched rate, hidden rate, scene count."""
         out = []
-        for key, pairs in self.by_keypoint.items():
-            e = np.array([p[0] for p in pairs]) * 100.0
-            out.append({**dict(zip((*fields, "keypoint"), key)), "mean_error_cm": float(e.mean()),
-                        "matched_rate": float(np.mean(e < MATCHED_CM)),
-                        "hidden_rate": float(np.mean([p[1] for p in pairs])), "n_scenes": len(pairs)})
+        for key, names in self.names.items():
+            e = np.stack(self.errors[key]) * 100.0  # (scenes, K): one template per key
+            hidden = np.stack(self.hidden[key])
+            for k, name in enumerate(names):
+                out.append({**dict(zip((*fields, "keypoint"), (*key, name))), "mean_error_cm": float(e[:, k].mean()),
+                            "matched_rate": float(np.mean(e[:, k] < MATCHED_CM)),
+                            "hidden_rate": float(hidden[:, k].mean()), "n_scenes": len(e)})
         return out
 
 
@@ -345,7 +347,7 @@ def format_table(result: dict) -> str:
     if by_row:
         lines.append("\nper unseen instance (coarse+fine, table in, cm / <3cm):")
         lines += [f"- {cat} | {backend} | {tname}: " + ", ".join(cells) for (cat, backend, tname), cells in by_row.items()]
-    final = [r for r in result["rows"] if r["method"] == "coarse+fine" and r["table"] == "in" and "hidden_rate" in r]
+    final = [r for r in result["rows"] if r["method"] == "coarse+fine" and r["table"] == "in"]
     if final:
         lines.append(f"\nhidden keypoints (true position > {100 * HIDDEN_M:.0f} cm from the cloud) and the visible ones "
                      "(coarse+fine, table in, cm / <3cm):")
