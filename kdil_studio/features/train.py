@@ -90,18 +90,14 @@ def _augment(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
     # hue rotation about the grey axis (any angle), channel permutation, saturation
     angle = u(-math.pi, math.pi)
     cos, sin = torch.cos(angle), torch.sin(angle)
-    k = torch.full((b,), 1 / math.sqrt(3))
-    # Rodrigues rotation matrix about (1, 1, 1)/sqrt(3)
-    kx = k
+    # Rodrigues: R = I + sin K + (1 - cos) K², K the cross-product matrix of (1, 1, 1)/sqrt(3)
     eye = torch.eye(3).expand(b, 3, 3)
-    kmat = torch.zeros(b, 3, 3)
-    kmat[:, 0, 1], kmat[:, 0, 2], kmat[:, 1, 2] = -kx, kx, -kx
-    kmat[:, 1, 0], kmat[:, 2, 0], kmat[:, 2, 1] = kx, -kx, kx
+    kmat = (torch.tensor([[0.0, -1.0, 1.0], [1.0, 0.0, -1.0], [-1.0, 1.0, 0.0]]) * (1 / math.sqrt(3))).expand(b, 3, 3)
     rot = eye + sin.view(b, 1, 1) * kmat + (1 - cos).view(b, 1, 1) * (kmat @ kmat)
     rot = torch.where((torch.rand(b, generator=gen) < 0.7).view(b, 1, 1), rot, eye)
     perm = torch.stack([torch.randperm(3, generator=gen) for _ in range(b)])
     use_perm = torch.rand(b, generator=gen) < 0.3
-    pmat = torch.where(use_perm.view(b, 1, 1), eye[:, :, :] .gather(1, perm[:, :, None].expand(b, 3, 3)), eye)
+    pmat = torch.where(use_perm.view(b, 1, 1), eye.gather(1, perm[:, :, None].expand(b, 3, 3)), eye)
     shape = x.shape
     x = torch.bmm(pmat @ rot, x.reshape(b, 3, -1)).reshape(shape)
     grey = x.mean(1, keepdim=True)
