@@ -5,12 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from kdil_studio.features.dense import SHIPPED_WEIGHTS, DenseNet, load_weights
-from kdil_studio.features.train import TrainConfig, _augment, _pair_loss, _sample_batch, train
+from kdil_studio.features.train import TrainConfig, _augment, _pair_loss, _sample_batch, keypoint_transfer_error, train
 from kdil_studio.features.train_data import (
     CATEGORIES,
     STRIDE,
+    ViewSet,
     metric_coords,
     random_training_instance,
     render_views,
@@ -127,3 +129,46 @@ def test_shipped_weights_record_their_training():
     for category in CATEGORIES:
         v = training["validation_cm"][category]
         assert v["trained"]["mean_cm"] < v["untrained"]["mean_cm"]
+
+
+class _ColorNet(torch.nn.Module):
+    """Features = the unit direction of each 4x4 block's mean colour about mid grey."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.normalize(F.avg_pool2d(x - 0.5, STRIDE), dim=1)
+
+
+def _two_views(decoy: bool) -> ViewSet:
+    """Two instances, 8x8 cells: object cells rows/cols 2..5, each with its own colour; two keypoints.
+
+    With ``decoy``, view 1's background cell (0, 0) takes the colour of keypoint 0's cell in
+    view 0, and view 1's own cell there is shifted a little (still the nearest object cell).
+    """
+    n = 8
+    rgb = np.full((2, n * STRIDE, n * STRIDE, 3), 60, np.uint8)
+    part = np.full((2, n, n), -1, np.int8)
+    for i in range(2, 6):
+        for j in range(2, 6):
+            rgb[:, i * STRIDE:(i + 1) * STRIDE, j * STRIDE:(j + 1) * STRIDE] = (i * 40 + 20, j * 40 + 20, 230)
+            part[:, i, j] = 0
+    if decoy:
+        rgb[1, :STRIDE, :STRIDE] = rgb[0, 3 * STRIDE, 3 * STRIDE]
+        rgb[1, 3 * STRIDE:4 * STRIDE, 3 * STRIDE:4 * STRIDE] += np.array([5, 0, 0], np.uint8)
+    rows, cols = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    xyz = np.stack([cols * 0.01, rows * 0.01, np.zeros_like(rows)], -1).astype(np.float32)
+    cells = np.array([[3, 3], [4, 5]])  # (row, col) of the two keypoints
+    pixels = (cells[:, ::-1] * STRIDE + 2).astype(np.float32)
+    return ViewSet("mug", rgb, part, np.zeros((2, n, n, 3), np.float32), np.stack([xyz, xyz]), np.array([0, 1]),
+                   np.stack([xyz[cells[:, 0], cells[:, 1]]] * 2), np.stack([pixels] * 2), np.ones((2, 2), bool),
+                   ["a", "b"])
+
+
+def test_keypoint_transfer_error_separates_background_landings():
+    clean = keypoint_transfer_error(_ColorNet(), _two_views(decoy=False))
+    assert clean["n"] == 4 and clean["mean_cm"] == 0 and clean["off_object_rate"] == 0
+    assert clean["object_mean_cm"] == 0
+    # one of four transfers lands on the background cell 3 cells up and left: 3 * sqrt(2) cm off
+    decoyed = keypoint_transfer_error(_ColorNet(), _two_views(decoy=True))
+    assert decoyed["off_object_rate"] == pytest.approx(0.25)
+    assert decoyed["mean_cm"] == pytest.approx(3 * np.sqrt(2) / 4, abs=1e-4)
+    assert decoyed["object_mean_cm"] == pytest.approx(0, abs=1e-6) and decoyed["object_median_cm"] == 0

@@ -213,19 +213,26 @@ def _features(net: DenseNet, rgb: np.ndarray) -> np.ndarray:
 
 
 def keypoint_transfer_error(net: DenseNet, vs: ViewSet) -> dict[str, float]:
-    """Mean/median 3D error (cm) of nearest-feature transfer of GT keypoints between instances.
+    """3D error (cm) of nearest-feature transfer of GT keypoints between instances.
 
     For each ordered pair of views of different instances and each keypoint visible in
     both, the feature at the keypoint's cell in view A is matched to its most similar cell
     (with depth) anywhere in view B; the error is the distance of that cell's 3D point to
-    B's ground-truth keypoint.
+    B's ground-truth keypoint. The whole frame holds floor, table and distractors, which
+    matching's workspace cloud mostly does not, so the same transfer is also made among B's
+    object cells only (what part discrimination alone gives).
+
+    Returns:
+        ``mean_cm``, ``median_cm`` and ``n`` (transfers) of the whole-frame match,
+        ``off_object_rate`` (share of whole-frame matches that land off the object), and
+        ``object_mean_cm``, ``object_median_cm`` of the match among object cells.
     """
     was_training = net.training
     net.eval()
     feats = _features(net, vs.rgb)
     net.train(was_training)
-    n, h, w, _ = feats.shape
-    errors = []
+    n, h, w, d = feats.shape
+    errors, object_errors, off_object = [], [], []
     for a in range(n):
         for b in range(n):
             if vs.instance[a] == vs.instance[b]:
@@ -234,15 +241,22 @@ def keypoint_transfer_error(net: DenseNet, vs: ViewSet) -> dict[str, float]:
             if both.size == 0:
                 continue
             valid_b = np.isfinite(vs.xyz[b, ..., 0]).reshape(-1)
-            fb = feats[b].reshape(-1, feats.shape[-1])[valid_b]
+            on_object = (vs.part[b].reshape(-1) >= 0)[valid_b]
             xyz_b = vs.xyz[b].reshape(-1, 3)[valid_b]
             cols = np.clip((vs.kp_pixels[a, both, 0] // STRIDE).astype(int), 0, w - 1)
             rows = np.clip((vs.kp_pixels[a, both, 1] // STRIDE).astype(int), 0, h - 1)
-            fq = feats[a, rows, cols]
-            best = np.argmax(fq @ fb.T, 1)
+            score = feats[a, rows, cols] @ feats[b].reshape(-1, d)[valid_b].T  # (k, valid cells)
+            best = np.argmax(score, 1)
             errors.append(np.linalg.norm(xyz_b[best] - vs.keypoints[b, both], axis=1))
+            off_object.append(~on_object[best])
+            if on_object.any():
+                best_on = np.flatnonzero(on_object)[np.argmax(score[:, on_object], 1)]
+                object_errors.append(np.linalg.norm(xyz_b[best_on] - vs.keypoints[b, both], axis=1))
     e = np.concatenate(errors) * 100 if errors else np.array([np.nan])
-    return {"mean_cm": float(e.mean()), "median_cm": float(np.median(e)), "n": int(e.size)}
+    eo = np.concatenate(object_errors) * 100 if object_errors else np.array([np.nan])
+    return {"mean_cm": float(e.mean()), "median_cm": float(np.median(e)), "n": int(e.size),
+            "off_object_rate": float(np.concatenate(off_object).mean()) if off_object else float("nan"),
+            "object_mean_cm": float(eo.mean()), "object_median_cm": float(np.median(eo))}
 
 
 def render_training_data(cfg: TrainConfig, log: Callable[[str], None]) -> tuple[dict[str, ViewSet], dict[str, ViewSet]]:
@@ -321,7 +335,9 @@ def train(out: Path, seed: int = 0, minutes: float | None = 55.0, steps: int | N
         t_train = time.time() - t_train
         net.eval()
         trained = {c: keypoint_transfer_error(net, v) for c, v in val_sets.items()}
-        log("trained keypoint transfer error: " + ", ".join(f"{c} {r['mean_cm']:.2f} cm" for c, r in trained.items()))
+        log("trained keypoint transfer error: " + ", ".join(
+            f"{c} {r['mean_cm']:.2f} cm ({100 * r['off_object_rate']:.0f} % off the object; "
+            f"among object cells {r['object_mean_cm']:.2f} cm)" for c, r in trained.items()))
         record = {
             "config": asdict(cfg),
             "steps_done": step,
