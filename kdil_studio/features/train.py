@@ -252,11 +252,15 @@ def keypoint_transfer_error(net: DenseNet, vs: ViewSet) -> dict[str, float]:
             if on_object.any():
                 best_on = np.flatnonzero(on_object)[np.argmax(score[:, on_object], 1)]
                 object_errors.append(np.linalg.norm(xyz_b[best_on] - vs.keypoints[b, both], axis=1))
-    e = np.concatenate(errors) * 100 if errors else np.array([np.nan])
-    eo = np.concatenate(object_errors) * 100 if object_errors else np.array([np.nan])
+    e, eo = _joined(errors) * 100, _joined(object_errors) * 100
     return {"mean_cm": float(e.mean()), "median_cm": float(np.median(e)), "n": int(e.size),
-            "off_object_rate": float(np.concatenate(off_object).mean()) if off_object else float("nan"),
+            "off_object_rate": float(_joined(off_object).mean()),
             "object_mean_cm": float(eo.mean()), "object_median_cm": float(np.median(eo))}
+
+
+def _joined(chunks: list[np.ndarray]) -> np.ndarray:
+    """The chunks concatenated, or [NaN] when there are none (no transfer was possible)."""
+    return np.concatenate(chunks) if chunks else np.array([np.nan])
 
 
 def render_training_data(cfg: TrainConfig, log: Callable[[str], None]) -> tuple[dict[str, ViewSet], dict[str, ViewSet]]:
