@@ -165,7 +165,8 @@ def demo(seed: int = typer.Option(0, help="Seed of the generated scenes.")) -> N
 def features_train(
     out: Path = typer.Option(..., help="Weights file to write (a .sha256 file is written beside it)."),
     seed: int = typer.Option(0, help="Seed of the rendered data and the training."),
-    minutes: float = typer.Option(55.0, help="Wall-clock budget; training stops early when it runs out."),
+    minutes: float = typer.Option(
+        None, help="Optional wall-clock cap; a capped run stops early, and its weights then differ from the seed's."),
 ) -> None:
     """Train kdil-dense on renders of freshly randomised instances (reproduces the shipped weights)."""
     from kdil_studio.features.train import train

@@ -2,13 +2,23 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
 
 from kdil_studio.features.dense import SHIPPED_WEIGHTS, DenseNet, load_weights
-from kdil_studio.features.train import TrainConfig, _augment, _pair_loss, _sample_batch, keypoint_transfer_error, train
+from kdil_studio.features.train import (
+    TrainConfig,
+    _augment,
+    _pair_loss,
+    _sample_batch,
+    keypoint_transfer_error,
+    render_training_data,
+    train,
+)
 from kdil_studio.features.train_data import (
     CATEGORIES,
     STRIDE,
@@ -103,8 +113,9 @@ def test_loss_prefers_true_correspondences(views):
 def test_train_three_steps_writes_loadable_weights_and_reproduces_them(tmp_path):
     cfg = TrainConfig(scenes_per_category=2, views_per_scene=2, store_crop=128, train_crop=96,
                       pairs_per_step=2, queries=16, candidates=256, val_scenes=2, val_views=1)
+    data = render_training_data(replace(cfg, seed=3), lambda _: None)
     lines = []
-    record = train(tmp_path / "w.pt", seed=3, steps=3, minutes=None, progress=lines.append, config=cfg)
+    record = train(tmp_path / "w.pt", seed=3, steps=3, progress=lines.append, config=cfg, data=data)
     net, training, digest = load_weights(tmp_path / "w.pt")
     assert isinstance(net, DenseNet) and digest == record["hash"]
     assert training["steps_done"] == 3 and training["config"]["seed"] == 3
@@ -113,11 +124,15 @@ def test_train_three_steps_writes_loadable_weights_and_reproduces_them(tmp_path)
     assert any(line.startswith("step 3/3") for line in lines)
     # the same seed trains the same weights (what `features train` reproducing the shipped file rests on);
     # the files differ only in the recorded wall times
-    train(tmp_path / "again.pt", seed=3, steps=3, minutes=None, progress=lambda _: None, config=cfg)
+    train(tmp_path / "again.pt", seed=3, steps=3, progress=lambda _: None, config=cfg, data=data)
     again, training_again, _ = load_weights(tmp_path / "again.pt")
     for (name, a), (_, b) in zip(net.state_dict().items(), again.state_dict().items(), strict=True):
         assert torch.equal(a, b), name
     assert training_again["final_loss"] == training["final_loss"]
+    # only an explicit cap shortens a run (and says so); the default runs every step on any host
+    lines = []
+    capped = train(tmp_path / "capped.pt", seed=3, steps=3, minutes=0.01, progress=lines.append, config=cfg, data=data)
+    assert capped["steps_done"] == 1 and "time cap reached after 1 steps" in lines
 
 
 @pytest.mark.skipif(not SHIPPED_WEIGHTS.is_file(), reason="shipped weights not built")

@@ -22,8 +22,10 @@ error of nearest-feature matching of ground-truth keypoint pixels from one insta
 full frame to another's, per category, against the same untrained network.
 
 ``train(out, seed)`` is deterministic for a seed, a step count and a thread count
-(training runs on ``threads`` CPU threads; the time cap ``minutes`` only shortens the run
-if it is hit, and the checkpoint records the steps done).
+(training runs on ``threads`` CPU threads). There is no time cap unless ``minutes`` asks
+for one: a capped run stops when the cap would be exceeded, records the steps it did and
+then differs from the uncapped run of its seed, so the host's speed never changes the
+weights silently.
 """
 
 from __future__ import annotations
@@ -276,7 +278,7 @@ def render_training_data(cfg: TrainConfig, log: Callable[[str], None]) -> tuple[
     return train_sets, val_sets
 
 
-def train(out: Path, seed: int = 0, minutes: float | None = 55.0, steps: int | None = None,
+def train(out: Path, seed: int = 0, minutes: float | None = None, steps: int | None = None,
           progress: Callable[[str], None] | None = None, config: TrainConfig | None = None,
           data: tuple[dict[str, ViewSet], dict[str, ViewSet]] | None = None) -> dict:
     """Render data, train kdil-dense, validate, and write ``out`` (+ ``out.sha256``).
@@ -285,7 +287,8 @@ def train(out: Path, seed: int = 0, minutes: float | None = 55.0, steps: int | N
         out: checkpoint path (e.g. ``kdil_studio/features/weights/kdil-dense.pt``).
         seed: seeds data, initialisation and batch sampling.
         minutes: wall-clock cap on the whole run (data + training); training stops early
-            (and records the steps done) when the cap would be exceeded. None = no cap.
+            (and records the steps done) when the cap would be exceeded. None (default):
+            no cap, the run does all ``steps``.
         steps: training steps (default :class:`TrainConfig` ``steps``).
         progress: called with one human-readable line per event.
         config: full training config (``seed``/``steps`` arguments override its fields).
@@ -332,7 +335,7 @@ def train(out: Path, seed: int = 0, minutes: float | None = 55.0, steps: int | N
             elapsed = time.time() - t_train
             if step % 50 == 0 or step == cfg.steps:
                 log(f"step {step}/{cfg.steps} loss {np.mean(losses[-50:]):.3f} lr {sched.get_last_lr()[0]:.2e} "
-                    f"{elapsed / step:.2f} s/step")
+                    f"{elapsed / step:.2f} s/step, {elapsed / step * (cfg.steps - step) / 60:.0f} min left")
             if budget is not None and elapsed * (step + 1) / step > budget:
                 log(f"time cap reached after {step} steps")
                 break
