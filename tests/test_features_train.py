@@ -9,6 +9,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from kdil_studio.errors import InputError
 from kdil_studio.features.dense import SHIPPED_WEIGHTS, DenseNet, load_weights
 from kdil_studio.features.train import (
     TrainConfig,
@@ -133,6 +134,9 @@ def test_train_three_steps_writes_loadable_weights_and_reproduces_them(tmp_path)
     lines = []
     capped = train(tmp_path / "capped.pt", seed=3, steps=3, minutes=0.01, progress=lines.append, config=cfg, data=data)
     assert capped["steps_done"] == 1 and "time cap reached after 1 steps" in lines
+    with pytest.raises(InputError, match="--minutes must be > 0"):
+        train(tmp_path / "never.pt", seed=3, steps=3, minutes=0, config=cfg, data=data)
+    assert not (tmp_path / "never.pt").exists()
 
 
 @pytest.mark.skipif(not SHIPPED_WEIGHTS.is_file(), reason="shipped weights not built")

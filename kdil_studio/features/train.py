@@ -303,6 +303,8 @@ def train(out: Path, seed: int = 0, minutes: float | None = None, steps: int | N
     cfg = replace(cfg, seed=seed, steps=cfg.steps if steps is None else steps)
     if cfg.steps < 1 or cfg.train_crop % 32 or cfg.train_crop > cfg.store_crop:
         raise InputError("need steps >= 1 and a train_crop that is a multiple of 32 and <= store_crop")
+    if minutes is not None and not minutes > 0:
+        raise InputError(f"--minutes must be > 0 (or left out for no cap), got {minutes}")
     log = progress or (lambda line: None)
     threads_before = torch.get_num_threads()
     torch.set_num_threads(cfg.threads)
