@@ -53,16 +53,16 @@ BUILD_COMMAND = "kdil-studio features train --out kdil_studio/features/weights/k
 
 @dataclass(frozen=True)
 class DenseConfig:
-    """Architecture of :class:`DenseNet`; defaults keep a 640x480 frame under 40 ms on 2 CPU cores."""
+    """Architecture of :class:`DenseNet`; defaults cost about 40 ms a 640x480 frame on 2 CPU cores."""
 
     dim: int = 32
     """Output feature dimension D, 16..64 (Dense Object Nets use 3..16; more separates parts better)."""
     widths: tuple[int, ...] = (24, 48, 96, 192)
     """Encoder channels at strides 4, 8, 16, 32 (ResNet-18 has 64..512; 1/3 keeps the speed goal)."""
     blocks: tuple[int, ...] = (1, 1, 2, 2)
-    """Basic residual blocks per encoder stage (ResNet-18 has 2 at every stage); two at strides
-    16 and 32 widen the receptive field to about 390 px (one each: about 200), which is what
-    told the drawer's parts apart, at about the same speed."""
+    """Basic residual blocks per encoder stage (ResNet-18 has 2 at every stage). Two at strides
+    16 and 32 widen the receptive field to about 390 px (one each: about 200) and told the
+    tool's and drawer's parts apart better, at 1.2-1.3 times the cost of one each."""
     head_width: int = 32
     """Channels of the top-down (FPN) head."""
     mean: tuple[float, float, float] = field(default=IMAGENET_MEAN)

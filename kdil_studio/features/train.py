@@ -51,9 +51,9 @@ class TrainConfig:
 
     seed: int = 0
     steps: int = 8000
-    """On 2 threads of this 2-core CPU: 0.29-0.38 s a step, 45 min with the data (the
-    shipped weights: 186 s rendering, 2349 s training). 2800 steps on 1 thread gave
-    validation mug / tool / drawer 9.6 / 11.6 / 23.1 cm mean, 8000 give 5.4 / 7.0 / 24.6."""
+    """On 2 threads of this 2-core CPU: 0.30-0.33 s a step, 47 min with the data (the
+    shipped weights: 186 s rendering, 44 min training). Validation mug / tool / drawer
+    5.5 / 8.2 / 23.8 cm mean over the whole frame, 2.1 / 3.6 / 7.6 among object cells."""
     scenes_per_category: int = 200
     views_per_scene: int = 3
     store_crop: int = 256
