@@ -218,7 +218,9 @@ def test_sampler_batches_the_modulations_of_all_steps_exactly():
             x = sched.step(policy.net(x, k.expand(3), cond), k, x).prev_sample
         want = policy.action_normalizer.unnormalize(x)
     assert (want[0] - want[1]).abs().max() > 1e-2  # the three observations give different chunks
-    assert torch.allclose(got, want, atol=1e-5)
+    # equal up to float32 rounding: the batched modulations sum in another order, and 20
+    # denoising steps carry it on (1.0e-5 on 2 threads, 1.6e-5 on 1, on chunks of magnitude 1)
+    assert torch.allclose(got, want, atol=1e-4)
 
 
 # ---------------------------------------------------------------------- end to end
