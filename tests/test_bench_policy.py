@@ -34,6 +34,9 @@ def test_quick_bench_trains_rolls_out_and_resumes(tmp_path):
     for obs in cfg.obs:
         ckpt = session / "runs" / f"mug_{obs}_d3_s0" / "checkpoints" / "latest.pt"
         assert ckpt.exists()
+        # the coaster (the first five keypoints of every source) reaches the policy in a canonical yaw
+        saved = json.loads((ckpt.parent.parent / "config.json").read_text())["config"]
+        assert saved["yaw_symmetric"] == [[1, 0, 2, 3, 4]]
     table = format_tables(result)
     assert "Table I" in table and "Table II" in table and "(16/20)" in table  # the paper's mug figure beside ours
 

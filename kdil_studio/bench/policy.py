@@ -152,7 +152,9 @@ def _checkpoint_step(run_dir: Path, cfg: PolicyBenchConfig | None = None) -> int
         return -1
     if cfg is not None:
         saved = json.loads(cfg_path.read_text())
-        mine = cfg.policy.replace(n_keypoints=saved["config"]["n_keypoints"], obs_source=saved["config"]["obs_source"])
+        data = saved["config"]
+        mine = cfg.policy.replace(n_keypoints=data["n_keypoints"], obs_source=data["obs_source"],
+                                  yaw_symmetric=data.get("yaw_symmetric", ()))
         if saved["steps"] != cfg.steps or saved["seed"] != cfg.seed or saved["config"] != mine.to_dict():
             raise InputError(f"{run_dir} was trained with another configuration; pass another --session")
     return int(read_checkpoint(run_dir)["step"])

@@ -102,12 +102,15 @@ def train_session(session: str, task: str, obs: str = "fine", steps: int = 1000,
         seed: seeds training (batches, noise, init).
         resume: continue the run from its latest checkpoint (same steps, seed, config).
         run: run name (default ``<task>_<obs>_s<seed>``).
-        config: policy config (default ``PolicyConfig()``); ``obs_source`` is set to ``obs``.
+        config: policy config (default ``PolicyConfig()``); ``obs_source`` is set to ``obs``
+            and ``yaw_symmetric`` from the task's symmetric roles (reference keypoints
+            picked on the first demonstration).
         only_successful: skip demonstrations whose expert failed.
         max_demos: train on the first ``max_demos`` of those demonstrations (datasets in
             name order, episodes in order); default all of them.
     """
     from kdil_studio.data.dataset import EpisodeDataset
+    from kdil_studio.policy.symmetry import symmetric_groups
     from kdil_studio.policy.train import resolve_device, train
     from kdil_studio.sim.objects.registry import list_instances
     from kdil_studio.sim.tasks import make_task
@@ -120,7 +123,8 @@ def train_session(session: str, task: str, obs: str = "fine", steps: int = 1000,
     session_dir = Path(root) / session
     if not session_dir.is_dir():
         raise NotFoundError(f"no session folder {session_dir}")
-    roles = list(make_task(task).roles)
+    task_def = make_task(task)
+    roles = list(task_def.roles)
     seen = set(list_instances(task)["seen"])
     config = (config or PolicyConfig()).replace(obs_source=obs)
     run_dir = session_dir / "runs" / (run or default_run_name(task, obs, seed))
@@ -163,6 +167,10 @@ def train_session(session: str, task: str, obs: str = "fine", steps: int = 1000,
 
     keypoint_names = [f"{t.name}/{k.name}" for t in observer.templates for k in t.keypoints] \
         if observer is not None else list(chosen[0][1].episode(chosen[0][2][0]).meta.get("keypoint_names", []))
+    keypoint_roles = [r for r, t in zip(roles, observer.templates) for _ in t.keypoints] \
+        if observer is not None else [n.split("/", 1)[0] for n in keypoint_names]
+    config = config.replace(yaw_symmetric=symmetric_groups(keypoint_roles, task_def.yaw_symmetric,
+                                                           episodes[0].keypoints))
     run_info = {"session": session, "task": task, "obs": obs, "roles": roles, "device": device,
                 **observation_provenance(roles, obs, templates_dir), "episodes": used}
     run_json = run_dir / "run.json"

@@ -38,6 +38,10 @@ class PolicyConfig:
     baseline) or "oracle" (simulator ground truth; an upper bound only). [paper]"""
     n_keypoints: int = 0
     """K, the number of keypoints of all task templates concatenated (set from data)."""
+    yaw_symmetric: tuple[tuple[int, ...], ...] = ()
+    """Keypoint index groups (reference first) of the task's objects that look the same
+    under any rotation about the vertical; the policy sees them in a canonical yaw
+    (:mod:`kdil_studio.policy.symmetry`; set from the task and the data). [ours]"""
     horizon: int = 20
     """Length of the predicted action trajectory. [paper] "20-step action trajectories"."""
     n_action_steps: int = 8
@@ -88,6 +92,7 @@ class PolicyConfig:
 
     def __post_init__(self) -> None:
         self.down_dims = tuple(int(d) for d in self.down_dims)
+        self.yaw_symmetric = tuple(tuple(int(i) for i in g) for g in self.yaw_symmetric)
         self.betas = tuple(float(b) for b in self.betas)  # type: ignore[assignment]
         if self.obs_source not in OBS_SOURCES:
             raise InputError(f"obs_source must be one of {OBS_SOURCES}, got {self.obs_source!r}")
@@ -109,6 +114,7 @@ class PolicyConfig:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["down_dims"] = list(self.down_dims)
+        d["yaw_symmetric"] = [list(g) for g in self.yaw_symmetric]
         d["betas"] = list(self.betas)
         return d
 

@@ -1,6 +1,7 @@
 """Keypoint diffusion policy: observation -> 20-step action chunk by DDIM denoising.
 
-Observation ([paper] "Policy"): o = [keypoints (K x 3, base frame, first frame), robot
+Observation ([paper] "Policy"): o = [keypoints (K x 3, base frame, first frame; those of
+yaw-symmetric objects in a canonical yaw, :mod:`kdil_studio.policy.symmetry`), robot
 state (10), progress (1)], flattened and normalised to [-1, 1] with a normalizer fit on
 the training data; it conditions the :class:`ConditionalUnet1D` globally by FiLM
 ([DP] Chi et al., "global conditioning"). The network predicts the noise added to a
@@ -19,6 +20,7 @@ from torch.nn import functional as F
 from kdil_studio.errors import InputError
 from kdil_studio.policy.config import STATE_DIM, PolicyConfig
 from kdil_studio.policy.normalizer import Normalizer
+from kdil_studio.policy.symmetry import canonical_yaw
 from kdil_studio.policy.unet1d import ConditionalUnet1D
 
 
@@ -55,9 +57,10 @@ class KeypointDiffusionPolicy(nn.Module):
         self.infer_scheduler.set_timesteps(config.num_inference_steps)
 
     # ------------------------------------------------------------------ observation
-    @staticmethod
-    def obs_vector(keypoints: torch.Tensor, state: torch.Tensor, progress: torch.Tensor) -> torch.Tensor:
-        """Raw observation: keypoints (B, K, 3), state (B, 10), progress (B,) -> (B, 3K + 11)."""
+    def obs_vector(self, keypoints: torch.Tensor, state: torch.Tensor, progress: torch.Tensor) -> torch.Tensor:
+        """Raw observation: keypoints (B, K, 3), state (B, 10), progress (B,) -> (B, 3K + 11);
+        the groups of ``config.yaw_symmetric`` in their canonical yaw."""
+        keypoints = canonical_yaw(keypoints, self.config.yaw_symmetric)
         return torch.cat([keypoints.flatten(1), state, progress.reshape(-1, 1)], dim=1)
 
     def encode_obs(self, keypoints: torch.Tensor, state: torch.Tensor, progress: torch.Tensor) -> torch.Tensor:

@@ -55,6 +55,9 @@ class Task:
     name: str = ""
     roles: tuple[str, ...] = ()
     main_role: str = ""
+    yaw_symmetric: tuple[str, ...] = ()
+    """Roles that look the same under any rotation about the vertical (a plain disc or
+    cylinder): their keypoints reach the policy in a canonical yaw (:mod:`kdil_studio.policy.symmetry`)."""
 
     def __init__(self) -> None:
         self.grasp_ok = False
@@ -88,6 +91,7 @@ class MugTask(Task):
     name = "mug"
     roles = ("coaster", "mug")
     main_role = "mug"
+    yaw_symmetric = ("coaster",)
 
     def objects(self, instance):
         if instance.category != "mug":
@@ -141,6 +145,7 @@ class ToolTask(Task):
     name = "tool"
     roles = ("holder", "tool")
     main_role = "tool"
+    yaw_symmetric = ("holder",)
 
     def objects(self, instance):
         if instance.category != "tool":
