@@ -355,13 +355,15 @@ def bench_policy(
     efficiency: bool = typer.Option(True, help="Also the mug data-efficiency runs (12, 24, 45 demos)."),
     augment: bool = typer.Option(True, help="The paper's spatial augmentation (+-0.2 m, +-30 deg) in training."),
     ema: bool = typer.Option(False, help="Roll out an exponential moving average of the weights (decay 0.999)."),
+    seed: int = typer.Option(None, help="Training seed of every run (default 0); runs are named ..._s<seed>."),
     root: Path = typer.Option(Path("sessions"), help="Folder holding the bench session."),
     session: str = typer.Option(None, help="Bench session name (default bench-policy, or bench-policy-quick)."),
 ) -> None:
     """Success per task, observation source and split, shaped like the paper's Tables I and II."""
     from kdil_studio.bench.policy import format_tables, make_config, run
 
-    cfg = make_config(quick, tasks, steps, down_dims, seen_trials, unseen_trials, efficiency, lr, obs, augment, ema)
+    cfg = make_config(quick, tasks, steps, down_dims, seen_trials, unseen_trials, efficiency, lr, obs, augment, ema,
+                      seed)
     result = run(cfg, root=root, session=session or ("bench-policy-quick" if quick else "bench-policy"), echo=typer.echo)
     typer.echo(format_tables(result))
     _write_json(json_path, result)

@@ -76,7 +76,9 @@ def test_make_config_overrides_and_errors():
     assert make_config(augment=False, lr=1e-3).policy.augment is False
     assert make_config(augment=False, lr=1e-3).policy.lr == 1e-3
     assert make_config(ema=True).policy.use_ema and not make_config().policy.use_ema
-    for bad in (dict(tasks="cup"), dict(down_dims="a,b"), dict(steps=0), dict(obs="depth"), dict(lr=0.0)):
+    assert make_config(seed=2).seed == 2 and make_config().seed == 0
+    for bad in (dict(tasks="cup"), dict(down_dims="a,b"), dict(steps=0), dict(obs="depth"), dict(lr=0.0),
+                dict(seed=-1)):
         with pytest.raises(InputError):
             make_config(**bad)
 

@@ -83,7 +83,7 @@ def quick_config() -> PolicyBenchConfig:
 def make_config(quick: bool = False, tasks: str | None = None, steps: int | None = None,
                 down_dims: str | None = None, seen_trials: int | None = None, unseen_trials: int | None = None,
                 efficiency: bool = True, lr: float | None = None, obs: str | None = None,
-                augment: bool = True, ema: bool = False) -> PolicyBenchConfig:
+                augment: bool = True, ema: bool = False, seed: int | None = None) -> PolicyBenchConfig:
     """The full (paper) or quick configuration with the CLI's overrides applied and checked.
 
     ``tasks`` and ``obs`` are comma-separated ("mug,drawer", "oracle,fine"); ``down_dims``
@@ -119,6 +119,10 @@ def make_config(quick: bool = False, tasks: str | None = None, steps: int | None
             if value < 1:
                 raise InputError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
             changes[name] = value
+    if seed is not None:
+        if seed < 0:
+            raise InputError(f"--seed must be >= 0, got {seed}")
+        changes["seed"] = seed
     if not efficiency:
         changes["efficiency_demos"] = ()
     if not augment:
