@@ -4,12 +4,12 @@ A round, plain object (the mug task's coaster disc, the tool task's holder cylin
 has no visible yaw: its template's edge keypoints match anywhere on the rim, so their
 positions vary from episode to episode with the matching, not with the scene (fine
 matching on 10 mug-task scenes: the coaster's edges off by up to 12 cm, its centre by
-under 2 cm). The policy gets such a group
-in a canonical yaw instead: rotated about the vertical axis (robot base z) through the
-group's centroid until its reference keypoint lies in the +x direction from the
-centroid. The result depends only on what is identifiable — the centroid, the rim's
-radius and height, the keypoints' cyclic order (kept, as matching is a proper rigid
-transform) — and is the same for every source (oracle, top1, coarse, fine).
+under 2 cm). The policy gets such a group in a canonical yaw instead: rotated about the
+vertical axis (robot base z) through the group's centroid until its reference keypoint
+lies in the +x direction from the centroid. What remains is what can be seen — the
+centroid, the rim's radius and height, and the keypoints' cyclic order (kept by coarse
+and fine matching, which move the template rigidly; top1 matches each keypoint on its
+own) — for every source (oracle, top1, coarse, fine) alike.
 """
 
 from __future__ import annotations
