@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from kdil_studio.errors import InputError
+from kdil_studio.geometry.transforms import rotation_about_z
 from kdil_studio.policy.config import tiny_config
 from kdil_studio.policy.diffusion import KeypointDiffusionPolicy
 from kdil_studio.policy.symmetry import canonical_yaw, symmetric_groups
@@ -23,9 +24,7 @@ def _scene(yaw: float, centre=(0.5, 0.1, 0.006), radius: float = 0.062) -> np.nd
 
 
 def _yaw_about(points: np.ndarray, angle: float, pivot: np.ndarray) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-    return (points - pivot) @ R.T + pivot
+    return (points - pivot) @ rotation_about_z(angle).T + pivot
 
 
 def test_groups_take_an_edge_as_reference_not_the_centre():
