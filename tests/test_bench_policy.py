@@ -7,9 +7,10 @@ import json
 import pytest
 from typer.testing import CliRunner
 
-from kdil_studio.bench.policy import (PolicyBenchConfig, format_latency, format_tables, latency, make_config,
-                                      quick_config, run)
+from kdil_studio.bench.policy import (PolicyBenchConfig, chunk_gflop, format_latency, format_tables, latency,
+                                      make_config, quick_config, run)
 from kdil_studio.errors import InputError, NotFoundError
+from kdil_studio.policy.diffusion import load_policy
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -56,6 +57,28 @@ def test_quick_bench_trains_rolls_out_and_resumes(tmp_path):
     assert lat["threads"] == 2 and torch.get_num_threads() == threads  # restored
     assert lat["met"] == (lat["median_ms"] <= 30.0) and lat["load_avg_1min"] >= 0
     assert "goal <= 30 ms" in format_latency(lat) and "load average" in format_latency(lat)
+    # the work per chunk: every conv and linear layer of all denoising steps, counted here by hooks
+    policy, _ = load_policy(session / "runs" / "mug_fine_d3_s0")
+    macs = []
+
+    def count(module, inputs, output):
+        x = inputs[0]
+        if isinstance(module, torch.nn.ConvTranspose1d):  # one weight product per input position
+            macs.append(module.weight.numel() * x.shape[0] * x.shape[-1])
+        elif isinstance(module, torch.nn.Conv1d):  # one per output position
+            macs.append(module.weight.numel() * output.shape[0] * output.shape[-1])
+        else:
+            macs.append(module.weight.numel() * x.numel() // x.shape[-1])
+
+    for module in policy.modules():
+        if isinstance(module, (torch.nn.Conv1d, torch.nn.ConvTranspose1d, torch.nn.Linear)):
+            module.register_forward_hook(count)
+    assert chunk_gflop(policy) == pytest.approx(2 * sum(macs) / 1e9, rel=1e-9)
+    n_convs = sum(isinstance(m, (torch.nn.Conv1d, torch.nn.ConvTranspose1d)) for m in policy.modules())
+    assert len(macs) > n_convs * policy.config.num_inference_steps  # every step was counted
+    assert lat["gflop_per_chunk"] == pytest.approx(2 * sum(macs) / 1e9, rel=1e-9)
+    assert lat["gflops"] == pytest.approx(lat["gflop_per_chunk"] / (lat["median_ms"] / 1000))
+    assert "GFLOP per chunk" in format_latency(lat)
     with pytest.raises(NotFoundError):
         latency(tmp_path / "no-such-run")
     with pytest.raises(InputError, match="--repeats"):

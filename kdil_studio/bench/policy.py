@@ -221,26 +221,42 @@ def evaluate(run_dir: Path, split: str, trials: int, cfg: PolicyBenchConfig,
     return res
 
 
-def chunk_times_ms(run_dir: Path, repeats: int = 20) -> np.ndarray:
-    """(repeats,) wall ms of one DDIM action chunk each (``predict_action``, batch 1, this
-    process's torch threads) of a trained run, on random observations, after 2 untimed chunks."""
-    from kdil_studio.policy.diffusion import load_policy
-
-    policy, _ = load_policy(run_dir)
+def _random_observation(policy, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Keypoints (K, 3) and state (10,) float32 drawn from a standard normal for ``policy``."""
     k = policy.config.n_keypoints
+    return rng.normal(size=(k, 3)).astype(np.float32), rng.normal(size=10).astype(np.float32)
+
+
+def chunk_times_ms(policy, repeats: int = 20) -> np.ndarray:
+    """(repeats,) wall ms of one DDIM action chunk each (``predict_action``, batch 1, this
+    process's torch threads) of a loaded policy, on random observations, after 2 untimed chunks."""
     rng = np.random.default_rng(0)
     times = []
     for i in range(repeats + 2):
-        kp, st = rng.normal(size=(k, 3)).astype(np.float32), rng.normal(size=10).astype(np.float32)
+        kp, st = _random_observation(policy, rng)
         start = time.perf_counter()
         policy.predict_action(kp, st, 0.5, seed=i)
         times.append(time.perf_counter() - start)
     return np.asarray(times[2:]) * 1000
 
 
+def chunk_gflop(policy) -> float:
+    """Floating-point work of one DDIM action chunk of ``policy`` in GFLOP (10^9; a
+    multiply-add counts 2), as torch's ``FlopCounterMode`` counts it: the convolutions of
+    every denoising step and the FiLM / step-embedding matmuls."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    kp, st = _random_observation(policy, np.random.default_rng(0))
+    with FlopCounterMode(display=False) as counter:
+        policy.predict_action(kp, st, 0.5)
+    return counter.get_total_flops() / 1e9
+
+
 def inference_ms(run_dir: Path, repeats: int = 20) -> float:
     """Median wall ms of one DDIM action chunk of a trained run (:func:`chunk_times_ms`)."""
-    return float(np.median(chunk_times_ms(run_dir, repeats)))
+    from kdil_studio.policy.diffusion import load_policy
+
+    return float(np.median(chunk_times_ms(load_policy(run_dir)[0], repeats)))
 
 
 LATENCY_GOAL_MS = 30.0
@@ -254,35 +270,42 @@ def latency(run_dir: Path, repeats: int = 60, threads: int | None = 1) -> dict:
     None keeps the default). The 1-minute load average before the timed chunks (this
     process, busy loading, counts for about 1 of it) and the CPU steal during them say
     whether other work shared the cores: with a training beside it on a 2-core machine the
-    chunk takes 2-3 times as long.
+    chunk takes 2-3 times as long. ``gflop_per_chunk`` (:func:`chunk_gflop`) over the
+    median time gives the rate the host sustained (``gflops``), which says how far the
+    chunk is from what the cores can do.
     """
     import os
 
     from kdil_studio.bench.host import StealMeter, torch_threads
     from kdil_studio.errors import InputError
+    from kdil_studio.policy.diffusion import load_policy
 
     if repeats < 1:
         raise InputError(f"--repeats must be >= 1, got {repeats}")
     if threads is not None and threads < 1:
         raise InputError(f"--threads must be >= 1, got {threads}")
+    policy, _ = load_policy(run_dir)
+    gflop = chunk_gflop(policy)
     load = os.getloadavg()[0]
     with torch_threads(threads) as used, StealMeter() as steal:
-        ms = chunk_times_ms(run_dir, repeats)
+        ms = chunk_times_ms(policy, repeats)
     median = float(np.median(ms))
     return {"run": str(run_dir), "median_ms": median, "p10_ms": float(np.percentile(ms, 10)),
             "p90_ms": float(np.percentile(ms, 90)), "repeats": int(repeats), "threads": used,
+            "gflop_per_chunk": gflop, "gflops": gflop / (median / 1000),
             "cpus": os.cpu_count(), "load_avg_1min": load, "steal_percent": steal.percent,
             "goal_ms": LATENCY_GOAL_MS, "met": median <= LATENCY_GOAL_MS}
 
 
 def format_latency(result: dict) -> str:
-    """Two lines: the chunk latency against the goal, and how busy the host was."""
+    """Two lines: the chunk latency against the goal; the work per chunk and how busy the host was."""
     from kdil_studio.bench.host import describe_steal
 
     verdict = "met" if result["met"] else "NOT met"
     return (f"DDIM chunk of {result['run']}: median {result['median_ms']:.1f} ms (p10 {result['p10_ms']:.1f}, "
             f"p90 {result['p90_ms']:.1f}) over {result['repeats']}, {result['threads']} torch thread(s); "
             f"goal <= {result['goal_ms']:.0f} ms {verdict}\n"
+            f"{result['gflop_per_chunk']:.3f} GFLOP per chunk, {result['gflops']:.1f} GFLOP/s sustained; "
             f"load average before the run {result['load_avg_1min']:.2f} on {result['cpus']} CPUs; "
             f"{describe_steal(result['steal_percent'])}")
 
