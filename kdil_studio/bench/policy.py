@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from kdil_studio.policy.config import OBS_SOURCES, PolicyConfig, tiny_config
+from kdil_studio.policy.config import OBS_SOURCES, STATE_DIM, PolicyConfig, tiny_config
 
 PAPER_DEMOS = {"mug": 45, "tool": 20, "drawer": 20}
 """Demonstrations of the seen instance per task ([paper] Implementation)."""
@@ -222,9 +222,9 @@ def evaluate(run_dir: Path, split: str, trials: int, cfg: PolicyBenchConfig,
 
 
 def _random_observation(policy, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Keypoints (K, 3) and state (10,) float32 drawn from a standard normal for ``policy``."""
+    """Keypoints (K, 3) and robot state (STATE_DIM,) float32 drawn from a standard normal for ``policy``."""
     k = policy.config.n_keypoints
-    return rng.normal(size=(k, 3)).astype(np.float32), rng.normal(size=10).astype(np.float32)
+    return rng.normal(size=(k, 3)).astype(np.float32), rng.normal(size=STATE_DIM).astype(np.float32)
 
 
 def chunk_times_ms(policy, repeats: int = 20) -> np.ndarray:
