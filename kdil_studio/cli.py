@@ -108,6 +108,7 @@ def rollout_cmd(
     time_limit: int = typer.Option(None, help="Max control steps per episode (default 1.5 x the mean demo length)."),
     allow_changed_matching: bool = typer.Option(
         False, help="Execute a run trained on keypoints of other templates or another matching version."),
+    runtime: str = typer.Option("torch", help="Action chunks in eager torch, or onnx (ONNX Runtime, the [onnx] extra)."),
 ) -> None:
     """Execute a trained policy open loop (keypoints from the first frame) and print a summary table."""
     from rich.progress import Progress
@@ -120,7 +121,8 @@ def rollout_cmd(
         bar = progress.add_task(f"rollouts ({instances})", total=episodes)
         result = rollout_run(run, episodes=episodes, instances=instances, seed=seed, device=device,
                              record=record, record_every=record_every, time_limit=time_limit,
-                             allow_changed_matching=allow_changed_matching,
+                             allow_changed_matching=allow_changed_matching, runtime=runtime,
+                             echo=progress.console.print,
                              progress=lambda stage, done, total, row: progress.update(bar, completed=done))
     typer.echo(summary_table(result))
     typer.echo(f"wrote {rollout_result_path(run, instances, seed)}")
@@ -374,12 +376,14 @@ def bench_latency(
     run: Path = typer.Argument(..., help="A run folder (sessions/<name>/runs/<run>/) or its checkpoint."),
     json_path: Path = typer.Option(None, "--json", help="Write the result here as JSON."),
     repeats: int = typer.Option(60, help="Timed chunks (the median is reported)."),
-    threads: int = typer.Option(1, help="torch threads for the measurement."),
+    threads: int = typer.Option(1, help="torch / ONNX Runtime threads for the measurement."),
+    runtime: str = typer.Option("torch,onnx", help="Comma-separated runtimes to time in turns: torch, onnx."),
 ) -> None:
     """Median ms of one DDIM action chunk of a trained run, alone (goal <= 30 ms on CPU)."""
     from kdil_studio.bench.policy import format_latency, latency
 
-    result = latency(run, repeats=repeats, threads=threads)
+    result = latency(run, repeats=repeats, threads=threads, runtimes=[r.strip() for r in runtime.split(",") if r.strip()],
+                     echo=typer.echo)
     typer.echo(format_latency(result))
     _write_json(json_path, result)
 

@@ -52,10 +52,12 @@ def test_quick_bench_trains_rolls_out_and_resumes(tmp_path):
     import torch
 
     threads = torch.get_num_threads()
-    lat = latency(session / "runs" / "mug_fine_d3_s0", repeats=5, threads=2)
-    assert 0 < lat["p10_ms"] <= lat["median_ms"] <= lat["p90_ms"] and lat["repeats"] == 5
+    # (eager only: the ONNX runtime's 20-step export takes a minute; tests/test_policy_onnx.py times both)
+    lat = latency(session / "runs" / "mug_fine_d3_s0", repeats=5, threads=2, runtimes=("torch",))
+    row = lat["runtimes"]["torch"]
+    assert 0 < row["p10_ms"] <= row["median_ms"] <= row["p90_ms"] and lat["repeats"] == 5
     assert lat["threads"] == 2 and torch.get_num_threads() == threads  # restored
-    assert lat["met"] == (lat["median_ms"] <= 30.0) and lat["load_avg_1min"] >= 0
+    assert lat["met"] == row["met"] == (row["median_ms"] <= 30.0) and lat["load_avg_1min"] >= 0
     assert "goal <= 30 ms" in format_latency(lat) and "load average" in format_latency(lat)
     # the work per chunk: every conv and linear layer of all denoising steps, counted here by hooks
     policy, _ = load_policy(session / "runs" / "mug_fine_d3_s0")
@@ -77,7 +79,7 @@ def test_quick_bench_trains_rolls_out_and_resumes(tmp_path):
     n_convs = sum(isinstance(m, (torch.nn.Conv1d, torch.nn.ConvTranspose1d)) for m in policy.modules())
     assert len(macs) > n_convs * policy.config.num_inference_steps  # every step was counted
     assert lat["gflop_per_chunk"] == pytest.approx(2 * sum(macs) / 1e9, rel=1e-9)
-    assert lat["gflops"] == pytest.approx(lat["gflop_per_chunk"] / (lat["median_ms"] / 1000))
+    assert row["gflops"] == pytest.approx(lat["gflop_per_chunk"] / (row["median_ms"] / 1000))
     assert "GFLOP per chunk" in format_latency(lat)
     with pytest.raises(NotFoundError):
         latency(tmp_path / "no-such-run")

@@ -72,6 +72,23 @@ def test_train_resume_and_rollout(session_root):
     assert res["summary"]["episodes"] == 1
     assert (run / "rollouts" / "seen_s7.json").exists()
     assert "success" in summary_table(res)
+    assert res["runtime"] == "torch"
+
+
+def test_rollout_on_the_onnx_runtime(session_root):
+    """The same episode executed with ONNX Runtime chunks (a 2-step sampler keeps the export short)."""
+    run = train_session("tiny", "drawer", obs="oracle", steps=5, seed=3, root=session_root,
+                        config=tiny_config(num_inference_steps=2, checkpoint_every=10**6), run="onnx")
+    said: list[str] = []
+    res = rollout_run(run, episodes=1, instances="seen", seed=7, time_limit=16, record=False, write=False,
+                      runtime="onnx", echo=said.append)
+    assert res["runtime"] == "onnx" and len(said) == 1 and "exporting" in said[0]
+    (row,) = res["episodes"]
+    assert 1 <= row["steps"] <= 16 and isinstance(row["success"], bool)
+    # the graph is cached beside the checkpoint: a second rollout exports nothing
+    rollout_run(run, episodes=1, instances="seen", seed=7, time_limit=16, record=False, write=False,
+                runtime="onnx", echo=said.append)
+    assert len(said) == 1
 
 
 def test_observe_fine_on_a_rendered_frame():

@@ -14,9 +14,9 @@ Everything is resumable: datasets are topped up, a finished run (checkpoint at t
 step count) is reused, a cut one resumes (a run whose keypoints came from other templates
 or another matching version is refused), and rollout results are read back when they
 exist for the same checkpoint. ``inference_ms`` is the median wall time of one DDIM
-action chunk (``predict_action``) of the first trained policy, timed after training;
-:func:`latency` (``kdil-studio bench latency RUN``) times one run alone and reports how
-busy the host was.
+action chunk (``predict_action``, eager torch) of the first trained policy, timed after
+training; :func:`latency` (``kdil-studio bench latency RUN``) times one run alone, eager
+and on ONNX Runtime, and reports how busy the host was.
 """
 
 from __future__ import annotations
@@ -227,17 +227,20 @@ def _random_observation(policy, rng: np.random.Generator) -> tuple[np.ndarray, n
     return rng.normal(size=(k, 3)).astype(np.float32), rng.normal(size=STATE_DIM).astype(np.float32)
 
 
-def chunk_times_ms(policy, repeats: int = 20) -> np.ndarray:
-    """(repeats,) wall ms of one DDIM action chunk each (``predict_action``, batch 1, this
-    process's torch threads) of a loaded policy, on random observations, after 2 untimed chunks."""
+def chunk_times_ms(policies: dict, repeats: int = 20) -> dict[str, np.ndarray]:
+    """(repeats,) wall ms of one DDIM action chunk each (``predict_action``, batch 1) of every
+    loaded policy in ``policies`` (name -> policy), on random observations, after 2 untimed
+    chunks each. The policies take turns chunk by chunk, so that a change in the host's
+    load falls on all of them alike."""
     rng = np.random.default_rng(0)
-    times = []
+    times: dict[str, list[float]] = {name: [] for name in policies}
     for i in range(repeats + 2):
-        kp, st = _random_observation(policy, rng)
-        start = time.perf_counter()
-        policy.predict_action(kp, st, 0.5, seed=i)
-        times.append(time.perf_counter() - start)
-    return np.asarray(times[2:]) * 1000
+        kp, st = _random_observation(next(iter(policies.values())), rng)
+        for name, policy in policies.items():
+            start = time.perf_counter()
+            policy.predict_action(kp, st, 0.5, seed=i)
+            times[name].append(time.perf_counter() - start)
+    return {name: np.asarray(t[2:]) * 1000 for name, t in times.items()}
 
 
 def chunk_gflop(policy) -> float:
@@ -253,61 +256,88 @@ def chunk_gflop(policy) -> float:
 
 
 def inference_ms(run_dir: Path, repeats: int = 20) -> float:
-    """Median wall ms of one DDIM action chunk of a trained run (:func:`chunk_times_ms`)."""
+    """Median wall ms of one eager DDIM action chunk of a trained run (:func:`chunk_times_ms`)."""
     from kdil_studio.policy.diffusion import load_policy
 
-    return float(np.median(chunk_times_ms(load_policy(run_dir)[0], repeats)))
+    return float(np.median(chunk_times_ms({"torch": load_policy(run_dir)[0]}, repeats)["torch"]))
 
 
 LATENCY_GOAL_MS = 30.0
 """Issue goal: median DDIM-20 chunk on CPU."""
 
 
-def latency(run_dir: Path, repeats: int = 60, threads: int | None = 1) -> dict:
-    """``bench latency``: the chunk latency of one run alone, with the host's load beside it.
+def latency(run_dir: Path, repeats: int = 60, threads: int | None = 1, runtimes=("torch", "onnx"),
+            echo: Callable[[str], None] | None = None) -> dict:
+    """``bench latency``: the chunk latency of one run alone in each of ``runtimes``
+    (:data:`kdil_studio.policy.onnx_chunk.RUNTIMES`, timed in turns), with the host's load beside it.
 
-    ``threads`` sets torch's intra-op threads for the measurement (restored afterwards;
-    None keeps the default). The 1-minute load average before the timed chunks (this
-    process, busy loading, counts for about 1 of it) and the CPU steal during them say
-    whether other work shared the cores: with a training beside it on a 2-core machine the
-    chunk takes 2-3 times as long. ``gflop_per_chunk`` (:func:`chunk_gflop`) over the
-    median time gives the rate the host sustained (``gflops``), which says how far the
-    chunk is from what the cores can do.
+    ``threads`` sets torch's (and ONNX Runtime's) intra-op threads for the measurement
+    (restored afterwards; None keeps the default). The 1-minute load average before the
+    timed chunks (this process, busy loading, counts for about 1 of it) and the CPU steal
+    during them say whether other work shared the cores: with a training beside it on a
+    2-core machine the chunk takes 2-3 times as long. ``gflop_per_chunk``
+    (:func:`chunk_gflop`) over a runtime's median time gives the rate the host sustained
+    (``gflops``), which says how far the chunk is from what the cores can do. With both
+    runtimes, ``max_abs_diff`` is the largest difference between their chunks on the same
+    inputs (raw action units). ``echo`` announces an ONNX export (once per checkpoint).
+
+    Returns ``{"run", "repeats", "threads", "gflop_per_chunk", "runtimes": {name: {"median_ms",
+    "p10_ms", "p90_ms", "gflops", "met"}}, "met", "cpus", "load_avg_1min", "steal_percent",
+    "goal_ms"}`` (+ ``"max_abs_diff"``); ``met`` when any runtime meets the goal.
     """
     import os
 
     from kdil_studio.bench.host import StealMeter, torch_threads
     from kdil_studio.errors import InputError
     from kdil_studio.policy.diffusion import load_policy
+    from kdil_studio.policy.onnx_chunk import RUNTIMES, OnnxChunkPolicy, cached_chunk
+    from kdil_studio.policy.train import checkpoint_path
 
     if repeats < 1:
         raise InputError(f"--repeats must be >= 1, got {repeats}")
     if threads is not None and threads < 1:
         raise InputError(f"--threads must be >= 1, got {threads}")
+    runtimes = tuple(runtimes)
+    if not runtimes or any(r not in RUNTIMES for r in runtimes):
+        raise InputError(f"--runtime must name some of {', '.join(RUNTIMES)}, got {', '.join(runtimes) or 'none'}")
     policy, _ = load_policy(run_dir)
     gflop = chunk_gflop(policy)
+    graph = cached_chunk(policy, checkpoint_path(run_dir).parent / "onnx", echo) if "onnx" in runtimes else None
     load = os.getloadavg()[0]
-    with torch_threads(threads) as used, StealMeter() as steal:
-        ms = chunk_times_ms(policy, repeats)
-    median = float(np.median(ms))
-    return {"run": str(run_dir), "median_ms": median, "p10_ms": float(np.percentile(ms, 10)),
-            "p90_ms": float(np.percentile(ms, 90)), "repeats": int(repeats), "threads": used,
-            "gflop_per_chunk": gflop, "gflops": gflop / (median / 1000),
-            "cpus": os.cpu_count(), "load_avg_1min": load, "steal_percent": steal.percent,
-            "goal_ms": LATENCY_GOAL_MS, "met": median <= LATENCY_GOAL_MS}
+    with torch_threads(threads) as used:
+        policies = {r: policy if r == "torch" else OnnxChunkPolicy(policy, graph, threads=used) for r in runtimes}
+        with StealMeter() as steal:
+            ms = chunk_times_ms(policies, repeats)
+    rows = {}
+    for r, t in ms.items():
+        median = float(np.median(t))
+        rows[r] = {"median_ms": median, "p10_ms": float(np.percentile(t, 10)), "p90_ms": float(np.percentile(t, 90)),
+                   "gflops": gflop / (median / 1000), "met": median <= LATENCY_GOAL_MS}
+    result = {"run": str(run_dir), "repeats": int(repeats), "threads": used, "gflop_per_chunk": gflop,
+              "runtimes": rows, "met": any(row["met"] for row in rows.values()), "cpus": os.cpu_count(),
+              "load_avg_1min": load, "steal_percent": steal.percent, "goal_ms": LATENCY_GOAL_MS}
+    if len(policies) == 2:
+        kp, st = _random_observation(policy, np.random.default_rng(1))
+        a, b = (p.predict_action(kp, st, 0.5, seed=1) for p in policies.values())
+        result["max_abs_diff"] = float(np.abs(a - b).max())
+    return result
 
 
 def format_latency(result: dict) -> str:
-    """Two lines: the chunk latency against the goal; the work per chunk and how busy the host was."""
+    """One line per runtime (the chunk latency against the goal), then the work per chunk,
+    the agreement of the runtimes and how busy the host was."""
     from kdil_studio.bench.host import describe_steal
 
-    verdict = "met" if result["met"] else "NOT met"
-    return (f"DDIM chunk of {result['run']}: median {result['median_ms']:.1f} ms (p10 {result['p10_ms']:.1f}, "
-            f"p90 {result['p90_ms']:.1f}) over {result['repeats']}, {result['threads']} torch thread(s); "
-            f"goal <= {result['goal_ms']:.0f} ms {verdict}\n"
-            f"{result['gflop_per_chunk']:.3f} GFLOP per chunk, {result['gflops']:.1f} GFLOP/s sustained; "
-            f"load average before the run {result['load_avg_1min']:.2f} on {result['cpus']} CPUs; "
-            f"{describe_steal(result['steal_percent'])}")
+    lines = [f"DDIM chunk of {result['run']} over {result['repeats']}, {result['threads']} thread(s):"]
+    for name, row in result["runtimes"].items():
+        verdict = "met" if row["met"] else "NOT met"
+        lines.append(f"  {name:<5} median {row['median_ms']:.1f} ms (p10 {row['p10_ms']:.1f}, p90 {row['p90_ms']:.1f}), "
+                     f"{row['gflops']:.1f} GFLOP/s sustained; goal <= {result['goal_ms']:.0f} ms {verdict}")
+    agree = (f"; the runtimes' chunks differ by at most {result['max_abs_diff']:.1e}"
+             if "max_abs_diff" in result else "")
+    lines.append(f"{result['gflop_per_chunk']:.3f} GFLOP per chunk{agree}; load average before the run "
+                 f"{result['load_avg_1min']:.2f} on {result['cpus']} CPUs; {describe_steal(result['steal_percent'])}")
+    return "\n".join(lines)
 
 
 def run(cfg: PolicyBenchConfig, root: Path = Path("sessions"), session: str = "bench-policy",

@@ -220,8 +220,13 @@ def _write_normalizer(run_dir: Path) -> None:
 def rollout_run(run_dir: str | Path, episodes: int = 20, instances: str = "seen", seed: int = 0,
                 progress: ProgressFn | None = None, device: str = "cpu", time_limit: int | None = None,
                 write: bool = True, record: bool = True, record_every: int | None = None,
-                templates_dir: str | Path = TEMPLATES_DIR, allow_changed_matching: bool = False) -> dict:
+                templates_dir: str | Path = TEMPLATES_DIR, allow_changed_matching: bool = False,
+                runtime: str = "torch", echo: Callable[[str], None] | None = None) -> dict:
     """Evaluate a run open loop in ``episodes`` fresh worlds.
+
+    ``runtime`` executes the action chunks in eager PyTorch (``"torch"``) or as the
+    exported graph on ONNX Runtime (``"onnx"``, :mod:`kdil_studio.policy.onnx_chunk`;
+    exported once per checkpoint, which ``echo`` announces).
 
     The keypoints are matched with the templates in ``templates_dir``; unless
     ``allow_changed_matching``, a run trained on keypoints of other templates or another
@@ -239,7 +244,7 @@ def rollout_run(run_dir: str | Path, episodes: int = 20, instances: str = "seen"
     ``<session>/rollouts/<run>/<instances>_s<seed>_ep<i:03d>.rrd``, where ``<session>`` is
     ``run_dir.parent.parent``, and its row gets ``"rrd"``: that path relative to the session.
 
-    Returns ``{"run", "task", "obs", "instances", "seed", "checkpoint_step", "episodes": [rows],
+    Returns ``{"run", "task", "obs", "instances", "seed", "checkpoint_step", "runtime", "episodes": [rows],
     "summary", "complete"}``; a row is ``{"episode", "instance", "seed", "success", "steps",
     "reason", "replans"}`` (+ ``"rrd"``), the summary ``{"episodes", "successes",
     "success_rate", "mean_steps", "reasons"}`` over the rows so far. When ``write``, written
@@ -262,7 +267,7 @@ def rollout_run(run_dir: str | Path, episodes: int = 20, instances: str = "seen"
     change = None if allow_changed_matching else provenance_change(info, templates_dir)
     if change is not None:
         raise InputError(f"{run_dir}: {change}; retrain the run, or pass --allow-changed-matching to execute it anyway")
-    policy, pinfo = load_policy(run_dir)
+    policy, pinfo = load_policy(run_dir, runtime=runtime, echo=echo)
     observer = Observer(roles, obs, templates_dir=templates_dir, device=device)
     plan = episode_plan(task, instances, episodes, seed)
     if record:
@@ -273,7 +278,7 @@ def rollout_run(run_dir: str | Path, episodes: int = 20, instances: str = "seen"
         matcher = FrameMatcher(observer if obs != "oracle"
                                else Observer(roles, "fine", templates_dir=templates_dir, device=device))
     head = {"run": str(run_dir), "task": task, "obs": obs, "instances": instances, "seed": int(seed),
-            "checkpoint_step": int(pinfo.get("step", -1))}
+            "checkpoint_step": int(pinfo.get("step", -1)), "runtime": runtime}
     rows = []
     for i, (instance, ep_seed) in enumerate(plan):
         env = SimEnv(task, instance, seed=ep_seed, render=record or obs != "oracle")

@@ -55,6 +55,7 @@ class KeypointDiffusionPolicy(nn.Module):
         self.train_scheduler = make_scheduler(config)
         self.infer_scheduler = make_scheduler(config)
         self.infer_scheduler.set_timesteps(config.num_inference_steps)
+        self.infer_steps = [int(k) for k in self.infer_scheduler.timesteps]  # Python ints, fixed
 
     # ------------------------------------------------------------------ observation
     def obs_vector(self, keypoints: torch.Tensor, state: torch.Tensor, progress: torch.Tensor) -> torch.Tensor:
@@ -80,25 +81,51 @@ class KeypointDiffusionPolicy(nn.Module):
         return F.mse_loss(self.net(xk, k, cond), noise)
 
     # ------------------------------------------------------------------ inference
-    @torch.inference_mode()
-    def predict_action_batch(self, keypoints: torch.Tensor, state: torch.Tensor, progress: torch.Tensor,
-                             generator: torch.Generator | None = None) -> torch.Tensor:
-        """DDIM sampling: keypoints (B, K, 3), state (B, 10), progress (B,) -> actions (B, H, 10) raw.
+    def denoise_chunk(self, obs: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """DDIM sampling from given noise: raw observations (B, 3K + 11) (:meth:`obs_vector`)
+        and initial noise (B, H, 10) -> actions (B, H, 10) raw. Deterministic.
 
         The FiLM modulations of all denoising steps are computed in one batch before the
-        loop (they do not depend on the sample); the loop runs only the convolutions.
+        loop (they do not depend on the sample); the loop runs only the convolutions. The
+        steps (``infer_steps``) are Python ints, so that :mod:`kdil_studio.policy.onnx_chunk` can trace the
+        whole loop into one graph.
         """
-        cond = self.encode_obs(keypoints, state, progress)
-        B, H = cond.shape[0], self.config.horizon
-        x = torch.randn((B, H, STATE_DIM), generator=generator, dtype=cond.dtype, device=cond.device)
+        cond = self.obs_normalizer.normalize(obs)
+        B = cond.shape[0]
         sched = self.infer_scheduler
-        steps = sched.timesteps.to(cond.device)
-        mods = self.net.modulations(steps.repeat_interleave(B), cond.repeat(len(steps), 1))
-        for i, k in enumerate(sched.timesteps):
+        mods = self.net.modulations(sched.timesteps.to(cond.device).repeat_interleave(B),
+                                    cond.repeat(len(self.infer_steps), 1))
+        x = noise
+        for i, k in enumerate(self.infer_steps):
             rows = slice(i * B, (i + 1) * B)
             eps = self.net.denoise(x, [(scale[rows], bias[rows]) for scale, bias in mods])
             x = sched.step(eps, k, x).prev_sample
         return self.action_normalizer.unnormalize(x)
+
+    @torch.inference_mode()
+    def predict_action_batch(self, keypoints: torch.Tensor, state: torch.Tensor, progress: torch.Tensor,
+                             generator: torch.Generator | None = None) -> torch.Tensor:
+        """DDIM sampling: keypoints (B, K, 3), state (B, 10), progress (B,) -> actions (B, H, 10) raw;
+        ``generator`` draws the initial noise."""
+        obs = self.obs_vector(keypoints, state, progress)
+        noise = torch.randn((obs.shape[0], self.config.horizon, STATE_DIM), generator=generator,
+                            dtype=obs.dtype, device=obs.device)
+        return self.denoise_chunk(obs, noise)
+
+    @torch.inference_mode()
+    def chunk_inputs(self, keypoints: np.ndarray, state: np.ndarray, progress: float,
+                     seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+        """The raw observation (1, 3K + 11) and the initial noise (1, H, 10) of one action chunk
+        from keypoints (K, 3), state (10,), progress; ``seed`` seeds the noise."""
+        kp = np.asarray(keypoints, dtype=np.float32)
+        st = np.asarray(state, dtype=np.float32)
+        if kp.shape != (self.config.n_keypoints, 3):
+            raise InputError(f"keypoints must be ({self.config.n_keypoints}, 3), got {kp.shape}")
+        if st.shape != (STATE_DIM,):
+            raise InputError(f"state must be ({STATE_DIM},), got {st.shape}")
+        obs = self.obs_vector(torch.from_numpy(kp)[None], torch.from_numpy(st)[None], torch.tensor([float(progress)]))
+        g = torch.Generator().manual_seed(int(seed))
+        return obs, torch.randn((1, self.config.horizon, STATE_DIM), generator=g)
 
     @torch.inference_mode()
     def predict_action(self, keypoints: np.ndarray, state: np.ndarray, progress: float, seed: int = 0) -> np.ndarray:
@@ -106,29 +133,29 @@ class KeypointDiffusionPolicy(nn.Module):
 
         ``seed`` seeds the initial noise (same inputs + seed -> same chunk).
         """
-        kp = np.asarray(keypoints, dtype=np.float32)
-        st = np.asarray(state, dtype=np.float32)
-        if kp.shape != (self.config.n_keypoints, 3):
-            raise InputError(f"keypoints must be ({self.config.n_keypoints}, 3), got {kp.shape}")
-        if st.shape != (STATE_DIM,):
-            raise InputError(f"state must be ({STATE_DIM},), got {st.shape}")
+        obs, noise = self.chunk_inputs(keypoints, state, progress, seed)
         was_training = self.training
         self.eval()
-        g = torch.Generator().manual_seed(int(seed))
-        out = self.predict_action_batch(torch.from_numpy(kp)[None], torch.from_numpy(st)[None],
-                                        torch.tensor([float(progress)]), generator=g)
+        out = self.denoise_chunk(obs, noise)
         self.train(was_training)
         return out[0].numpy().astype(np.float32)
 
 
-def load_policy(path, use_ema: bool | None = None) -> tuple[KeypointDiffusionPolicy, dict]:
+def load_policy(path, use_ema: bool | None = None, runtime: str = "torch",
+                echo=None) -> tuple[KeypointDiffusionPolicy, dict]:
     """Load a policy from a training checkpoint (``train.py``); returns (policy, info).
 
-    ``use_ema``: take the EMA weights (default: when the run used EMA). ``info`` holds
-    ``mean_length`` (progress total at execution), ``step``, ``keypoint_names``.
+    ``use_ema``: take the EMA weights (default: when the run used EMA). ``runtime``
+    ``"onnx"`` returns an :class:`~kdil_studio.policy.onnx_chunk.OnnxChunkPolicy` (same
+    ``predict_action``) whose graph is cached in ``checkpoints/onnx/`` beside the checkpoint,
+    exported first when missing (``echo`` says so). ``info`` holds ``mean_length``
+    (progress total at execution), ``step``, ``keypoint_names``.
     """
-    from kdil_studio.policy.train import read_checkpoint
+    from kdil_studio.policy.onnx_chunk import RUNTIMES, OnnxChunkPolicy, cached_chunk
+    from kdil_studio.policy.train import checkpoint_path, read_checkpoint
 
+    if runtime not in RUNTIMES:
+        raise InputError(f"--runtime must be one of {', '.join(RUNTIMES)}, got {runtime!r}")
     ckpt = read_checkpoint(path)
     config = PolicyConfig.from_dict(ckpt["config"])
     policy = KeypointDiffusionPolicy(config)
@@ -138,4 +165,7 @@ def load_policy(path, use_ema: bool | None = None) -> tuple[KeypointDiffusionPol
     policy.load_state_dict(weights)
     policy.eval()
     info = {k: ckpt[k] for k in ("mean_length", "step", "keypoint_names") if k in ckpt}
+    if runtime == "onnx":
+        graph = cached_chunk(policy, checkpoint_path(path).parent / "onnx", echo)
+        return OnnxChunkPolicy(policy, graph), info
     return policy, info

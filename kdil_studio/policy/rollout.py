@@ -18,7 +18,17 @@ from typing import Protocol
 
 import numpy as np
 
-from kdil_studio.policy.diffusion import KeypointDiffusionPolicy
+from kdil_studio.policy.config import PolicyConfig
+
+
+class ChunkPolicy(Protocol):
+    """What :func:`rollout` executes: a :class:`~kdil_studio.policy.diffusion.KeypointDiffusionPolicy`
+    or an :class:`~kdil_studio.policy.onnx_chunk.OnnxChunkPolicy`."""
+
+    config: PolicyConfig
+
+    def predict_action(self, keypoints: np.ndarray, state: np.ndarray, progress: float, seed: int = 0) -> np.ndarray:
+        """One (horizon, 10) action chunk from keypoints (K, 3), state (10,), progress."""
 
 
 class RolloutHooks(Protocol):
@@ -39,14 +49,14 @@ def oracle_keypoints(env) -> np.ndarray:
     return env.keypoints_gt()[0]
 
 
-def rollout(env, policy: KeypointDiffusionPolicy, obs_fn: Callable[[object], np.ndarray], mean_length: float,
+def rollout(env, policy: ChunkPolicy, obs_fn: Callable[[object], np.ndarray], mean_length: float,
             seed: int = 0, n_action_steps: int | None = None, time_limit: int | None = None,
             record: bool = False, hooks: RolloutHooks | None = None) -> dict:
     """Run one episode in ``env`` (already reset to the evaluation seed).
 
     Args:
         env: a :class:`kdil_studio.sim.world.SimEnv`.
-        policy: the trained policy (eval mode is set).
+        policy: the trained policy (its ``predict_action`` runs in eval mode).
         obs_fn: ``obs_fn(env) -> (K, 3)`` keypoints, called once on the first frame.
         mean_length: "total steps" of the progress feature.
         seed: seeds the denoising noise (re-plan i uses ``seed * 100003 + i``).
@@ -61,7 +71,6 @@ def rollout(env, policy: KeypointDiffusionPolicy, obs_fn: Callable[[object], np.
     """
     n_exec = policy.config.n_action_steps if n_action_steps is None else int(n_action_steps)
     limit = int(np.ceil(1.5 * mean_length)) if time_limit is None else int(time_limit)
-    policy.eval()
     keypoints = np.asarray(obs_fn(env), dtype=np.float32)
     steps, replans, reason = 0, 0, "time_limit"
     states, actions = [], []

@@ -67,11 +67,15 @@ class TrainResult:
     """The latest checkpoint written."""
 
 
+def checkpoint_path(path: str | Path) -> Path:
+    """The checkpoint file ``path`` names: itself, or a run folder's ``checkpoints/latest.pt``."""
+    path = Path(path)
+    return path / "checkpoints" / "latest.pt" if path.is_dir() else path
+
+
 def read_checkpoint(path: str | Path) -> dict:
     """Load a checkpoint written by :func:`train` (checks its format tag)."""
-    path = Path(path)
-    if path.is_dir():
-        path = path / "checkpoints" / "latest.pt"
+    path = checkpoint_path(path)
     if not path.exists():
         raise NotFoundError(f"no checkpoint at {path}")
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
