@@ -331,8 +331,9 @@ def format_latency(result: dict) -> str:
     lines = [f"DDIM chunk of {result['run']} over {result['repeats']}, {result['threads']} thread(s):"]
     for name, row in result["runtimes"].items():
         verdict = "met" if row["met"] else "NOT met"
-        lines.append(f"  {name:<5} median {row['median_ms']:.1f} ms (p10 {row['p10_ms']:.1f}, p90 {row['p90_ms']:.1f}), "
-                     f"{row['gflops']:.1f} GFLOP/s sustained; goal <= {result['goal_ms']:.0f} ms {verdict}")
+        lines.append(f"  {name:<5} median {row['median_ms']:.1f} ms (p10 {row['p10_ms']:.1f}, "
+                     f"p90 {row['p90_ms']:.1f}), {row['gflops']:.1f} GFLOP/s sustained; "
+                     f"goal <= {result['goal_ms']:.0f} ms {verdict}")
     agree = (f"; the runtimes' chunks differ by at most {result['max_abs_diff']:.1e}"
              if "max_abs_diff" in result else "")
     lines.append(f"{result['gflop_per_chunk']:.3f} GFLOP per chunk{agree}; load average before the run "

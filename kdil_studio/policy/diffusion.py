@@ -11,6 +11,9 @@ normalised action chunk (epsilon prediction, MSE loss); at inference diffusers'
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
 import numpy as np
 import torch
 from diffusers import DDIMScheduler
@@ -22,6 +25,9 @@ from kdil_studio.policy.config import STATE_DIM, PolicyConfig
 from kdil_studio.policy.normalizer import Normalizer
 from kdil_studio.policy.symmetry import canonical_yaw
 from kdil_studio.policy.unet1d import ConditionalUnet1D
+
+if TYPE_CHECKING:
+    from kdil_studio.policy.onnx_chunk import OnnxChunkPolicy
 
 
 def make_scheduler(config: PolicyConfig) -> DDIMScheduler:
@@ -87,8 +93,8 @@ class KeypointDiffusionPolicy(nn.Module):
 
         The FiLM modulations of all denoising steps are computed in one batch before the
         loop (they do not depend on the sample); the loop runs only the convolutions. The
-        steps (``infer_steps``) are Python ints, so that :mod:`kdil_studio.policy.onnx_chunk` can trace the
-        whole loop into one graph.
+        steps (``infer_steps``) are Python ints, so that :mod:`kdil_studio.policy.onnx_chunk`
+        can trace the whole loop into one graph.
         """
         cond = self.obs_normalizer.normalize(obs)
         B = cond.shape[0]
@@ -142,7 +148,7 @@ class KeypointDiffusionPolicy(nn.Module):
 
 
 def load_policy(path, use_ema: bool | None = None, runtime: str = "torch",
-                echo=None) -> tuple[KeypointDiffusionPolicy, dict]:
+                echo: Callable[[str], None] | None = None) -> tuple[KeypointDiffusionPolicy | OnnxChunkPolicy, dict]:
     """Load a policy from a training checkpoint (``train.py``); returns (policy, info).
 
     ``use_ema``: take the EMA weights (default: when the run used EMA). ``runtime``

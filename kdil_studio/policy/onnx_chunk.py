@@ -26,6 +26,7 @@ import logging
 import os
 import tempfile
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -112,7 +113,7 @@ def _import_ort():
     return onnxruntime
 
 
-def cached_chunk(policy: nn.Module, cache_dir: str | Path, echo=None) -> Path:
+def cached_chunk(policy: nn.Module, cache_dir: str | Path, echo: Callable[[str], None] | None = None) -> Path:
     """The graph of ``policy`` in ``cache_dir`` (``chunk-<graph_key>.onnx``), made first when
     missing (``echo`` says so): exported (:func:`export_chunk`), then simplified once by ONNX
     Runtime's extended graph optimizations (about 13 600 nodes -> 6 300 for 20 steps), which
