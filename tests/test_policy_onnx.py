@@ -69,6 +69,9 @@ def test_the_graph_is_exported_once_per_weights(tmp_path, monkeypatch):
     with pytest.raises(AssertionError, match="exported again"):
         cached_chunk(other, tmp_path / "onnx")
     assert sorted(p.name for p in path.parent.iterdir()) == [path.name]  # a failed export leaves nothing
+    (tmp_path / "file").write_text("")
+    with pytest.raises(InputError, match="cannot write the ONNX graph"):
+        cached_chunk(other, tmp_path / "file" / "onnx")
 
 
 def test_load_policy_and_latency_run_both_runtimes(tmp_path):

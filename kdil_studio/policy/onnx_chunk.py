@@ -124,8 +124,13 @@ def cached_chunk(policy: nn.Module, cache_dir: str | Path, echo: Callable[[str],
     ort = _import_ort()
     if echo is not None:
         echo(f"exporting the action chunk to ONNX (once per checkpoint, about a minute): {path}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=path.parent, prefix=".export-") as tmp:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        export_dir = tempfile.TemporaryDirectory(dir=path.parent, prefix=".export-")
+    except OSError as exc:
+        raise InputError(f"cannot write the ONNX graph beside the checkpoint ({path.parent}): "
+                         f"{exc.strerror or exc}") from None
+    with export_dir as tmp:
         raw, simplified = Path(tmp) / "raw.onnx", Path(tmp) / "simplified.onnx"
         export_chunk(policy, raw)
         options = _session_options(ort)
