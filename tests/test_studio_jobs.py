@@ -71,8 +71,10 @@ def test_train_job_finishes_then_rollouts_record_every_episode(tmp_path, studio_
         jobs.start_train("mug", "oracle", steps=30, seed=1, resume=True)
     assert jobs.runs() == ["mug_oracle_s0"]
 
+    with pytest.raises(InputError, match="runtime must be one of torch, onnx"):
+        jobs.start_rollout("mug_oracle_s0", episodes=1, runtime="tensorrt")
     roll = jobs.start_rollout("mug_oracle_s0", episodes=2, instances="seen", seed=5, time_limit=12)
-    assert roll.argv[-2:] == ("--time-limit", "12")
+    assert roll.argv[-4:] == ("--runtime", "torch", "--time-limit", "12")
     with pytest.raises(InputError, match="already running"):
         jobs.start_rollout("mug_oracle_s0", episodes=1, instances="seen", seed=5)
     done = wait_job(jobs, roll.id)

@@ -272,16 +272,21 @@ class JobManager:
         return self._start("train", argv, run, params, checkpoint)
 
     def start_rollout(self, run: str, episodes: int, instances: str = "seen", seed: int = 0,
-                      device: str = "cpu", time_limit: int | None = None) -> Job:
-        """Start ``kdil-studio rollout <session>/runs/<run> --episodes --instances --seed --device [--time-limit]``.
+                      device: str = "cpu", time_limit: int | None = None, runtime: str = "torch") -> Job:
+        """Start ``kdil-studio rollout <session>/runs/<run> --episodes --instances --seed --device
+        --runtime [--time-limit]``.
 
         Raises:
-            InputError: ``episodes`` < 1, or a job is already running these rollouts (same
-                run, instances and seed: they write the same file).
+            InputError: ``episodes`` < 1, an unknown ``runtime``, or a job is already running
+                these rollouts (same run, instances and seed: they write the same file).
             NotFoundError: the session has no run ``run`` with a checkpoint.
         """
+        from kdil_studio.policy.onnx_chunk import RUNTIMES
+
         if episodes < 1:
             raise InputError(f"episodes must be >= 1, got {episodes}")
+        if runtime not in RUNTIMES:
+            raise InputError(f"runtime must be one of {', '.join(RUNTIMES)}, got {runtime!r}")
         if run not in self.runs():
             raise NotFoundError(f"run {run!r} has no checkpoint in {self.session_dir / RUNS_DIR}; train it first")
         from kdil_studio.policy.commands import rollout_result_path
@@ -292,11 +297,11 @@ class JobManager:
             raise InputError(f"rollouts of {run} on {instances} instances with seed {seed} are already running "
                              f"(job {busy[0].id})")
         argv = [*self.cli, "rollout", str(self.session_dir / RUNS_DIR / run), "--episodes", str(int(episodes)),
-                "--instances", instances, "--seed", str(int(seed)), "--device", device]
+                "--instances", instances, "--seed", str(int(seed)), "--device", device, "--runtime", runtime]
         if time_limit is not None:
             argv += ["--time-limit", str(int(time_limit))]
         params = {"episodes": int(episodes), "instances": instances, "seed": int(seed), "device": device,
-                  "time_limit": time_limit}
+                  "time_limit": time_limit, "runtime": runtime}
         return self._start("rollout", argv, run, params, output)
 
     def stop(self, job_id: str, timeout: float = 10.0) -> Job:

@@ -18,6 +18,7 @@ import numpy as np
 
 from kdil_studio.errors import InputError
 from kdil_studio.policy.fitcheck import describe_fit
+from kdil_studio.policy.onnx_chunk import RUNTIMES
 from kdil_studio.studio.jobs import Job, JobManager
 
 NONE = "-"
@@ -184,7 +185,8 @@ class TrainPanel(_JobPanel):
 
 
 class RolloutPanel(_JobPanel):
-    """Run, instances, episodes, seed → ``kdil-studio rollout``; success counter, results, replays."""
+    """Run, instances, episodes, seed, device, chunk runtime → ``kdil-studio rollout``; success counter,
+    results, replays."""
 
     kind = "rollout"
 
@@ -194,6 +196,7 @@ class RolloutPanel(_JobPanel):
         self.episodes = gui.add_number("Episodes", 20, min=1, step=1)
         self.seed = gui.add_number("Seed", 0, min=0, step=1)
         self.device = gui.add_dropdown("Device", _devices(), initial_value="cpu")
+        self.runtime = gui.add_dropdown("Chunk runtime", RUNTIMES, initial_value="torch")
         self.start_button = gui.add_button("Start rollouts")
         self.stop_button = gui.add_button("Stop rollouts")
         self.start_button.on_click(guard(lambda e: self.start()))
@@ -221,7 +224,8 @@ class RolloutPanel(_JobPanel):
         if self.run.value == NONE:
             raise InputError("no run holds a checkpoint yet: train one in the Train tab first")
         job = self.manager.start_rollout(self.run.value, int(self.episodes.value), instances=self.instances.value,
-                                         seed=int(self.seed.value), device=self.device.value)
+                                         seed=int(self.seed.value), device=self.device.value,
+                                         runtime=self.runtime.value)
         self.show(job)
         return job
 
