@@ -290,24 +290,21 @@ def latency(run_dir: Path, repeats: int = 60, threads: int | None = 1, runtimes=
     from kdil_studio.bench.host import StealMeter, torch_threads
     from kdil_studio.errors import InputError
     from kdil_studio.policy.diffusion import load_policy
-    from kdil_studio.policy.onnx_chunk import RUNTIMES, OnnxChunkPolicy, cached_chunk
-    from kdil_studio.policy.train import checkpoint_path
+    from kdil_studio.policy.onnx_chunk import RUNTIMES, check_runtime, onnx_policy
 
     if repeats < 1:
         raise InputError(f"--repeats must be >= 1, got {repeats}")
     if threads is not None and threads < 1:
         raise InputError(f"--threads must be >= 1, got {threads}")
-    runtimes = tuple(runtimes)
-    if not runtimes or any(r not in RUNTIMES for r in runtimes):
-        raise InputError(f"--runtime must name some of {', '.join(RUNTIMES)}, got {', '.join(runtimes) or 'none'}")
+    runtimes = tuple(check_runtime(r) for r in runtimes)
+    if not runtimes:
+        raise InputError(f"--runtime must name some of {', '.join(RUNTIMES)}, got none")
     policy, _ = load_policy(run_dir)
     gflop = chunk_gflop(policy)
-    graph = cached_chunk(policy, checkpoint_path(run_dir).parent / "onnx", echo) if "onnx" in runtimes else None
+    policies = {r: policy if r == "torch" else onnx_policy(policy, run_dir, threads, echo) for r in runtimes}
     load = os.getloadavg()[0]
-    with torch_threads(threads) as used:
-        policies = {r: policy if r == "torch" else OnnxChunkPolicy(policy, graph, threads=used) for r in runtimes}
-        with StealMeter() as steal:
-            ms = chunk_times_ms(policies, repeats)
+    with torch_threads(threads) as used, StealMeter() as steal:
+        ms = chunk_times_ms(policies, repeats)
     rows = {}
     for r, t in ms.items():
         median = float(np.median(t))

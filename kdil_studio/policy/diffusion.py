@@ -157,11 +157,10 @@ def load_policy(path, use_ema: bool | None = None, runtime: str = "torch",
     exported first when missing (``echo`` says so). ``info`` holds ``mean_length``
     (progress total at execution), ``step``, ``keypoint_names``.
     """
-    from kdil_studio.policy.onnx_chunk import RUNTIMES, OnnxChunkPolicy, cached_chunk
-    from kdil_studio.policy.train import checkpoint_path, read_checkpoint
+    from kdil_studio.policy.onnx_chunk import check_runtime, onnx_policy
+    from kdil_studio.policy.train import read_checkpoint
 
-    if runtime not in RUNTIMES:
-        raise InputError(f"--runtime must be one of {', '.join(RUNTIMES)}, got {runtime!r}")
+    check_runtime(runtime)
     ckpt = read_checkpoint(path)
     config = PolicyConfig.from_dict(ckpt["config"])
     policy = KeypointDiffusionPolicy(config)
@@ -172,6 +171,5 @@ def load_policy(path, use_ema: bool | None = None, runtime: str = "torch",
     policy.eval()
     info = {k: ckpt[k] for k in ("mean_length", "step", "keypoint_names") if k in ckpt}
     if runtime == "onnx":
-        graph = cached_chunk(policy, checkpoint_path(path).parent / "onnx", echo)
-        return OnnxChunkPolicy(policy, graph), info
+        return onnx_policy(policy, path, echo=echo), info
     return policy, info

@@ -36,11 +36,19 @@ from torch import nn
 from kdil_studio.errors import InputError
 from kdil_studio.io import atomic_write_bytes
 from kdil_studio.policy.config import STATE_DIM
+from kdil_studio.policy.train import checkpoint_path
 
 RUNTIMES = ("torch", "onnx")
 """Executors of the action chunk: eager PyTorch, or the exported graph on ONNX Runtime."""
 
 _EXTRA_HINT = "pip install 'kdil-studio[onnx]'"
+
+
+def check_runtime(runtime: str) -> str:
+    """``runtime`` when it is one of :data:`RUNTIMES`; an InputError naming them otherwise."""
+    if runtime not in RUNTIMES:
+        raise InputError(f"--runtime must be one of {', '.join(RUNTIMES)}, got {runtime!r}")
+    return runtime
 
 
 class _Chunk(nn.Module):
@@ -162,3 +170,11 @@ class OnnxChunkPolicy:
         obs, noise = self.policy.chunk_inputs(keypoints, state, progress, seed)
         (actions,) = self.session.run(None, {"obs": obs.numpy(), "noise": noise.numpy()})
         return actions[0].astype(np.float32)
+
+
+def onnx_policy(policy: nn.Module, checkpoint: str | Path, threads: int | None = None,
+                echo: Callable[[str], None] | None = None) -> OnnxChunkPolicy:
+    """The :class:`OnnxChunkPolicy` of ``policy``, loaded from ``checkpoint`` (a run folder or
+    its checkpoint file); its graph is cached in ``onnx/`` beside the checkpoint file
+    (:func:`cached_chunk`)."""
+    return OnnxChunkPolicy(policy, cached_chunk(policy, checkpoint_path(checkpoint).parent / "onnx", echo), threads)

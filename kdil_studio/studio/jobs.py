@@ -281,12 +281,11 @@ class JobManager:
                 these rollouts (same run, instances and seed: they write the same file).
             NotFoundError: the session has no run ``run`` with a checkpoint.
         """
-        from kdil_studio.policy.onnx_chunk import RUNTIMES
+        from kdil_studio.policy.onnx_chunk import check_runtime
 
         if episodes < 1:
             raise InputError(f"episodes must be >= 1, got {episodes}")
-        if runtime not in RUNTIMES:
-            raise InputError(f"runtime must be one of {', '.join(RUNTIMES)}, got {runtime!r}")
+        check_runtime(runtime)
         if run not in self.runs():
             raise NotFoundError(f"run {run!r} has no checkpoint in {self.session_dir / RUNS_DIR}; train it first")
         from kdil_studio.policy.commands import rollout_result_path
