@@ -14,7 +14,15 @@ from kdil_studio.bench.features_speed import format_table
 from kdil_studio.errors import FormatError, InputError, NotFoundError
 from kdil_studio.features import dense
 from kdil_studio.features.base import IMAGENET_MEAN, IMAGENET_STD, FeatureExtractor, FeatureMap
-from kdil_studio.features.dense import DenseConfig, DenseNet, fused_for_inference, load_weights, save_weights
+from kdil_studio.features.dense import (
+    DenseConfig,
+    DenseNet,
+    Normalize,
+    NormalizedInputConv,
+    fused_for_inference,
+    load_weights,
+    save_weights,
+)
 from kdil_studio.features.registry import available, get_extractor
 from kdil_studio.features.similarity import colormap, similarity
 from kdil_studio.geometry.cloud import SemanticCloud, sample_feature_map
@@ -129,9 +137,28 @@ def test_fused_network_matches_batchnorm_network() -> None:
     net = DenseNet(DenseConfig())
     with torch.no_grad():
         net.train()(torch.rand(4, 3, 64, 64) * 2)  # nontrivial running statistics
-    x = torch.rand(1, 3, 64, 96)
+    fused = fused_for_inference(net)
     with torch.no_grad():
-        assert (net.eval()(x) - fused_for_inference(net)(x)).abs().max() < 1e-5
+        # two sizes and a batch: the folded input normalisation keeps one border offset per size
+        for x in (torch.rand(1, 3, 64, 96), torch.rand(2, 3, 96, 64), torch.rand(1, 3, 64, 96)):
+            assert (net.eval()(x) - fused(x)).abs().max() < 1e-5
+    assert len(fused.stem[0][0]._offsets) == 2
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fused.modules())
+
+
+def test_normalized_input_conv_is_exact_at_the_padded_border() -> None:
+    torch.manual_seed(3)
+    conv = torch.nn.Conv2d(3, 5, 5, stride=2, padding=2)
+    normalize = Normalize((0.4, 0.5, 0.6), (0.2, 0.25, 0.3))
+    x = torch.rand(2, 3, 33, 20)
+    with torch.no_grad():
+        folded = NormalizedInputConv(conv, normalize)(x)
+        assert (folded - conv(normalize(x))).abs().max() < 1e-5
+        # the offset is not one constant: the border differs from the inside
+        offset = NormalizedInputConv(conv, normalize)._offset(33, 20)
+        assert (offset[0, :, 0, 0] - offset[0, :, 5, 5]).abs().max() > 1e-3
+    with pytest.raises(InputError, match="zero-padded"):
+        NormalizedInputConv(torch.nn.Conv2d(3, 5, 3, padding=1, padding_mode="reflect"), normalize)
 
 
 def test_dense_weights_round_trip_and_hash_check(tmp_path: Path) -> None:

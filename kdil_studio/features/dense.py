@@ -91,6 +91,55 @@ INPUT_MULTIPLE = 32
 """Input sides must be multiples of this (the deepest stage has stride 32)."""
 
 
+class Normalize(nn.Module):
+    """(B, 3, H, W) -> (x - mean) / std per RGB channel; mean and std are not saved weights."""
+
+    def __init__(self, mean: tuple[float, float, float], std: tuple[float, float, float]) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.mean) / self.std
+
+
+class NormalizedInputConv(nn.Module):
+    """``conv(normalize(x))`` in one convolution, the normalisation folded into the weights.
+
+    With zero padding, ``conv(pad((x - m) / s), W) + b = conv(pad(x), W / s) + offset``
+    where ``offset = b - conv(pad(m / s everywhere on the image), W)``: constant inside,
+    different where the kernel reaches the padding. The offset depends only on the input
+    size, so it is computed once per (H, W, device) and kept. Exact up to float
+    rounding; on a 640x480 frame it saves the two broadcast passes over the
+    channels-last image (4-6 ms of ~38 on 2 CPU threads).
+    """
+
+    def __init__(self, conv: nn.Conv2d, normalize: Normalize) -> None:
+        super().__init__()
+        if conv.padding_mode != "zeros" or conv.groups != 1:
+            raise InputError("NormalizedInputConv folds only zero-padded, ungrouped convolutions")
+        std = normalize.std.view(1, -1, 1, 1)
+        self.conv = copy.deepcopy(conv)
+        self.conv.bias = None
+        self.conv.weight = nn.Parameter(conv.weight.detach() / std, requires_grad=False)
+        self.register_buffer("weight", conv.weight.detach().clone())
+        bias = conv.bias.detach() if conv.bias is not None else torch.zeros(conv.out_channels)
+        self.register_buffer("bias", bias.clone().view(1, -1, 1, 1))
+        self.register_buffer("shift", (normalize.mean / normalize.std).view(1, -1, 1, 1))
+        self._offsets: dict[tuple[int, int, torch.device], torch.Tensor] = {}
+
+    def _offset(self, height: int, width: int) -> torch.Tensor:
+        key = (height, width, self.shift.device)
+        if key not in self._offsets:
+            image = self.shift.expand(1, -1, height, width)
+            border = F.conv2d(image, self.weight, None, self.conv.stride, self.conv.padding, self.conv.dilation)
+            self._offsets[key] = (self.bias - border).contiguous(memory_format=torch.channels_last)
+        return self._offsets[key]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.conv(x).add_(self._offset(x.shape[2], x.shape[3]))
+
+
 def conv_bn(c_in: int, c_out: int, stride: int = 1, kernel: int = 3) -> nn.Sequential:
     """Convolution (no bias) + BatchNorm + ReLU, 'same' padding."""
     return nn.Sequential(
@@ -128,8 +177,7 @@ class DenseNet(nn.Module):
         super().__init__()
         self.config = config
         c4, c8, c16, c32 = config.widths
-        self.register_buffer("mean", torch.tensor(config.mean).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(config.std).view(1, 3, 1, 1), persistent=False)
+        self.normalize = Normalize(config.mean, config.std)
         self.stem = nn.Sequential(conv_bn(3, c4 // 2, stride=2), conv_bn(c4 // 2, c4, stride=2))
         stages, c_in = [], c4
         for i, (c_out, n) in enumerate(zip(config.widths, config.blocks)):
@@ -144,7 +192,7 @@ class DenseNet(nn.Module):
     def forward(self, rgb: torch.Tensor) -> torch.Tensor:
         if rgb.ndim != 4 or rgb.shape[1] != 3 or rgb.shape[2] % INPUT_MULTIPLE or rgb.shape[3] % INPUT_MULTIPLE:
             raise InputError(f"DenseNet input must be (B, 3, H, W) with H, W multiples of 32, got {tuple(rgb.shape)}")
-        x = self.stem((rgb - self.mean) / self.std)
+        x = self.stem(self.normalize(rgb))
         levels = []
         for stage in self.stages:
             x = stage(x)
@@ -158,7 +206,8 @@ class DenseNet(nn.Module):
 
 
 def fused_for_inference(net: DenseNet) -> DenseNet:
-    """An eval-mode copy of ``net`` with every BatchNorm folded into its convolution.
+    """An eval-mode copy of ``net`` with every BatchNorm folded into its convolution and
+    the input normalisation folded into the first one (:class:`NormalizedInputConv`).
 
     Same outputs up to float rounding (~1e-6), about 1/3 less time on CPU.
     """
@@ -168,6 +217,8 @@ def fused_for_inference(net: DenseNet) -> DenseNet:
             if isinstance(module[1], nn.BatchNorm2d):
                 module[0] = fuse_conv_bn_eval(module[0], module[1])
                 module[1] = nn.Identity()
+    fused.stem[0][0] = NormalizedInputConv(fused.stem[0][0], fused.normalize)
+    fused.normalize = nn.Identity()
     return fused
 
 
