@@ -28,6 +28,29 @@ features_app = typer.Typer(no_args_is_help=True, help="Semantic feature backends
 app.add_typer(features_app, name="features")
 
 
+def _writable_folder(path: Path | None) -> Path | None:
+    """Option callback for an output path: refuse it before the work when its folder cannot
+    be written (creates the missing parent folders and a throw-away file in them)."""
+    if path is None:
+        return None
+    import tempfile
+
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path.parent):
+            pass
+    except OSError as exc:
+        raise typer.BadParameter(f"cannot write {path}: {exc.strerror or exc}") from None
+    return path
+
+
+def _writable_file(path: Path | None) -> Path | None:
+    """Option callback for an output file: as :func:`_writable_folder`, and not a folder."""
+    if path is not None and path.is_dir():
+        raise typer.BadParameter(f"{path} is a folder; give a file path")
+    return _writable_folder(path)
+
+
 def _write_json(path: Path | None, obj: object) -> None:
     if path is not None:
         from kdil_studio.io import atomic_write_json
@@ -115,8 +138,6 @@ def rollout_cmd(
 
     from kdil_studio.policy.commands import rollout_result_path, rollout_run, summary_table
 
-    if time_limit is not None and time_limit < 1:
-        raise InputError(f"--time-limit must be >= 1, got {time_limit}")
     with Progress() as progress:
         bar = progress.add_task(f"rollouts ({instances})", total=episodes)
         result = rollout_run(run, episodes=episodes, instances=instances, seed=seed, device=device,
@@ -165,7 +186,8 @@ def demo(seed: int = typer.Option(0, help="Seed of the generated scenes.")) -> N
 
 @features_app.command("train")
 def features_train(
-    out: Path = typer.Option(..., help="Weights file to write (a .sha256 file is written beside it)."),
+    out: Path = typer.Option(..., callback=_writable_file,
+                           help="Weights file to write (a .sha256 file is written beside it)."),
     seed: int = typer.Option(0, help="Seed of the rendered data and the training."),
     minutes: float = typer.Option(
         None, help="Optional wall-clock cap; a capped run stops early, and its weights then differ from the seed's."),
@@ -188,11 +210,11 @@ def features_list() -> None:
 
 @bench_app.command("matching")
 def bench_matching(
-    json_path: Path = typer.Option(None, "--json", help="Write the results here as JSON."),
+    json_path: Path = typer.Option(None, "--json", callback=_writable_file, help="Write the results here as JSON."),
     quick: bool = typer.Option(False, help="6 scenes per category, 6 poses per scan."),
     features: str = typer.Option("kdil-dense", "--features", help="Feature backend."),
     weights: Path = typer.Option(None, "--weights", help="Backend weights (default: shipped)."),
-    scenes: int = typer.Option(None, help="Scenes per category (default 100, quick 6)."),
+    scenes: int = typer.Option(None, min=1, help="Scenes per category (default 100, quick 6)."),
 ) -> None:
     """Matching accuracy on unseen instances and real scans (paper Table IV): error cm, <3 cm rate, ms."""
     from kdil_studio.bench.matching_accuracy import format_table, run
@@ -218,9 +240,9 @@ def template_build_shipped(
 
 @bench_app.command("matching-speed")
 def bench_matching_speed(
-    json_path: Path = typer.Option(None, "--json", help="Write the results here as JSON."),
+    json_path: Path = typer.Option(None, "--json", callback=_writable_file, help="Write the results here as JSON."),
     quick: bool = typer.Option(False, help="A small grid for CI."),
-    repeats: int = typer.Option(7, help="Timed repeats per case (median reported)."),
+    repeats: int = typer.Option(7, min=1, help="Timed repeats per case (median reported)."),
 ) -> None:
     """Median ms and error (mm) of top1 / coarse / fine vs open3d's RANSAC."""
     from kdil_studio.bench.matching_speed import format_table, run
@@ -258,10 +280,10 @@ def export_template_cmd(
 
 @bench_app.command("studio")
 def bench_studio(
-    json_path: Path = typer.Option(None, "--json", help="Write the results here as JSON."),
+    json_path: Path = typer.Option(None, "--json", callback=_writable_file, help="Write the results here as JSON."),
     session: str = typer.Option("demo", help="Session whose dataset is used (never modified)."),
     dataset: str = typer.Option(None, help="Dataset of the session (default: its first)."),
-    repeats: int = typer.Option(10, help="Timed repeats (median reported)."),
+    repeats: int = typer.Option(10, min=1, help="Timed repeats (median reported)."),
     weights: Path = typer.Option(None, help="kdil-dense weights (default: the shipped ones)."),
 ) -> None:
     """Server-side latencies: click -> marker, heatmap repaint (100k points), frame switch."""
@@ -288,7 +310,7 @@ def sim_generate(
     episodes: int = typer.Option(..., help="Number of demonstrations."),
     instances: str = typer.Option("seen", help="seen, unseen (cycled) or one instance name."),
     seed: int = typer.Option(0, help="Seed of the first episode (episode i uses seed + i)."),
-    out: Path = typer.Option(..., help="Dataset path (a .zarr folder)."),
+    out: Path = typer.Option(..., callback=_writable_folder, help="Dataset path (a .zarr folder)."),
     depth_noise: bool = typer.Option(True, help="Apply the depth noise model."),
     append: bool = typer.Option(False, help="Add to an existing dataset."),
 ) -> None:
@@ -313,7 +335,7 @@ def sim_render(
     task: str = typer.Option(..., help="mug, tool or drawer."),
     instance: str = typer.Option(None, help="Instance name (default: the seen one)."),
     seed: int = typer.Option(0, help="Seed of the initial state."),
-    out: Path = typer.Option(Path("frame.png"), help="PNG to write (front | side)."),
+    out: Path = typer.Option(Path("frame.png"), callback=_writable_file, help="PNG to write (front | side)."),
 ) -> None:
     """Render the front and side cameras of a freshly reset world to one PNG."""
     import cv2
@@ -331,9 +353,9 @@ def sim_render(
 
 @bench_app.command("features")
 def bench_features(
-    json_path: Path = typer.Option(None, "--json", help="Write the results here as JSON."),
-    repeats: int = typer.Option(10, help="Timed repeats (median reported)."),
-    threads: int = typer.Option(None, help="torch threads (default: torch's)."),
+    json_path: Path = typer.Option(None, "--json", callback=_writable_file, help="Write the results here as JSON."),
+    repeats: int = typer.Option(10, min=1, help="Timed repeats (median reported)."),
+    threads: int = typer.Option(None, min=1, help="torch threads (default: torch's)."),
 ) -> None:
     """Median ms per frame: kdil-dense at 640x480 vs a ViT-S/14 (DINOv2's cost) at 448x448."""
     from kdil_studio.bench.features_speed import format_table, run
@@ -345,7 +367,7 @@ def bench_features(
 
 @bench_app.command("policy")
 def bench_policy(
-    json_path: Path = typer.Option(None, "--json", help="Write the results here as JSON."),
+    json_path: Path = typer.Option(None, "--json", callback=_writable_file, help="Write the results here as JSON."),
     quick: bool = typer.Option(False, help="The small CI configuration (mug, 3 demos, tiny network)."),
     tasks: str = typer.Option(None, help="Comma-separated tasks (default mug,tool,drawer)."),
     obs: str = typer.Option(None, help="Comma-separated observation sources (default oracle,top1,fine)."),
@@ -374,7 +396,7 @@ def bench_policy(
 @bench_app.command("latency")
 def bench_latency(
     run: Path = typer.Argument(..., help="A run folder (sessions/<name>/runs/<run>/) or its checkpoint."),
-    json_path: Path = typer.Option(None, "--json", help="Write the result here as JSON."),
+    json_path: Path = typer.Option(None, "--json", callback=_writable_file, help="Write the result here as JSON."),
     repeats: int = typer.Option(60, help="Timed chunks (the median is reported)."),
     threads: int = typer.Option(1, help="torch / ONNX Runtime threads for the measurement."),
     runtime: str = typer.Option("torch,onnx", help="Comma-separated runtimes to time in turns: torch, onnx."),
@@ -390,9 +412,9 @@ def bench_latency(
 
 @bench_app.command("sim")
 def bench_sim(
-    json_path: Path = typer.Option(None, "--json", help="Write the results here as JSON."),
-    seeds: int = typer.Option(50, help="Expert seeds per instance."),
-    repeats: int = typer.Option(3, help="Rendered episodes timed (median reported)."),
+    json_path: Path = typer.Option(None, "--json", callback=_writable_file, help="Write the results here as JSON."),
+    seeds: int = typer.Option(50, min=1, help="Expert seeds per instance."),
+    repeats: int = typer.Option(3, min=1, help="Rendered episodes timed (median reported)."),
 ) -> None:
     """Seconds per rendered demonstration, physics × real time, expert success."""
     from kdil_studio.bench.sim import format_table, run
@@ -414,13 +436,12 @@ def main() -> None:
         sys.exit(130)
     except typer.Exit as exc:
         sys.exit(exc.exit_code)
-    except Exception as exc:  # click's usage errors arrive here in non-standalone mode
-        import click
-
-        if isinstance(exc, click.ClickException):
-            exc.show()
-            sys.exit(exc.exit_code)
-        raise
+    except typer.TyperException as exc:  # usage errors: typer >= 0.26 raises its vendored click's here
+        if hasattr(exc, "show"):
+            exc.show()  # usage line, hint and "Error: ..."
+        else:
+            typer.echo(f"error: {exc.format_message()}", err=True)
+        sys.exit(exc.exit_code)
 
 
 if __name__ == "__main__":

@@ -82,3 +82,30 @@ def test_sim_render_writes_a_png(tmp_path: Path) -> None:
     assert image.shape == (480, 1280, 3)
     assert image.std() > 10  # a rendered scene, not a blank frame
     assert_one_line_error(kdil("sim", "render", "--task", "drawer", "--out", str(tmp_path / "f.jpg")), ".png")
+
+
+def assert_usage_error(result: subprocess.CompletedProcess, *needles: str) -> None:
+    assert result.returncode == 2, result
+    assert "Traceback" not in result.stderr + result.stdout, result.stderr
+    error = [line for line in result.stderr.splitlines() if line.startswith("Error: ")]
+    assert len(error) == 1, result.stderr
+    for needle in needles:
+        assert needle in error[0]
+
+
+def test_usage_errors_are_one_line_before_any_work(tmp_path: Path) -> None:
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    assert_usage_error(kdil("export-template", str(tmp_path)), "Missing option '--name'")
+    assert_usage_error(kdil("bench", "features", "--repeats", "abc"), "--repeats")
+    assert_usage_error(kdil("bench", "features", "--repeats", "0"), "--repeats", "greater than or equal to 1")
+    assert_usage_error(kdil("bench", "sim", "--seeds", "0"), "--seeds")
+    assert_usage_error(kdil("--bogus"), "No such option")
+    assert_usage_error(kdil("bench", "nope"), "No such command")
+    # an output that cannot be written is refused at once, not after the work
+    assert_usage_error(kdil("bench", "features", "--json", str(blocker / "out.json")), "--json", "cannot write")
+    assert_usage_error(kdil("bench", "features", "--json", str(tmp_path)), "--json", "is a folder")
+    assert_usage_error(kdil("features", "train", "--out", str(blocker / "w.pt")), "--out", "cannot write")
+    assert_usage_error(kdil("sim", "generate", "--task", "mug", "--episodes", "1", "--out", str(blocker / "d.zarr")),
+                       "--out", "cannot write")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file"]

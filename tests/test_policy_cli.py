@@ -123,3 +123,8 @@ def test_max_demos_and_device_are_checked(session_root):
             train_session("tiny", "drawer", obs="oracle", steps=2, root=session_root, config=cfg, run="gpu",
                           device="cuda")
     assert not (session_root / "tiny" / "runs" / "tpu").exists()  # refused before anything is written
+    # rollout counts are checked before any episode runs
+    for kwargs, option in (({"episodes": 0}, "--episodes"), ({"time_limit": 0}, "--time-limit")):
+        with pytest.raises(InputError, match=option):
+            rollout_run(run, **{"episodes": 1, **kwargs})
+    assert not (run / "rollouts").exists()

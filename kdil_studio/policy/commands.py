@@ -264,6 +264,8 @@ def rollout_run(run_dir: str | Path, episodes: int = 20, instances: str = "seen"
     task, obs, roles = info["task"], info["obs"], info["roles"]
     if episodes < 1:
         raise InputError(f"--episodes must be >= 1, got {episodes}")
+    if time_limit is not None and time_limit < 1:
+        raise InputError(f"--time-limit must be >= 1, got {time_limit}")
     change = None if allow_changed_matching else provenance_change(info, templates_dir)
     if change is not None:
         raise InputError(f"{run_dir}: {change}; retrain the run, or pass --allow-changed-matching to execute it anyway")
