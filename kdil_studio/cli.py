@@ -162,7 +162,7 @@ def replay_cmd(
     run: str = typer.Option(None, help="Rollout run of the session (default: the one recorded last)."),
     dataset: str = typer.Option(None, help="Dataset of the session for --demo (default: its first)."),
     image_every: int = typer.Option(1, help="--demo: images every N steps."),
-    port: int = typer.Option(9090, help="Web viewer port."),
+    port: int = typer.Option(9090, min=1, max=65535, help="Web viewer port."),
     root: Path = typer.Option(Path("sessions"), help="Folder holding the sessions."),
     device: str = typer.Option("cpu", help="cpu or cuda (--demo's first-frame matching)."),
 ) -> None:
@@ -256,7 +256,7 @@ def bench_matching_speed(
 def serve_cmd(
     session: str = typer.Argument("demo", help="Session name: sessions/<name>/ (created when missing)."),
     host: str = typer.Option("127.0.0.1", help="Address to bind; anything but localhost warns (no authentication)."),
-    port: int = typer.Option(8080, help="Port."),
+    port: int = typer.Option(8080, min=1, max=65535, help="Port."),
     root: Path = typer.Option(Path("sessions"), help="Folder holding the sessions."),
 ) -> None:
     """Serve the studio (viser) on a session; every change is saved to session.json."""

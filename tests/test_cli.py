@@ -100,6 +100,7 @@ def test_usage_errors_are_one_line_before_any_work(tmp_path: Path) -> None:
     assert_usage_error(kdil("bench", "features", "--repeats", "abc"), "--repeats")
     assert_usage_error(kdil("bench", "features", "--repeats", "0"), "--repeats", "greater than or equal to 1")
     assert_usage_error(kdil("bench", "sim", "--seeds", "0"), "--seeds")
+    assert_usage_error(kdil("serve", "demo", "--port", "70000", "--root", str(tmp_path)), "--port")
     assert_usage_error(kdil("--bogus"), "No such option")
     assert_usage_error(kdil("bench", "nope"), "No such command")
     # an output that cannot be written is refused at once, not after the work
