@@ -195,8 +195,7 @@ def features_train(
     """Train kdil-dense on renders of freshly randomised instances (reproduces the shipped weights)."""
     from kdil_studio.features.train import train
 
-    record = train(out, seed=seed, minutes=minutes, progress=typer.echo)
-    typer.echo(f"wrote {out} ({record['hash']})")
+    train(out, seed=seed, minutes=minutes, progress=typer.echo)  # its last line: "wrote OUT (hash)"
 
 
 @features_app.command("list")

@@ -5,6 +5,7 @@ A crash or kill at any moment leaves either the old file or the new one, never h
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import tempfile
@@ -14,12 +15,29 @@ from typing import Any
 from kdil_studio.errors import FormatError, NotFoundError
 
 
+@functools.cache
+def _new_file_mode() -> int:
+    """The permission bits ``open()`` gives a new file: 0o666 less the umask (read once)."""
+    umask = os.umask(0o022)  # reading the umask means setting it; put it straight back
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (parent folders are created)."""
+    """Write ``data`` to ``path`` atomically (parent folders are created).
+
+    The file gets the mode of the file it replaces, or that of a newly created file
+    (not the 0o600 of the temp file it is written as).
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        mode = path.stat().st_mode & 0o777
+    except FileNotFoundError:
+        mode = _new_file_mode()
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, mode)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
