@@ -16,7 +16,7 @@ from kdil_studio.errors import FormatError, NotFoundError
 
 
 @functools.cache
-def _new_file_mode() -> int:
+def new_file_mode() -> int:
     """The permission bits ``open()`` gives a new file: 0o666 less the umask (read once)."""
     umask = os.umask(0o022)  # reading the umask means setting it; put it straight back
     os.umask(umask)
@@ -34,7 +34,7 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     try:
         mode = path.stat().st_mode & 0o777
     except FileNotFoundError:
-        mode = _new_file_mode()
+        mode = new_file_mode()
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         os.fchmod(fd, mode)

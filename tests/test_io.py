@@ -13,13 +13,13 @@ from kdil_studio.io import atomic_write_bytes, atomic_write_text
 
 def test_new_files_follow_the_umask_and_replaced_files_keep_their_mode(tmp_path: Path) -> None:
     umask = os.umask(0o027)
-    io._new_file_mode.cache_clear()  # the mode is read once per process
+    io.new_file_mode.cache_clear()  # the mode is read once per process
     try:
         atomic_write_text(tmp_path / "a.json", "{}")
         assert (tmp_path / "a.json").stat().st_mode & 0o777 == 0o640  # not the temp file's 0o600
     finally:
         os.umask(umask)
-        io._new_file_mode.cache_clear()
+        io.new_file_mode.cache_clear()
     (tmp_path / "a.json").chmod(0o604)
     atomic_write_text(tmp_path / "a.json", "[]")
     assert (tmp_path / "a.json").stat().st_mode & 0o777 == 0o604

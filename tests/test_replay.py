@@ -208,10 +208,12 @@ def test_a_failed_recording_leaves_no_file(tmp_path):
 
 
 def test_demo_recording_logs_every_step_or_decimated(tmp_path):
+    from kdil_studio.io import new_file_mode
     from kdil_studio.replay.demo import record_demo
 
     ds = _demo_dataset(tmp_path / "tiny" / "demo.zarr", length=5)
     path = record_demo(ds, 0, tmp_path / "demo.rrd")
+    assert path.stat().st_mode & 0o777 == new_file_mode()  # a plain file's mode, not the temp file's
     ents = _chunks(path)
     assert ents["plots/state/position"]["rows"] == 5 and ents["plots/action/gripper"]["rows"] == 5
     assert ents["world/camera/front/rgb"]["rows"] == 5 and ents["world/camera/side/depth"]["rows"] == 5

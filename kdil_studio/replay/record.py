@@ -39,6 +39,7 @@ from kdil_studio.bench.scenes import WORKSPACE
 from kdil_studio.geometry.camera import Camera
 from kdil_studio.geometry.cloud import View, lift_views
 from kdil_studio.geometry.transforms import rotation_from_6d
+from kdil_studio.io import new_file_mode
 from kdil_studio.sim.world import CONTROL_HZ
 
 if TYPE_CHECKING:
@@ -79,6 +80,7 @@ class Recording:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
+        os.fchmod(fd, new_file_mode())  # the mode of a plain new file, not the temp file's 0o600
         os.close(fd)
         self._tmp = Path(tmp)
         self.stream = rr.RecordingStream(APPLICATION_ID)
