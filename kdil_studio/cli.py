@@ -51,6 +51,10 @@ def _writable_file(path: Path | None) -> Path | None:
     return _writable_folder(path)
 
 
+JSON_OPTION = typer.Option(None, "--json", callback=_writable_file, help="Write the results here as JSON.")
+"""The ``--json PATH`` option of every benchmark (checked writable before the work)."""
+
+
 def _write_json(path: Path | None, obj: object) -> None:
     if path is not None:
         from kdil_studio.io import atomic_write_json
@@ -209,7 +213,7 @@ def features_list() -> None:
 
 @bench_app.command("matching")
 def bench_matching(
-    json_path: Path = typer.Option(None, "--json", callback=_writable_file, help="Write the results here as JSON."),
+    json_path: Path = JSON_OPTION,
     quick: bool = typer.Option(False, help="6 scenes per category, 6 poses per scan."),
     features: str = typer.Option("kdil-dense", "--features", help="Feature backend."),
     weights: Path = typer.Option(None, "--weights", help="Backend weights (default: shipped)."),
@@ -239,7 +243,7 @@ def template_build_shipped(
 
 @bench_app.command("matching-speed")
 def bench_matching_speed(
-    json_path: Path = typer.Option(None, "--json", callback=_writable_file, help="Write the results here as JSON."),
+    json_path: Path = JSON_OPTION,
     quick: bool = typer.Option(False, help="A small grid for CI."),
     repeats: int = typer.Option(7, min=1, help="Timed repeats per case (median reported)."),
 ) -> None:
@@ -279,7 +283,7 @@ def export_template_cmd(
 
 @bench_app.command("studio")
 def bench_studio(
-    json_path: Path = typer.Option(None, "--json", callback=_writable_file, help="Write the results here as JSON."),
+    json_path: Path = JSON_OPTION,
     session: str = typer.Option("demo", help="Session whose dataset is used (never modified)."),
     dataset: str = typer.Option(None, help="Dataset of the session (default: its first)."),
     repeats: int = typer.Option(10, min=1, help="Timed repeats (median reported)."),
@@ -352,7 +356,7 @@ def sim_render(
 
 @bench_app.command("features")
 def bench_features(
-    json_path: Path = typer.Option(None, "--json", callback=_writable_file, help="Write the results here as JSON."),
+    json_path: Path = JSON_OPTION,
     repeats: int = typer.Option(10, min=1, help="Timed repeats (median reported)."),
     threads: int = typer.Option(None, min=1, help="torch threads (default: torch's)."),
 ) -> None:
@@ -366,7 +370,7 @@ def bench_features(
 
 @bench_app.command("policy")
 def bench_policy(
-    json_path: Path = typer.Option(None, "--json", callback=_writable_file, help="Write the results here as JSON."),
+    json_path: Path = JSON_OPTION,
     quick: bool = typer.Option(False, help="The small CI configuration (mug, 3 demos, tiny network)."),
     tasks: str = typer.Option(None, help="Comma-separated tasks (default mug,tool,drawer)."),
     obs: str = typer.Option(None, help="Comma-separated observation sources (default oracle,top1,fine)."),
@@ -395,7 +399,7 @@ def bench_policy(
 @bench_app.command("latency")
 def bench_latency(
     run: Path = typer.Argument(..., help="A run folder (sessions/<name>/runs/<run>/) or its checkpoint."),
-    json_path: Path = typer.Option(None, "--json", callback=_writable_file, help="Write the result here as JSON."),
+    json_path: Path = JSON_OPTION,
     repeats: int = typer.Option(60, help="Timed chunks (the median is reported)."),
     threads: int = typer.Option(1, help="torch / ONNX Runtime threads for the measurement."),
     runtime: str = typer.Option("torch,onnx", help="Comma-separated runtimes to time in turns: torch, onnx."),
@@ -411,7 +415,7 @@ def bench_latency(
 
 @bench_app.command("sim")
 def bench_sim(
-    json_path: Path = typer.Option(None, "--json", callback=_writable_file, help="Write the results here as JSON."),
+    json_path: Path = JSON_OPTION,
     seeds: int = typer.Option(50, min=1, help="Expert seeds per instance."),
     repeats: int = typer.Option(3, min=1, help="Rendered episodes timed (median reported)."),
 ) -> None:
