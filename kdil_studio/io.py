@@ -70,6 +70,8 @@ def read_json(path: str | Path, what: str) -> Any:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise NotFoundError(f"{what} {path} does not exist") from None
+    except IsADirectoryError:
+        raise FormatError(f"{path} is a folder; a {what} is a JSON file") from None
     except UnicodeDecodeError:
         raise FormatError(f"{path}: not a UTF-8 text file; a {what} is a JSON file") from None
     try:

@@ -57,6 +57,8 @@ def test_template_validate_names_the_wrong_field(template_file: Path, tmp_path: 
     assert_one_line_error(kdil("template", "validate", str(tmp_path / "missing.json")), "does not exist")
     (tmp_path / "junk.json").write_text("{not json")
     assert_one_line_error(kdil("template", "show", str(tmp_path / "junk.json")), "junk.json")
+    assert_one_line_error(kdil("template", "show", str(tmp_path)), "is a folder")
+    assert_one_line_error(kdil("serve", "s", "--root", str(tmp_path / "junk.json")), "cannot create the session folder")
 
 
 def test_sim_commands_reject_bad_input(tmp_path: Path) -> None:

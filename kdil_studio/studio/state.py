@@ -82,7 +82,10 @@ class SessionStore:
     def create(folder: Path, data: dict[str, Any]) -> SessionStore:
         """Write a new session (refuses to overwrite one) and open it."""
         folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=True)
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:  # e.g. --root names a file
+            raise InputError(f"cannot create the session folder {folder}: {exc.strerror or exc}") from None
         with _file_lock(folder / ".session.lock"):
             if not (folder / fmt.FILE_NAME).exists():
                 atomic_write_json(folder / fmt.FILE_NAME, fmt.validate(data))
