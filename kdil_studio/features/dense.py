@@ -132,7 +132,8 @@ class NormalizedInputConv(nn.Module):
         key = (height, width, self.shift.device)
         if key not in self._offsets:
             image = self.shift.expand(1, -1, height, width)
-            border = F.conv2d(image, self.unfolded_weight, None, self.conv.stride, self.conv.padding, self.conv.dilation)
+            conv = self.conv
+            border = F.conv2d(image, self.unfolded_weight, None, conv.stride, conv.padding, conv.dilation)
             self._offsets[key] = (self.bias - border).contiguous(memory_format=torch.channels_last)
         return self._offsets[key]
 
