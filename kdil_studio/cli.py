@@ -440,10 +440,7 @@ def main() -> None:
     except typer.Exit as exc:
         sys.exit(exc.exit_code)
     except typer.TyperException as exc:  # usage errors: typer >= 0.26 raises its vendored click's here
-        if hasattr(exc, "show"):
-            exc.show()  # usage line, hint and "Error: ..."
-        else:
-            typer.echo(f"error: {exc.format_message()}", err=True)
+        exc.show()  # usage line, hint and "Error: ..."
         sys.exit(exc.exit_code)
 
 

@@ -118,14 +118,13 @@ class NormalizedInputConv(nn.Module):
         super().__init__()
         if conv.padding_mode != "zeros" or conv.groups != 1:
             raise InputError("NormalizedInputConv folds only zero-padded, ungrouped convolutions")
-        std = normalize.std.view(1, -1, 1, 1)
         self.conv = copy.deepcopy(conv)
         self.conv.bias = None
-        self.conv.weight = nn.Parameter(conv.weight.detach() / std, requires_grad=False)
+        self.conv.weight = nn.Parameter(conv.weight.detach() / normalize.std, requires_grad=False)
         self.register_buffer("unfolded_weight", conv.weight.detach().clone())
         bias = conv.bias.detach() if conv.bias is not None else torch.zeros(conv.out_channels)
         self.register_buffer("bias", bias.clone().view(1, -1, 1, 1))
-        self.register_buffer("shift", (normalize.mean / normalize.std).view(1, -1, 1, 1))
+        self.register_buffer("shift", normalize.mean / normalize.std)  # (1, 3, 1, 1)
         self._offsets: dict[tuple[int, int, torch.device], torch.Tensor] = {}
 
     def _offset(self, height: int, width: int) -> torch.Tensor:
