@@ -144,7 +144,7 @@ def test_shipped_weights_record_their_training():
     net, training, _ = load_weights(SHIPPED_WEIGHTS)
     assert sum(p.numel() for p in net.parameters()) <= 5_000_000
     assert SHIPPED_WEIGHTS.stat().st_size <= 20 * 2**20
-    assert training["config"]["seed"] == 0 and training["steps_done"] == training["config"]["steps"]
+    assert training["config"]["seed"] == TrainConfig().seed and training["steps_done"] == training["config"]["steps"]
     for category in CATEGORIES:
         v = training["validation_cm"][category]
         assert v["trained"]["mean_cm"] < v["untrained"]["mean_cm"]

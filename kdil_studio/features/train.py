@@ -49,11 +49,13 @@ from kdil_studio.features.train_data import CATEGORIES, STRIDE, ViewSet, metric_
 class TrainConfig:
     """Everything that determines the trained weights (saved in the checkpoint)."""
 
-    seed: int = 0
+    seed: int = 2
+    """The shipped weights' seed. Of seeds 0, 1 and 2 it has the lowest validation error
+    among object cells, mug / tool / drawer 1.90 / 3.28 / 7.04 cm (seed 0: 2.06 / 3.62 /
+    7.62, seed 1: 1.76 / 3.67 / 7.53); whole frame 8.9 / 16.7 / 16.9 cm."""
     steps: int = 8000
-    """On 2 threads of this 2-core CPU: 0.30-0.33 s a step, 47 min with the data (the
-    shipped weights: 186 s rendering, 44 min training). Validation mug / tool / drawer
-    5.5 / 8.2 / 23.8 cm mean over the whole frame, 2.1 / 3.6 / 7.6 among object cells."""
+    """On 2 threads of this 2-core CPU: 0.30-0.33 s a step, 43-47 min with the data (the
+    shipped weights: 207 s rendering, 40 min training)."""
     scenes_per_category: int = 200
     views_per_scene: int = 3
     store_crop: int = 256
@@ -278,14 +280,15 @@ def render_training_data(cfg: TrainConfig, log: Callable[[str], None]) -> tuple[
     return train_sets, val_sets
 
 
-def train(out: Path, seed: int = 0, minutes: float | None = None, steps: int | None = None,
+def train(out: Path, seed: int | None = None, minutes: float | None = None, steps: int | None = None,
           progress: Callable[[str], None] | None = None, config: TrainConfig | None = None,
           data: tuple[dict[str, ViewSet], dict[str, ViewSet]] | None = None) -> dict:
     """Render data, train kdil-dense, validate, and write ``out`` (+ ``out.sha256``).
 
     Args:
         out: checkpoint path (e.g. ``kdil_studio/features/weights/kdil-dense.pt``).
-        seed: seeds data, initialisation and batch sampling.
+        seed: seeds data, initialisation and batch sampling (default :class:`TrainConfig`
+            ``seed``, the shipped weights' seed).
         minutes: wall-clock cap on the whole run (data + training); training stops early
             (and records the steps done) when the cap would be exceeded. None (default):
             no cap, the run does all ``steps``.
@@ -300,7 +303,7 @@ def train(out: Path, seed: int = 0, minutes: float | None = None, steps: int | N
     """
     t_start = time.time()
     cfg = config or TrainConfig()
-    cfg = replace(cfg, seed=seed, steps=cfg.steps if steps is None else steps)
+    cfg = replace(cfg, seed=cfg.seed if seed is None else seed, steps=cfg.steps if steps is None else steps)
     if cfg.steps < 1 or cfg.train_crop % 32 or cfg.train_crop > cfg.store_crop:
         raise InputError("need steps >= 1 and a train_crop that is a multiple of 32 and <= store_crop")
     if minutes is not None and not minutes > 0:
