@@ -192,7 +192,8 @@ def demo(seed: int = typer.Option(0, help="Seed of the generated scenes.")) -> N
 def features_train(
     out: Path = typer.Option(..., callback=_writable_file,
                            help="Weights file to write (a .sha256 file is written beside it)."),
-    seed: int = typer.Option(None, help="Seed of the rendered data and the training (default: 2, the shipped weights')."),
+    seed: int = typer.Option(
+        None, help="Seed of the rendered data and the training (default: the shipped weights' seed, TrainConfig.seed)."),
     minutes: float = typer.Option(
         None, help="Optional wall-clock cap; a capped run stops early, and its weights then differ from the seed's."),
 ) -> None:
