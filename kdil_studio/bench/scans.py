@@ -31,7 +31,7 @@ from kdil_studio.errors import NotFoundError
 from kdil_studio.geometry.cloud import Box
 from kdil_studio.sim.cameras import Renderer, camera_mjcf, default_cameras
 from kdil_studio.sim.objects.base import fmt, quat_about_z
-from kdil_studio.sim.world import body_pose_matrix
+from kdil_studio.sim.world import HEADLIGHT_XML, STAGE_XML, TABLE_ASSETS_XML, body_pose_matrix
 from kdil_studio.template.model import FeatureBackend, Keypoint, KnowledgeTemplate
 
 MESHES_DIR = Path(__file__).resolve().parents[2].parent / "shared" / "meshes"
@@ -146,17 +146,11 @@ def scan_mjcf(spec: ScanSpec, root: Path | None = None) -> str:
 <mujoco model="scan_{spec.folder}">
   <compiler angle="radian"/>
   <visual><global offwidth="640" offheight="480"/>
-    <headlight ambient="0.35 0.35 0.35" diffuse="0.5 0.5 0.5"/></visual>
-  <asset>
-    <texture name="tabletex" type="2d" builtin="checker" rgb1="0.62 0.60 0.56" rgb2="0.58 0.56 0.52"
-             width="256" height="256"/>
-    <material name="tablemat" texture="tabletex" texrepeat="8 8"/>
+    {HEADLIGHT_XML}</visual>
+  <asset>{TABLE_ASSETS_XML}
     {''.join(assets)}
   </asset>
-  <worldbody>
-    <light name="top" pos="0.5 0 1.5" dir="0 0 -1" diffuse="0.6 0.6 0.6" castshadow="false"/>
-    <geom name="floor" type="plane" pos="0 0 -0.75" size="3 3 0.1" rgba="0.3 0.3 0.32 1"/>
-    <geom name="table" type="box" pos="0.45 0 -0.02" size="0.6 0.7 0.02" material="tablemat"/>
+  <worldbody>{STAGE_XML}
     {cams}
     <body name="scan" mocap="true" pos="0.5 0 0">{''.join(geoms)}</body>
   </worldbody>

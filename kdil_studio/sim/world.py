@@ -23,6 +23,7 @@ import mujoco
 
 from kdil_studio.errors import InputError
 from kdil_studio.geometry.transforms import quat_slerp, rotation_from_6d, rotation_to_6d
+from kdil_studio.sim.cameras import Renderer, camera_mjcf, default_cameras
 from kdil_studio.sim.objects.base import ObjectInstance, fmt, quat_about_z, quat_from_matrix
 from kdil_studio.sim.objects.registry import get_instance, list_instances
 from kdil_studio.sim.tasks import Task, make_task
@@ -40,6 +41,20 @@ HOME_POS = np.array([0.35, 0.0, 0.30])
 HOME_ROT = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])  # pointing down
 WORKSPACE_LO = np.array([-0.2, -0.7, -0.005])
 WORKSPACE_HI = np.array([1.1, 0.7, 0.8])
+
+HEADLIGHT_XML = '<headlight ambient="0.35 0.35 0.35" diffuse="0.5 0.5 0.5"/>'
+"""The world's ambient light (inside ``<visual>``)."""
+TABLE_ASSETS_XML = """
+    <texture name="tabletex" type="2d" builtin="checker" rgb1="0.62 0.60 0.56" rgb2="0.58 0.56 0.52"
+             width="256" height="256"/>
+    <material name="tablemat" texture="tabletex" texrepeat="8 8"/>"""
+"""The table's texture and material (inside ``<asset>``)."""
+STAGE_XML = """
+    <light name="top" pos="0.5 0 1.5" dir="0 0 -1" diffuse="0.6 0.6 0.6" castshadow="false"/>
+    <geom name="floor" type="plane" pos="0 0 -0.75" size="3 3 0.1" rgba="0.3 0.3 0.32 1"/>
+    <geom name="table" type="box" pos="0.45 0 -0.02" size="0.6 0.7 0.02" material="tablemat"/>"""
+"""Key light, floor and table (inside ``<worldbody>``); the scan world of
+:mod:`kdil_studio.bench.scans` stands its objects on the same stage under the same light."""
 
 PAD = 'friction="1.6 0.01 0.0002" condim="4" solref="0.004 1" solimp="0.95 0.99 0.001"'
 
@@ -72,16 +87,6 @@ def _gripper_xml() -> str:
     )
 
 
-def _camera_elements() -> tuple[str, list]:
-    """Camera MJCF elements from kdil_studio.sim.cameras when that module exists."""
-    try:
-        from kdil_studio.sim import cameras as cam_mod
-    except ImportError:
-        return "", []
-    cams = cam_mod.default_cameras()
-    return "".join(cam_mod.camera_mjcf(c) for c in cams), cams
-
-
 def build_mjcf(task: Task, objects: list[ObjectInstance], cameras_xml: str = "") -> str:
     """The full MJCF of a task world (objects at the origin; reset places them)."""
     obj_xml = "".join(obj.mjcf(role) for role, obj in zip(task.roles, objects))
@@ -92,17 +97,11 @@ def build_mjcf(task: Task, objects: list[ObjectInstance], cameras_xml: str = "")
           gravity="0 0 -9.81"/>
   <size memory="20M"/>
   <visual><global offwidth="640" offheight="480"/>
-    <headlight ambient="0.35 0.35 0.35" diffuse="0.5 0.5 0.5"/></visual>
+    {HEADLIGHT_XML}</visual>
   <default><geom friction="0.9 0.005 0.0001" solref="0.004 1"/></default>
-  <asset>
-    <texture name="tabletex" type="2d" builtin="checker" rgb1="0.62 0.60 0.56" rgb2="0.58 0.56 0.52"
-             width="256" height="256"/>
-    <material name="tablemat" texture="tabletex" texrepeat="8 8"/>
+  <asset>{TABLE_ASSETS_XML}
   </asset>
-  <worldbody>
-    <light name="top" pos="0.5 0 1.5" dir="0 0 -1" diffuse="0.6 0.6 0.6" castshadow="false"/>
-    <geom name="floor" type="plane" pos="0 0 -0.75" size="3 3 0.1" rgba="0.3 0.3 0.32 1"/>
-    <geom name="table" type="box" pos="0.45 0 -0.02" size="0.6 0.7 0.02" material="tablemat"/>
+  <worldbody>{STAGE_XML}
     {cameras_xml}
     <body name="gripper_mocap" mocap="true" pos="{fmt(HOME_POS)}" quat="{fmt(quat_from_matrix(HOME_ROT))}"/>
     {_gripper_xml()}
@@ -153,8 +152,8 @@ class SimEnv:
         self.instance = get_instance(instance) if isinstance(instance, str) else instance
         self.objects: list[ObjectInstance] = self.task.objects(self.instance)
         self.roles: list[str] = list(self.task.roles)
-        cams_xml, self.cameras = _camera_elements()
-        self.xml = build_mjcf(self.task, self.objects, cams_xml)
+        self.cameras = default_cameras()
+        self.xml = build_mjcf(self.task, self.objects, "".join(camera_mjcf(c) for c in self.cameras))
         self.model = mujoco.MjModel.from_xml_string(self.xml)
         self.data = mujoco.MjData(self.model)
         self.depth_noise = depth_noise
@@ -364,10 +363,8 @@ class SimEnv:
 
     # ------------------------------------------------------------------ rendering
     def render_views(self) -> dict:
-        """Camera name -> RenderedView (rgb, depth_m, geom_id) from the cameras module."""
+        """Camera name -> RenderedView (rgb, depth_m, geom_id) of every default camera."""
         if self._renderer is None:
-            from kdil_studio.sim.cameras import Renderer
-
             self._renderer = Renderer(self.model, self.cameras)
         return self._renderer.render(self.data)
 
