@@ -128,3 +128,35 @@ def test_max_demos_and_device_are_checked(session_root):
         with pytest.raises(InputError, match=option):
             rollout_run(run, **{"episodes": 1, **kwargs})
     assert not (run / "rollouts").exists()
+
+
+def test_a_damaged_run_is_refused_in_one_line(session_root, tmp_path):
+    """A run.json that is not JSON, lacks a field or names an unknown source, and a truncated
+    checkpoint, each give a FormatError naming the file (and one `error:` line on the CLI)."""
+    import shutil
+    import subprocess
+    import sys
+
+    from kdil_studio.errors import FormatError
+
+    good = train_session("tiny", "drawer", obs="oracle", steps=2, seed=0, root=session_root,
+                         config=tiny_config(checkpoint_every=10), run="damaged-src")
+    cases = {"not-json": ("run.json", "{task", "not valid JSON"),
+             "no-task": ("run.json", json.dumps({"obs": "oracle", "roles": []}), "missing task"),
+             "bad-obs": ("run.json", json.dumps({"task": "drawer", "obs": "nope", "roles": []}), "obs 'nope'"),
+             "truncated": ("checkpoints/latest.pt", None, "not a readable policy checkpoint")}
+    for name, (file, text, needle) in cases.items():
+        run = tmp_path / name
+        shutil.copytree(good, run)
+        target = run / file
+        if text is None:
+            target.write_bytes(target.read_bytes()[:1000])
+        else:
+            target.write_text(text)
+        with pytest.raises(FormatError, match=needle):
+            rollout_run(run, episodes=1, record=False, write=False)
+    result = subprocess.run([sys.executable, "-m", "kdil_studio.cli", "rollout", str(tmp_path / "truncated"),
+                             "--episodes", "1", "--no-record"], capture_output=True, text=True, timeout=300)
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: "), result.stderr
+    assert "Traceback" not in result.stderr + result.stdout and "latest.pt" in lines[0]

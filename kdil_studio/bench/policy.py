@@ -22,7 +22,6 @@ and on ONNX Runtime, and reports how busy the host was.
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -30,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from kdil_studio.io import read_json
 from kdil_studio.policy.config import OBS_SOURCES, STATE_DIM, PolicyConfig, tiny_config
 
 PAPER_DEMOS = {"mug": 45, "tool": 20, "drawer": 20}
@@ -155,7 +155,7 @@ def _checkpoint_step(run_dir: Path, cfg: PolicyBenchConfig | None = None) -> int
     if not (run_dir / "checkpoints" / "latest.pt").exists() or not cfg_path.exists():
         return -1
     if cfg is not None:
-        saved = json.loads(cfg_path.read_text())
+        saved = read_json(cfg_path, "run config")
         data = saved["config"]
         mine = cfg.policy.replace(n_keypoints=data["n_keypoints"], obs_source=data["obs_source"],
                                   yaw_symmetric=data.get("yaw_symmetric", ()))
@@ -168,13 +168,12 @@ def train_or_reuse(session_dir: Path, task: str, obs: str, n_demos: int, cfg: Po
                    echo: Callable[[str], None]) -> Path:
     """Train run ``<task>_<obs>_d<n>_s<seed>`` (or reuse / resume it); returns its folder."""
     from kdil_studio.errors import InputError
-    from kdil_studio.policy.commands import provenance_change, train_session
+    from kdil_studio.policy.commands import provenance_change, read_run_info, train_session
 
     run = f"{task}_{obs}_d{n_demos}_s{cfg.seed}"
     run_dir = session_dir / "runs" / run
     done = _checkpoint_step(run_dir, cfg)
-    run_json = run_dir / "run.json"
-    change = provenance_change(json.loads(run_json.read_text())) if done >= 0 and run_json.exists() else None
+    change = provenance_change(read_run_info(run_dir)) if done >= 0 and (run_dir / "run.json").exists() else None
     if change is not None:
         raise InputError(f"{run_dir}: {change}; pass another --session")
     if done >= cfg.steps:
@@ -210,7 +209,7 @@ def evaluate(run_dir: Path, split: str, trials: int, cfg: PolicyBenchConfig,
     path = rollout_result_path(run_dir, split, ROLLOUT_SEED)
     step = _checkpoint_step(run_dir)
     if path.exists():
-        old = json.loads(path.read_text())
+        old = read_json(path, "rollout result")
         if old.get("complete") and old.get("checkpoint_step") == step and old["summary"]["episodes"] == trials:
             return old
     res = rollout_run(run_dir, episodes=trials, instances=split, seed=ROLLOUT_SEED, time_limit=cfg.time_limit,

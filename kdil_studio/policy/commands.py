@@ -23,14 +23,13 @@ it was trained on.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-from kdil_studio.errors import InputError, NotFoundError
-from kdil_studio.io import atomic_write_json
+from kdil_studio.errors import FormatError, InputError, NotFoundError
+from kdil_studio.io import atomic_write_json, read_json
 from kdil_studio.matching.pipeline import VERSION as MATCHING_VERSION
 from kdil_studio.policy.cache import first_frame_keypoints
 from kdil_studio.policy.config import OBS_SOURCES, PolicyConfig
@@ -59,6 +58,33 @@ def observation_provenance(roles: list[str], obs: str, templates_dir: str | Path
     if obs == "oracle":
         return {"templates_hash": None, "matching_version": None}
     return {"templates_hash": templates_hash(roles, templates_dir), "matching_version": MATCHING_VERSION}
+
+
+RUN_KEYS = ("task", "obs", "roles")
+"""Fields of ``run.json`` that every reader of a run needs."""
+
+
+def read_run_info(run_dir: str | Path) -> dict:
+    """The ``run.json`` of a training run, checked for :data:`RUN_KEYS`.
+
+    Raises:
+        NotFoundError: ``run_dir`` holds no ``run.json`` (not a training run).
+        FormatError: it is not valid JSON, not an object, or lacks a field (named).
+    """
+    run_json = Path(run_dir) / "run.json"
+    if not run_json.is_file():
+        raise NotFoundError(f"{run_dir} is not a training run (no run.json)")
+    info = read_json(run_json, "run file")
+    if not isinstance(info, dict):
+        raise FormatError(f"{run_json}: expected a JSON object, got {type(info).__name__}")
+    missing = [k for k in RUN_KEYS if k not in info]
+    if missing:
+        raise FormatError(f"{run_json}: missing {', '.join(missing)}; the run is damaged, train it again")
+    if info["obs"] not in OBS_SOURCES:
+        raise FormatError(f"{run_json}: obs {info['obs']!r} is not one of {', '.join(OBS_SOURCES)}; train the run again")
+    if not isinstance(info["roles"], list) or not all(isinstance(r, str) for r in info["roles"]):
+        raise FormatError(f"{run_json}: roles must be a list of names, got {info['roles']!r}; train the run again")
+    return info
 
 
 def provenance_change(info: dict, templates_dir: str | Path = TEMPLATES_DIR) -> str | None:
@@ -175,7 +201,7 @@ def train_session(session: str, task: str, obs: str = "fine", steps: int = 1000,
                 **observation_provenance(roles, obs, templates_dir), "episodes": used}
     run_json = run_dir / "run.json"
     if resume and run_json.exists():
-        saved = json.loads(run_json.read_text())
+        saved = read_run_info(run_dir)
         if saved.get("episodes") != used or provenance_change(saved, templates_dir) is not None:
             raise InputError(f"cannot resume {run_dir}: the session's demonstrations, the templates or the "
                              f"matching version changed")
@@ -257,10 +283,7 @@ def rollout_run(run_dir: str | Path, episodes: int = 20, instances: str = "seen"
     from kdil_studio.sim.world import SimEnv
 
     run_dir = Path(run_dir)
-    run_json = run_dir / "run.json"
-    if not run_json.exists():
-        raise NotFoundError(f"{run_dir} is not a training run (no run.json)")
-    info = json.loads(run_json.read_text())
+    info = read_run_info(run_dir)
     task, obs, roles = info["task"], info["obs"], info["roles"]
     if episodes < 1:
         raise InputError(f"--episodes must be >= 1, got {episodes}")
