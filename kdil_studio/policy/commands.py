@@ -69,7 +69,8 @@ def read_run_info(run_dir: str | Path) -> dict:
 
     Raises:
         NotFoundError: ``run_dir`` holds no ``run.json`` (not a training run).
-        FormatError: it is not valid JSON, not an object, or lacks a field (named).
+        FormatError: it is not valid JSON or not an object, lacks a field (named), or names an
+            unknown obs source or non-string roles.
     """
     run_json = Path(run_dir) / "run.json"
     if not run_json.is_file():

@@ -81,7 +81,7 @@ def read_checkpoint(path: str | Path) -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # any unpickling failure (truncated, not a torch file) means no checkpoint
-        raise FormatError(f"{path} is not a readable policy checkpoint ({str(exc).splitlines()[0]}); "
+        raise FormatError(f"{path} is not a readable policy checkpoint ({(str(exc).splitlines() or [type(exc).__name__])[0]}); "
                           "retrain the run") from exc
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise FormatError(f"{path} is not a kdil-studio policy checkpoint")
