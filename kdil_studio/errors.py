@@ -26,3 +26,9 @@ class BackendMismatchError(KdilError):
 
 class NotFoundError(KdilError):
     """A file, dataset, episode, instance or weight that was asked for does not exist."""
+
+
+def first_line(exc: BaseException) -> str:
+    """The first line of ``exc``'s message (its type name when the message is empty), to quote
+    a library's multi-line error inside a one-line :class:`KdilError` message."""
+    return (str(exc).splitlines() or [type(exc).__name__])[0]

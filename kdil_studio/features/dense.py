@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
-from kdil_studio.errors import FormatError, InputError, NotFoundError
+from kdil_studio.errors import FormatError, InputError, NotFoundError, first_line
 from kdil_studio.features.base import (
     IMAGENET_MEAN,
     IMAGENET_STD,
@@ -272,14 +272,14 @@ def load_weights(path: Path) -> tuple[DenseNet, dict[str, Any], str]:
     try:
         checkpoint = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as exc:  # any unpickling failure means the file is not a checkpoint
-        raise FormatError(f"{path} is not a kdil-dense checkpoint: {(str(exc).splitlines() or [type(exc).__name__])[0]}") from exc
+        raise FormatError(f"{path} is not a kdil-dense checkpoint: {first_line(exc)}") from exc
     if not isinstance(checkpoint, dict) or checkpoint.get("format") != FORMAT:
         raise FormatError(f"{path} is not a {FORMAT} checkpoint (field 'format')")
     net = DenseNet(DenseConfig.from_dict(checkpoint["config"]))
     try:
         net.load_state_dict(checkpoint["state_dict"])
     except RuntimeError as exc:
-        raise FormatError(f"{path}: 'state_dict' does not fit its 'config': {(str(exc).splitlines() or [type(exc).__name__])[0]}") from exc
+        raise FormatError(f"{path}: 'state_dict' does not fit its 'config': {first_line(exc)}") from exc
     return net.eval(), checkpoint["training"], digest
 
 

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from kdil_studio.errors import NotFoundError
+from kdil_studio.errors import NotFoundError, first_line
 from kdil_studio.features.base import (
     IMAGENET_MEAN,
     IMAGENET_STD,
@@ -139,6 +139,6 @@ def load(device: str = "cpu", weights: Path | None = None) -> Dinov2Extractor:
     try:
         model = Dinov2Model.from_pretrained(model_dir, local_files_only=True)
     except OSError as exc:
-        reason = str(exc).splitlines()[0]
+        reason = first_line(exc)
         raise NotFoundError(f"DINOv2 weights in {model_dir} could not be loaded ({reason}); {how_to_get()}") from exc
     return Dinov2Extractor(model, hash_weights(model_dir), device)

@@ -37,7 +37,7 @@ import numpy as np
 import torch
 from diffusers.optimization import get_cosine_schedule_with_warmup
 
-from kdil_studio.errors import FormatError, InputError, NotFoundError
+from kdil_studio.errors import FormatError, InputError, NotFoundError, first_line
 from kdil_studio.io import atomic_write_bytes, atomic_write_json
 from kdil_studio.policy.augment import augment_batch
 from kdil_studio.policy.config import PolicyConfig
@@ -81,7 +81,7 @@ def read_checkpoint(path: str | Path) -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # any unpickling failure (truncated, not a torch file) means no checkpoint
-        raise FormatError(f"{path} is not a readable policy checkpoint ({(str(exc).splitlines() or [type(exc).__name__])[0]}); "
+        raise FormatError(f"{path} is not a readable policy checkpoint ({first_line(exc)}); "
                           "retrain the run") from exc
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise FormatError(f"{path} is not a kdil-studio policy checkpoint")

@@ -23,7 +23,7 @@ import webbrowser
 from dataclasses import dataclass
 from pathlib import Path
 
-from kdil_studio.errors import FormatError, KdilError, NotFoundError
+from kdil_studio.errors import FormatError, KdilError, NotFoundError, first_line
 
 HOST = "127.0.0.1"
 """Where the web viewer and its gRPC server bind."""
@@ -58,7 +58,7 @@ def check_rrd(path: str | Path) -> Path:
     try:
         recordings = RrdReader(path).recordings()
     except (RuntimeError, ValueError, OSError) as exc:
-        raise FormatError(f"{path} is not a Rerun .rrd recording ({str(exc).splitlines()[0]})") from None
+        raise FormatError(f"{path} is not a Rerun .rrd recording ({first_line(exc)})") from None
     if not recordings:
         raise FormatError(f"{path} holds no recording (a blueprint-only .rrd?)")
     return path
