@@ -143,12 +143,17 @@ def rollout_cmd(
     from kdil_studio.policy.commands import rollout_result_path, rollout_run, summary_table
 
     with Progress() as progress:
-        bar = progress.add_task(f"rollouts ({instances})", total=episodes)
+        bars: list[int] = []  # drawn from the first call, once the run has been checked and loaded
+
+        def on_progress(stage: str, done: int, total: int, row: dict) -> None:
+            if not bars:
+                bars.append(progress.add_task(f"rollouts ({instances})", total=total))
+            progress.update(bars[0], completed=done)
+
         result = rollout_run(run, episodes=episodes, instances=instances, seed=seed, device=device,
                              record=record, record_every=record_every, time_limit=time_limit,
                              allow_changed_matching=allow_changed_matching, runtime=runtime,
-                             echo=progress.console.print,
-                             progress=lambda stage, done, total, row: progress.update(bar, completed=done))
+                             echo=progress.console.print, progress=on_progress)
     typer.echo(summary_table(result))
     typer.echo(f"wrote {rollout_result_path(run, instances, seed)}")
     if record:

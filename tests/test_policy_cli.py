@@ -160,3 +160,4 @@ def test_a_damaged_run_is_refused_in_one_line(session_root, tmp_path):
     lines = result.stderr.strip().splitlines()
     assert result.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: "), result.stderr
     assert "Traceback" not in result.stderr + result.stdout and "latest.pt" in lines[0]
+    assert "rollouts" not in result.stdout  # no progress bar is drawn for a run that was refused

@@ -214,7 +214,7 @@ def evaluate(run_dir: Path, split: str, trials: int, cfg: PolicyBenchConfig,
             return old
     res = rollout_run(run_dir, episodes=trials, instances=split, seed=ROLLOUT_SEED, time_limit=cfg.time_limit,
                       record=False,
-                      progress=lambda stage, k, n, row: echo(f"  {run_dir.name} {split} {k}/{n}: {row['reason']}"))
+                      progress=lambda stage, k, n, row: row and echo(f"  {run_dir.name} {split} {k}/{n}: {row['reason']}"))
     s = res["summary"]
     echo(f"{run_dir.name} {split}: {s['successes']}/{s['episodes']}")
     return res

@@ -38,7 +38,8 @@ from kdil_studio.policy.observe import TEMPLATES_DIR, Observer, observe_env, tem
 
 ProgressFn = Callable[[str, int, int, dict], None]
 """``progress(stage, done, total, info)``: stage "match" (info {}), "train" (info
-{"loss"}) or "rollout" (info: the episode's row)."""
+{"loss"}) or "rollout" (info: the episode's row; {} once before the first episode, when the
+run has been checked and loaded)."""
 
 
 def default_run_name(task: str, obs: str, seed: int) -> str:
@@ -306,6 +307,8 @@ def rollout_run(run_dir: str | Path, episodes: int = 20, instances: str = "seen"
     head = {"run": str(run_dir), "task": task, "obs": obs, "instances": instances, "seed": int(seed),
             "checkpoint_step": int(pinfo.get("step", -1)), "runtime": runtime}
     rows = []
+    if progress is not None:
+        progress("rollout", 0, len(plan), {})
     for i, (instance, ep_seed) in enumerate(plan):
         env = SimEnv(task, instance, seed=ep_seed, render=record or obs != "oracle")
         row = {"episode": i, "instance": instance, "seed": int(ep_seed)}
