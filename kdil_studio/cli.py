@@ -201,11 +201,14 @@ def features_train(
         None, help="Seed of the rendered data and the training (default: the shipped weights' seed, TrainConfig.seed)."),
     minutes: float = typer.Option(
         None, help="Optional wall-clock cap; a capped run stops early, and its weights then differ from the seed's."),
+    same_part_targets: bool = typer.Option(
+        False, help="Targets on the query's own part only (TrainConfig.same_part_targets; not the shipped weights)."),
 ) -> None:
     """Train kdil-dense on renders of freshly randomised instances (reproduces the shipped weights)."""
-    from kdil_studio.features.train import train
+    from kdil_studio.features.train import TrainConfig, train
 
-    train(out, seed=seed, minutes=minutes, progress=typer.echo)  # its last line: "wrote OUT (hash)"
+    train(out, seed=seed, minutes=minutes, progress=typer.echo,  # its last line: "wrote OUT (hash)"
+          config=TrainConfig(same_part_targets=same_part_targets))
 
 
 @features_app.command("list")

@@ -16,6 +16,7 @@ from kdil_studio.features.train import (
     _augment,
     _pair_loss,
     _sample_batch,
+    _targets,
     keypoint_transfer_error,
     render_training_data,
     train,
@@ -92,6 +93,30 @@ def test_data_deterministic_and_fresh():
     named = {n for t in CATEGORIES for n in sum(list_instances(t).values(), [])}
     rng = np.random.default_rng(0)
     assert all(random_training_instance(t, rng).name not in named for t in CATEGORIES)
+
+
+@pytest.mark.parametrize("category", ["mug", "drawer"])
+def test_same_part_targets_stay_on_their_part(views, category):
+    """Part coordinates of different parts overlap (the mug's handle and body both span
+    [-1, 1]): the default targets (the shipped weights') put weight on other parts, those of
+    ``same_part_targets`` on the query's own part only, and both keep most queries."""
+    vs = views[category]
+    a, b = 0, next(i for i in range(len(vs)) if vs.instance[i] != vs.instance[0])
+    part = torch.from_numpy(vs.part[[a, b]].reshape(2, -1).astype(np.int64))
+    coords = np.stack([metric_coords(category, vs.part[i], vs.coords[i]).reshape(-1, 3) for i in (a, b)])
+    call = torch.from_numpy(np.nan_to_num(coords, posinf=1e3))
+    q = torch.nonzero(part[0] >= 0)[:, 0]
+    cq, pq = call[0, q][None], part[0, q][None]
+    other = (pq[0, :, None] != part[1][None, :]).float()
+    for same_part in (False, True):
+        target, keep = _targets(cq, call[1:], pq, part[1:], TrainConfig(same_part_targets=same_part))
+        assert int(keep.sum()) > 0.3 * q.numel()
+        np.testing.assert_allclose(target[0][keep[0]].sum(1).numpy(), 1.0, rtol=1e-5)
+        cross = float((target[0] * other).sum())
+        if same_part:
+            assert cross == 0.0
+        else:
+            assert cross > 0.01 * float(keep.sum())
 
 
 def test_loss_prefers_true_correspondences(views):

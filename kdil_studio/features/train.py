@@ -8,7 +8,8 @@ instances, or with probability ``same_instance_prob`` two views of one instance)
 sub-cropped, photometrically augmented, and run through :class:`DenseNet`. For each of
 ``queries`` object cells of view A, the target over all cells of view B is a Gaussian
 (``sigma_m``, in the roughly metric part coordinates of
-:func:`~kdil_studio.features.train_data.metric_coords`) over B's cells of the same part;
+:func:`~kdil_studio.features.train_data.metric_coords`) over B's object cells, of any part
+unless ``same_part_targets`` (see :func:`_targets`);
 the loss is the cross-entropy between that target and the softmax of feature
 similarities / ``temperature`` over *every* cell of B (other parts, far positions of the
 same part, background and distractors are the negatives), in both directions, plus the
@@ -76,6 +77,14 @@ class TrainConfig:
     threads: int = 2
     """torch threads; the result is deterministic for a given thread count."""
     dim: int = 32
+    same_part_targets: bool = False
+    """Restrict each query's targets to cells of its own part (:func:`_targets`). Off for the
+    shipped weights, whose targets put 6 % (mug, drawer) to 36 % (tool) of their weight on
+    another part whose coordinates come within 3 sigma. On, seed 2 (validation among object
+    cells 1.87 / 2.12 / 7.11 cm), `bench matching` coarse+fine, table in, named / fps: mug
+    1.02 / 1.11 cm, tool 0.93 / 1.10, drawer 1.62 / 1.84 (shipped 1.03 / 1.21, 0.97 / 1.37,
+    1.86 / 1.68); the cabinet scan lost its goal in this and two earlier trainings (6.32,
+    4.21, 7.93 cm; shipped 2.68), so it is not the default."""
 
 
 def _crop_labels(vs: ViewSet, i: int, x0: int, y0: int, size: int):
@@ -157,18 +166,42 @@ def _sample_batch(sets: dict[str, ViewSet], cfg: TrainConfig, rng: np.random.Gen
     return x, labels
 
 
-def _soft_ce(fq: torch.Tensor, fall: torch.Tensor, cq: torch.Tensor, call: torch.Tensor, qmask: torch.Tensor,
+def _targets(cq: torch.Tensor, call: torch.Tensor, pq: torch.Tensor, pall: torch.Tensor,
              cfg: TrainConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    """Summed cross-entropy of softmax(fq . fall / T) against Gaussian targets from metric coords.
+    """Soft correspondence targets of queries over cells.
 
-    Batched: fq (B, M, D), fall (B, N, D), cq (B, M, 3), call (B, N, 3) (large off the
-    object), qmask (B, M) valid queries. Queries without a target cell within 2 sigma are
-    skipped. Returns (sum of losses, number of queries used).
+    Args:
+        cq: (B, M, 3) metric part coordinates of the queries, metres.
+        call: (B, N, 3) metric part coordinates of the cells (large off the object).
+        pq: (B, M) int64 part index of the queries.
+        pall: (B, N) int64 part index of the cells (-1 off the object).
+        cfg: ``sigma_m``, metres.
+
+    Returns:
+        ``target`` (B, M, N), each used row summing to 1: a Gaussian of ``sigma_m`` in part
+        coordinates, cut at 3 sigma, over every object cell, or with ``cfg.same_part_targets``
+        over the cells of the query's part only (coordinates of different parts overlap:
+        the mug's handle and body both span [-1, 1]); and ``keep`` (B, M) bool, the queries
+        with a target cell within 2 sigma (visible in the view).
     """
     d2 = torch.cdist(cq, call).square()  # (B, M, N)
-    keep = qmask & (d2.min(2).values < (2 * cfg.sigma_m) ** 2)
+    if cfg.same_part_targets:
+        d2 = torch.where(pq[:, :, None] == pall[:, None, :], d2, torch.inf)
+    keep = d2.min(2).values < (2 * cfg.sigma_m) ** 2
     target = torch.exp(-d2 / (2 * cfg.sigma_m ** 2)) * (d2 < (3 * cfg.sigma_m) ** 2)
-    target = target / target.sum(2, keepdim=True).clamp_min(1e-12)
+    return target / target.sum(2, keepdim=True).clamp_min(1e-12), keep
+
+
+def _soft_ce(fq: torch.Tensor, fall: torch.Tensor, cq: torch.Tensor, call: torch.Tensor, pq: torch.Tensor,
+             pall: torch.Tensor, qmask: torch.Tensor, cfg: TrainConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """Summed cross-entropy of softmax(fq . fall / T) against the :func:`_targets`.
+
+    Batched: fq (B, M, D), fall (B, N, D), cq (B, M, 3), call (B, N, 3) (large off the
+    object), pq (B, M) and pall (B, N) part indices, qmask (B, M) valid queries. Queries
+    without a target cell are skipped. Returns (sum of losses, number of queries used).
+    """
+    target, keep = _targets(cq, call, pq, pall, cfg)
+    keep = keep & qmask
     logits = torch.bmm(fq, fall.transpose(1, 2)) / cfg.temperature
     ce = -(target * F.log_softmax(logits, 2)).sum(2)
     return (ce * keep).sum(), keep.sum()
@@ -199,10 +232,12 @@ def _pair_loss(feats: torch.Tensor, labels, cfg: TrainConfig, rng: np.random.Gen
     cq = torch.gather(call, 1, qt[..., None].expand(b, m, 3))
     fc = torch.gather(fall, 1, ct[..., None].expand(b, k, dim))
     cc = torch.gather(call, 1, ct[..., None].expand(b, k, 3))
+    pt = torch.from_numpy(parts.astype(np.int64))
+    pq, pc = torch.gather(pt, 1, qt), torch.gather(pt, 1, ct)
     qmask_t = torch.from_numpy(qmask)
     partner = torch.arange(b) ^ 1
-    cross, n_cross = _soft_ce(fq, fc[partner], cq, cc[partner], qmask_t, cfg)
-    within, n_within = _soft_ce(fq, fc, cq, cc, qmask_t, cfg)
+    cross, n_cross = _soft_ce(fq, fc[partner], cq, cc[partner], pq, pc[partner], qmask_t, cfg)
+    within, n_within = _soft_ce(fq, fc, cq, cc, pq, pc, qmask_t, cfg)
     return cross / n_cross.clamp_min(1) + cfg.within_weight * within / n_within.clamp_min(1)
 
 
