@@ -92,6 +92,9 @@ def session(tmp_path_factory):
     partial = []
 
     def on_progress(stage, done, total, row):
+        if done == 0:  # the call before the first episode: nothing written yet
+            assert row == {} and not (run / "rollouts" / "seen_s7.json").exists()
+            return
         partial.append(json.loads((run / "rollouts" / "seen_s7.json").read_text()))
 
     result = rollout_run(run, episodes=2, instances="seen", seed=7, time_limit=12, progress=on_progress)

@@ -175,7 +175,7 @@ def _targets(cq: torch.Tensor, call: torch.Tensor, pq: torch.Tensor, pall: torch
         call: (B, N, 3) metric part coordinates of the cells (large off the object).
         pq: (B, M) int64 part index of the queries.
         pall: (B, N) int64 part index of the cells (-1 off the object).
-        cfg: ``sigma_m``, metres.
+        cfg: ``sigma_m`` (metres) and ``same_part_targets``.
 
     Returns:
         ``target`` (B, M, N), each used row summing to 1: a Gaussian of ``sigma_m`` in part
