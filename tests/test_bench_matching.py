@@ -102,9 +102,12 @@ def test_row_schema_and_table():
     tally = ma._Tally()
     names = ("rim", "handle", "base")
     key = ("mug", "kdil-dense", "fps", "coarse+fine", "in")
-    tally.add(key, np.array([0.01, 0.02, 0.05]), 12.0, "mug_a", hidden=np.array([0, 0, 1], bool), names=names)
-    tally.add(key, np.array([0.0, 0.01, 0.01]), 14.0, "mug_b", hidden=np.array([0, 0, 0], bool), names=names)
-    tally.add(key, np.array([0.0, 0.0, 0.03]), 16.0, "mug_b", hidden=np.array([0, 0, 1], bool), names=names)
+    tally.add(key, np.array([0.01, 0.02, 0.05]), 12.0, {"instance": "mug_a", "opening_cm": ma.opening_bin(0.047)},
+              hidden=np.array([0, 0, 1], bool), names=names)
+    tally.add(key, np.array([0.0, 0.01, 0.01]), 14.0, {"instance": "mug_b", "opening_cm": ma.opening_bin(0.05)},
+              hidden=np.array([0, 0, 0], bool), names=names)
+    tally.add(key, np.array([0.0, 0.0, 0.03]), 16.0, {"instance": "mug_b", "opening_cm": ma.opening_bin(0.0)},
+              hidden=np.array([0, 0, 1], bool), names=names)
     rows = tally.rows(ma.ROW_FIELDS)
     assert len(rows) == 1
     row = rows[0]
@@ -120,11 +123,16 @@ def test_row_schema_and_table():
     assert by_kp["base"]["mean_error_cm"] == pytest.approx(100 * 0.09 / 3)
     assert by_kp["base"]["matched_rate"] == pytest.approx(1 / 3) and by_kp["base"]["hidden_rate"] == pytest.approx(2 / 3)
     assert by_kp["rim"]["hidden_rate"] == 0 and by_kp["rim"]["n_scenes"] == 3
-    by_instance = {r["instance"]: r for r in tally.instance_rows(ma.ROW_FIELDS)}
+    by_instance = {r["instance"]: r for r in tally.group_rows(ma.ROW_FIELDS, "instance")}
     assert by_instance["mug_a"]["mean_error_cm"] == pytest.approx(100 * 0.08 / 3)
     assert by_instance["mug_b"]["mean_error_cm"] == pytest.approx(100 * 0.05 / 6)
     assert by_instance["mug_b"]["matched_rate"] == pytest.approx(5 / 6) and by_instance["mug_b"]["n_scenes"] == 2
-    result = {"rows": rows, "instance_rows": tally.instance_rows(ma.ROW_FIELDS),
+    by_opening = {r["opening_cm"]: r for r in tally.group_rows(ma.ROW_FIELDS, "opening_cm")}
+    assert sorted(by_opening) == ["0-1", "4-5"]  # 5 cm, the largest opening, falls in the last bin
+    assert by_opening["4-5"]["n_scenes"] == 2 and by_opening["4-5"]["mean_error_cm"] == pytest.approx(100 * 0.10 / 6)
+    assert by_opening["0-1"]["matched_rate"] == pytest.approx(2 / 3)  # 3 cm is not matched
+    result = {"rows": rows, "instance_rows": tally.group_rows(ma.ROW_FIELDS, "instance"),
+              "opening_rows": tally.group_rows(ma.ROW_FIELDS, "opening_cm"),
               "keypoint_rows": tally.keypoint_rows(ma.ROW_FIELDS), "goal": {"target": ma.GOAL, "met": {"mug/fps": True}}, "notes": [],
               "settings": {"n_scenes": 2}, "wall_s": 1.0, "peak_rss_mb": 1.0, "threads": 1}
     json.dumps(result)
@@ -132,6 +140,7 @@ def test_row_schema_and_table():
     assert "| mug | kdil-dense | fps | in | - | - | 1.44 / 78% / 14 |" in table
     assert "- mug | kdil-dense | fps: mug_a 2.67 / 67%, mug_b 0.83 / 83%" in table
     assert "- mug | kdil-dense | fps: hidden 22%, visible 0.71 / 100%" in table
+    assert "- mug | kdil-dense | fps: 0-1 cm 1.00 / 67% (1), 4-5 cm 1.67 / 83% (2)" in table
     assert "- mug | kdil-dense | fps: rim 0.3 / 100%, handle 1.0 / 100%, base 3.0 / 33% (hidden 67%)" in table
 
 

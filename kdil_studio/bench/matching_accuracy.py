@@ -31,7 +31,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from kdil_studio.bench.scenes import EvalScene, SurfaceAtlas, build_atlas, oracle_features, render_scene, reset_scene
+from kdil_studio.bench.scenes import (
+    DRAWER_MAX_OPEN_M, EvalScene, SurfaceAtlas, build_atlas, oracle_features, render_scene, reset_scene,
+)
 from kdil_studio.errors import InputError
 from kdil_studio.matching.params import MatchParams
 from kdil_studio.matching.pipeline import match
@@ -53,6 +55,10 @@ HIDDEN_M = 0.01
 only the coarse fit can place it (fine matching searches the visible cloud)."""
 GOAL = {"mean_error_cm": 1.5, "matched_rate": 0.9}
 """Issue goal for kdil-dense coarse+fine, unseen instances, table in, every category."""
+GROUPS = ("instance", "opening_cm")
+"""Breakdowns of the simulated rows: by unseen instance, and by the drawer's opening in
+1 cm bins (``"0-1"`` … ``"4-5"``): the eval scenes open it 0-5 cm while a template is
+rigid, so its tray keypoints and its cabinet keypoints disagree more the wider it is open."""
 ORACLE = "oracle"
 """Backend label of the oracle-feature rows."""
 SCENE_SEED0 = 1000
@@ -93,28 +99,30 @@ def oracle_template(template: KnowledgeTemplate, parts: np.ndarray) -> Knowledge
 
 class _Tally:
     """Errors (m), hidden flags, times (ms) and keypoint names per row key, and the errors per
-    (row key, instance)."""
+    (row key, group value) for the breakdowns of :data:`GROUPS`."""
 
     def __init__(self) -> None:
         self.errors: dict[tuple, list[np.ndarray]] = {}
         self.hidden: dict[tuple, list[np.ndarray]] = {}
         self.times: dict[tuple, list[float]] = {}
         self.scenes: dict[tuple, int] = {}
-        self.by_instance: dict[tuple, list[np.ndarray]] = {}
+        self.by_group: dict[str, dict[tuple, list[np.ndarray]]] = {g: {} for g in GROUPS}
         self.names: dict[tuple, tuple[str, ...]] = {}
 
-    def add(self, key: tuple, errors: np.ndarray, ms: float, instance: str | None = None,
+    def add(self, key: tuple, errors: np.ndarray, ms: float, groups: dict[str, str] | None = None,
             hidden: np.ndarray | None = None, names: tuple[str, ...] | None = None) -> None:
-        """One scene's (K,) errors (m) under ``key``; ``hidden`` (K,) bool marks keypoints whose
-        true position the cloud does not show (default: none), ``names`` the K keypoint names."""
+        """One scene's (K,) errors (m) under ``key``; ``groups`` names the scene's value of some
+        of :data:`GROUPS` (e.g. ``{"instance": "mug_tall_red"}``), ``hidden`` (K,) bool marks
+        keypoints whose true position the cloud does not show (default: none), ``names`` the K
+        keypoint names."""
         errors = np.asarray(errors, dtype=np.float64)
         hidden = np.zeros(errors.shape, bool) if hidden is None else np.asarray(hidden, bool)
         self.errors.setdefault(key, []).append(errors)
         self.hidden.setdefault(key, []).append(hidden)
         self.times.setdefault(key, []).append(float(ms))
         self.scenes[key] = self.scenes.get(key, 0) + 1
-        if instance is not None:
-            self.by_instance.setdefault((*key, instance), []).append(errors)
+        for group, value in (groups or {}).items():
+            self.by_group[group].setdefault((*key, value), []).append(errors)
         if names is not None:
             self.names[key] = tuple(names)
 
@@ -137,12 +145,12 @@ class _Tally:
             })
         return out
 
-    def instance_rows(self, fields: tuple[str, ...]) -> list[dict]:
-        """Per (row key, instance): mean error (cm), matched rate and scene count."""
+    def group_rows(self, fields: tuple[str, ...], group: str) -> list[dict]:
+        """Per (row key, value of ``group``): mean error (cm), matched rate and scene count."""
         out = []
-        for key, errs in self.by_instance.items():
+        for key, errs in self.by_group[group].items():
             e = np.concatenate(errs) * 100.0
-            out.append({**dict(zip((*fields, "instance"), key)), "mean_error_cm": float(e.mean()),
+            out.append({**dict(zip((*fields, group), key)), "mean_error_cm": float(e.mean()),
                         "matched_rate": float(np.mean(e < MATCHED_CM)), "n_scenes": len(errs)})
         return out
 
@@ -162,6 +170,14 @@ class _Tally:
 ROW_FIELDS = ("category", "backend", "template", "method", "table")
 
 
+def opening_bin(opening_m: float) -> str:
+    """The 1 cm bin of a drawer opening (metres) as ``"lo-hi"`` in cm; the last bin of
+    :data:`~kdil_studio.bench.scenes.DRAWER_MAX_OPEN_M` holds its upper end."""
+    last = round(DRAWER_MAX_OPEN_M * 100) - 1
+    lo = min(max(int(opening_m * 100), 0), last)
+    return f"{lo}-{lo + 1}"
+
+
 def hidden_keypoints(truth: np.ndarray, cloud_points: np.ndarray) -> np.ndarray:
     """(K,) bool: true keypoint positions (K, 3) farther than :data:`HIDDEN_M` from every
     cloud point (N, 3), i.e. on surfaces the cameras did not see (or cut by the voxel grid)."""
@@ -172,9 +188,10 @@ def hidden_keypoints(truth: np.ndarray, cloud_points: np.ndarray) -> np.ndarray:
 
 def match_all(tally: _Tally, category: str, backend_name: str, templates: dict[str, KnowledgeTemplate],
               truths: dict[str, np.ndarray], scene: EvalScene, params: MatchParams, seed: int,
-              tables: tuple[str, ...] = ("in", "removed"), instance: str | None = None) -> None:
+              tables: tuple[str, ...] = ("in", "removed"), groups: dict[str, str] | None = None) -> None:
     """Match every template by every method on ``scene`` with the table in and/or removed; tally
-    errors (also under ``instance`` when given, and per keypoint with its hidden flag)."""
+    errors (also under the scene's ``groups``, see :meth:`_Tally.add`, and per keypoint with its
+    hidden flag)."""
     hidden = {tname: hidden_keypoints(truths[tname], scene.cloud.points) for tname in templates}
     for table in tables:
         s = scene if table == "in" else scene.without_table()
@@ -182,7 +199,7 @@ def match_all(tally: _Tally, category: str, backend_name: str, templates: dict[s
             for method, label in METHODS:
                 result = match(template, s.cloud, method=method, params=params, seed=seed)
                 err = np.linalg.norm(result.positions - truths[tname], axis=1)
-                tally.add((category, backend_name, tname, label, table), err, result.timings_ms["total"], instance,
+                tally.add((category, backend_name, tname, label, table), err, result.timings_ms["total"], groups,
                           hidden=hidden[tname], names=template.names)
 
 
@@ -229,13 +246,16 @@ def run_category(
         env, atlas = envs[inst]
         scene_seed = SCENE_SEED0 + j
         reset_scene(env, scene_seed)
+        groups = {"instance": inst}
+        if category == "drawer":
+            groups["opening_cm"] = opening_bin(env.drawer_opening())
         scene = render_scene(env, extractor, np.random.default_rng([seed, scene_seed]), seed=scene_seed)
         truths = {k: atlas.world(q, scene.body_poses) for k, q in parts.items()}
-        match_all(tally, category, backend.name, templates, truths, scene, params, seed=scene_seed, instance=inst)
+        match_all(tally, category, backend.name, templates, truths, scene, params, seed=scene_seed, groups=groups)
         oscene = scene.with_features(oracle_features(env, scene, env.roles.index(category)))
         # oracle features put the table at distance √2 from every keypoint: removing it changes nothing
         match_all(tally, category, ORACLE, oracles, truths, oscene, params, seed=scene_seed, tables=("in",),
-                  instance=inst)
+                  groups=groups)
         echo(f"{category}: scene {j + 1}/{n_scenes} ({inst})")
     for env, _ in envs.values():
         env.close()
@@ -253,7 +273,7 @@ def run(
     templates_dir: Path | None = Path("templates"),
     echo: Callable[[str], None] = lambda s: None,
 ) -> dict:
-    """The whole benchmark: ``{"rows": [...], "instance_rows": [...], "keypoint_rows": [...],
+    """The whole benchmark: ``{"rows": [...], "instance_rows": [...], "opening_rows": [...], "keypoint_rows": [...],
     "goal": {...}, "settings": {...}, "notes": [...]}``.
 
     Rows have ``category, backend, template, method, table, mean_error_cm,
@@ -263,7 +283,8 @@ def run(
     the simulated categories' rows by unseen instance (``instance, mean_error_cm,
     matched_rate, n_scenes``) and keypoint rows by template keypoint (``keypoint,
     mean_error_cm, matched_rate, hidden_rate, n_scenes``), so a miss can be traced to the
-    instance and the keypoints that cause it.
+    instance and the keypoints that cause it; opening rows split the drawer's rows by how
+    far its tray is open (``opening_cm``, :func:`opening_bin`; same fields as instance rows).
     """
     from kdil_studio.features.registry import get_extractor
 
@@ -298,7 +319,8 @@ def run(
                                                    and r["matched_rate"] >= GOAL["matched_rate"])
     return {
         "rows": rows,
-        "instance_rows": tally.instance_rows(ROW_FIELDS),
+        "instance_rows": tally.group_rows(ROW_FIELDS, "instance"),
+        "opening_rows": tally.group_rows(ROW_FIELDS, "opening_cm"),
         "keypoint_rows": tally.keypoint_rows(ROW_FIELDS),
         "goal": {"target": GOAL, "met": goal},
         "templates": templates,
@@ -347,6 +369,16 @@ def format_table(result: dict) -> str:
     if by_row:
         lines.append("\nper unseen instance (coarse+fine, table in, cm / <3cm):")
         lines += [f"- {cat} | {backend} | {tname}: " + ", ".join(cells) for (cat, backend, tname), cells in by_row.items()]
+    by_opening: dict[tuple, list[tuple[int, str]]] = {}
+    for r in result.get("opening_rows", []):
+        if r["method"] == "coarse+fine" and r["table"] == "in":
+            by_opening.setdefault((r["category"], r["backend"], r["template"]), []).append(
+                (int(r["opening_cm"].split("-")[0]),
+                 f"{r['opening_cm']} cm {r['mean_error_cm']:.2f} / {r['matched_rate']:.0%} ({r['n_scenes']})"))
+    if by_opening:
+        lines.append("\nper drawer opening (coarse+fine, table in, cm / <3cm (scenes)):")
+        lines += [f"- {cat} | {backend} | {tname}: " + ", ".join(c for _, c in sorted(cells))
+                  for (cat, backend, tname), cells in by_opening.items()]
     final = [r for r in result["rows"] if r["method"] == "coarse+fine" and r["table"] == "in"]
     if final:
         lines.append(f"\nhidden keypoints (true position > {100 * HIDDEN_M:.0f} cm from the cloud) and the visible ones "
