@@ -335,6 +335,19 @@ def run(
     }
 
 
+def _breakdown(rows: list[dict], title: str, cell: Callable[[dict], str]) -> list[str]:
+    """Lines of a breakdown (:meth:`_Tally.group_rows`) of the coarse+fine, table-in rows: a blank
+    line and ``title``, then one line per (category, backend, template) with ``cell`` of each
+    of its rows, in the order given; nothing when there are none."""
+    cells: dict[tuple, list[str]] = {}
+    for r in rows:
+        if r["method"] == "coarse+fine" and r["table"] == "in":
+            cells.setdefault((r["category"], r["backend"], r["template"]), []).append(cell(r))
+    if not cells:
+        return []
+    return ["\n" + title] + [f"- {cat} | {backend} | {tname}: " + ", ".join(c) for (cat, backend, tname), c in cells.items()]
+
+
 def _find(rows: list[dict], **key) -> dict | None:
     for r in rows:
         if all(r.get(k) == v for k, v in key.items()):
@@ -361,24 +374,11 @@ def format_table(result: dict) -> str:
         t = result["goal"]["target"]
         lines.append(f"\ngoal (coarse+fine, table in: mean ≤ {t['mean_error_cm']} cm, matched ≥ {t['matched_rate']:.0%}): "
                      + ", ".join(f"{k} {'met' if v else 'NOT met'}" for k, v in met.items()))
-    by_row: dict[tuple, list[str]] = {}
-    for r in result.get("instance_rows", []):
-        if r["method"] == "coarse+fine" and r["table"] == "in":
-            by_row.setdefault((r["category"], r["backend"], r["template"]), []).append(
-                f"{r['instance']} {r['mean_error_cm']:.2f} / {r['matched_rate']:.0%}")
-    if by_row:
-        lines.append("\nper unseen instance (coarse+fine, table in, cm / <3cm):")
-        lines += [f"- {cat} | {backend} | {tname}: " + ", ".join(cells) for (cat, backend, tname), cells in by_row.items()]
-    by_opening: dict[tuple, list[tuple[int, str]]] = {}
-    for r in result.get("opening_rows", []):
-        if r["method"] == "coarse+fine" and r["table"] == "in":
-            by_opening.setdefault((r["category"], r["backend"], r["template"]), []).append(
-                (int(r["opening_cm"].split("-")[0]),
-                 f"{r['opening_cm']} cm {r['mean_error_cm']:.2f} / {r['matched_rate']:.0%} ({r['n_scenes']})"))
-    if by_opening:
-        lines.append("\nper drawer opening (coarse+fine, table in, cm / <3cm (scenes)):")
-        lines += [f"- {cat} | {backend} | {tname}: " + ", ".join(c for _, c in sorted(cells))
-                  for (cat, backend, tname), cells in by_opening.items()]
+    lines += _breakdown(result.get("instance_rows", []), "per unseen instance (coarse+fine, table in, cm / <3cm):",
+                        lambda r: f"{r['instance']} {r['mean_error_cm']:.2f} / {r['matched_rate']:.0%}")
+    lines += _breakdown(sorted(result.get("opening_rows", []), key=lambda r: float(r["opening_cm"].split("-")[0])),
+                        "per drawer opening (coarse+fine, table in, cm / <3cm (scenes)):",
+                        lambda r: f"{r['opening_cm']} cm {r['mean_error_cm']:.2f} / {r['matched_rate']:.0%} ({r['n_scenes']})")
     final = [r for r in result["rows"] if r["method"] == "coarse+fine" and r["table"] == "in"]
     if final:
         lines.append(f"\nhidden keypoints (true position > {100 * HIDDEN_M:.0f} cm from the cloud) and the visible ones "
