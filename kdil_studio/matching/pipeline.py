@@ -101,6 +101,24 @@ class MatchResult:
             "timings_ms": dict(self.timings_ms),
         }
 
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> MatchResult:
+        """Inverse of :meth:`to_dict` (None back to NaN); float32 values round-trip exactly."""
+        def f32(v: Any) -> np.ndarray:
+            return np.asarray(v, dtype=np.float32).reshape(-1, 3)
+
+        return MatchResult(
+            method=d["method"], positions=f32(d["positions"]),
+            status=tuple(KeypointStatus(s) for s in d["status"]),
+            point_index=np.asarray(d["point_index"], dtype=np.int64),
+            feature_distance=np.asarray([np.nan if x is None else x for x in d["feature_distance"]], np.float32),
+            transform=None if d["transform"] is None else Sim3.from_dict(d["transform"]),
+            inliers=np.asarray(d["inliers"], dtype=bool),
+            candidate_counts=np.asarray(d["candidate_counts"], dtype=np.int32),
+            top1_positions=f32(d["top1_positions"]),
+            coarse_positions=None if d["coarse_positions"] is None else f32(d["coarse_positions"]),
+            ok=bool(d["ok"]), timings_ms={k: float(v) for k, v in d["timings_ms"].items()})
+
 
 @torch.inference_mode()  # no autograd bookkeeping: RANSAC's hundreds of small ops run ~10 % faster
 def match(

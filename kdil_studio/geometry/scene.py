@@ -1,0 +1,315 @@
+"""The one scene-cloud builder: RGB-D frames of several cameras + a :class:`CloudConfig` → a :class:`SceneCloud`.
+
+Everyone who turns frames into the cloud that templates are drawn on and matched in calls
+:func:`scene_cloud` (the studio, the policy's observer, dataset matching, replays), so an
+annotated frame and a matched frame are cropped, voxelised and cleaned the same way.
+
+Steps: the configured cameras' frames are lifted (pixel-centre convention, see
+:class:`~kdil_studio.geometry.camera.Camera`), fused, cropped to the workspace box and
+voxel-downsampled with the mean feature of every voxel (:func:`~kdil_studio.geometry.cloud.lift_views`);
+each point gets an object label, from the frames' segmentation when every camera has one,
+else from removing the dominant plane (the table) and clustering the rest
+(:func:`cluster_labels`). :meth:`SceneCloud.match_cloud` is the cloud templates are matched
+in: the object points, with the table and background left out as :attr:`CloudConfig.table` says.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from kdil_studio.errors import FormatError, InputError
+from kdil_studio.geometry.camera import Camera
+from kdil_studio.geometry.cloud import Box, SemanticCloud, View, lift_views
+
+TABLE_MODES = ("auto", "segmentation", "plane", "keep")
+"""How :meth:`SceneCloud.match_cloud` leaves out the table: ``auto`` by the segmentation when the
+frame has one, else by the plane fit; ``segmentation`` / ``plane`` always that way (refused
+when the frame has no segmentation); ``keep`` matches in the whole cloud."""
+MAX_VOXEL_M = 0.1
+"""Largest voxel edge accepted, metres (a coarser cloud has no object left to match)."""
+
+
+@dataclass(frozen=True)
+class CloudConfig:
+    """How frames become a scene cloud; stored in ``session.json`` and ``run.json`` (``to_dict``)."""
+
+    workspace: Box
+    """Crop box in the robot base frame, metres."""
+    voxel: float
+    """Voxel edge, metres (0 < voxel <= :data:`MAX_VOXEL_M`)."""
+    cameras: tuple[str, ...] = ()
+    """Names of the cameras fused, in no particular order; empty: every camera of the frame."""
+    table: str = "auto"
+    """One of :data:`TABLE_MODES`."""
+
+    def __post_init__(self) -> None:
+        lo = np.asarray(self.workspace.lower, np.float32).reshape(-1)
+        hi = np.asarray(self.workspace.upper, np.float32).reshape(-1)
+        if lo.shape != (3,) or hi.shape != (3,) or not (np.isfinite(lo).all() and np.isfinite(hi).all()):
+            raise InputError("cloud workspace: lower and upper must be 3 finite numbers each (metres)")
+        if np.any(lo >= hi):
+            raise InputError("cloud workspace: every lower coordinate must be below its upper one")
+        object.__setattr__(self, "workspace", Box(lo, hi))
+        if isinstance(self.voxel, bool) or not isinstance(self.voxel, (int, float)) \
+                or not 0 < float(self.voxel) <= MAX_VOXEL_M:
+            raise InputError(f"cloud voxel: expected a number in (0, {MAX_VOXEL_M}] metres, got {self.voxel!r}")
+        object.__setattr__(self, "voxel", float(self.voxel))
+        if not all(isinstance(c, str) and c for c in self.cameras):
+            raise InputError("cloud cameras: expected a list of camera names")
+        object.__setattr__(self, "cameras", tuple(self.cameras))
+        if self.table not in TABLE_MODES:
+            raise InputError(f"cloud table: expected one of {', '.join(TABLE_MODES)}, got {self.table!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able form, coordinates rounded to the micrometre; :meth:`from_dict` reads it back to this config."""
+        return {"workspace": {"lower": [round(float(x), 6) for x in self.workspace.lower],
+                              "upper": [round(float(x), 6) for x in self.workspace.upper]},
+                "voxel": round(self.voxel, 6), "cameras": list(self.cameras), "table": self.table}
+
+    @staticmethod
+    def from_dict(data: Any, where: str = "cloud") -> CloudConfig:
+        """A config from :meth:`to_dict`'s form; :class:`FormatError` names the bad field under ``where``."""
+        if not isinstance(data, dict):
+            raise FormatError(f"{where}: expected an object with workspace, voxel, cameras, table")
+        extra = sorted(set(data) - {"workspace", "voxel", "cameras", "table"})
+        if extra:
+            raise FormatError(f"{where}.{extra[0]}: unknown field")
+        ws = data.get("workspace")
+        if not isinstance(ws, dict) or set(ws) != {"lower", "upper"}:
+            raise FormatError(f"{where}.workspace: expected an object with lower and upper")
+        for key in ("lower", "upper"):
+            v = ws[key]
+            if not isinstance(v, list) or len(v) != 3 or not all(_is_number(x) for x in v):
+                raise FormatError(f"{where}.workspace.{key}: expected a list of 3 finite numbers (metres)")
+        cams = data.get("cameras", [])
+        if not isinstance(cams, list):
+            raise FormatError(f"{where}.cameras: expected a list of camera names")
+        try:
+            return CloudConfig(Box(np.asarray(ws["lower"], np.float32), np.asarray(ws["upper"], np.float32)),
+                               data.get("voxel"), tuple(cams), data.get("table", "auto"))
+        except InputError as exc:
+            raise FormatError(f"{where}: {exc}") from None
+
+    def key(self) -> str:
+        """A short hash of :meth:`to_dict`: what a cache of matches depends on (``cloud:<12 hex>``)."""
+        text = json.dumps(self.to_dict(), sort_keys=True)
+        return "cloud:" + hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and bool(np.isfinite(v))
+
+
+class Extractor(Protocol):
+    """What :func:`scene_cloud` needs of a feature backend (:mod:`kdil_studio.features.base`)."""
+
+    def extract(self, rgb: np.ndarray) -> Any:
+        """An object whose ``features`` is the (h, w, D) map of ``rgb`` (H, W, 3) uint8."""
+
+
+class FeatureCache:
+    """Feature maps of one extractor by a caller's key (e.g. dataset, episode, frame, camera), LRU in memory.
+
+    Args:
+        extractor: the backend; its ``extract`` is called once per new key.
+        capacity: maps kept.
+    """
+
+    def __init__(self, extractor: Extractor, capacity: int = 48) -> None:
+        self.extractor = extractor
+        self.capacity = capacity
+        self._maps: OrderedDict[tuple, np.ndarray] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, key: tuple, rgb: np.ndarray) -> np.ndarray:
+        """(h, w, D) float32 feature map of ``rgb`` (H, W, 3) uint8, computed once per ``key``."""
+        with self._lock:
+            if key in self._maps:
+                self._maps.move_to_end(key)
+                return self._maps[key]
+        fmap = self.extractor.extract(rgb).features
+        with self._lock:
+            self._maps[key] = fmap
+            while len(self._maps) > self.capacity:
+                self._maps.popitem(last=False)
+        return fmap
+
+
+@dataclass(frozen=True)
+class SceneCloud:
+    """The fused cloud of one multi-camera frame, with an object label per point."""
+
+    cloud: SemanticCloud
+    """Cropped, voxel-downsampled cloud, (N, 3) float32 base frame, (N, D) unit features or None."""
+    labels: np.ndarray
+    """(N,) int16 object index per point into :attr:`roles`; -1 = no object (table, background)."""
+    roles: tuple[str, ...]
+    """Object names the labels index: the segmentation's objects, or ``cluster0, cluster1, ...``
+    (largest first) when the labels come from clustering."""
+    from_segmentation: bool
+    """True when :attr:`labels` come from the frames' segmentation, False from plane removal + clustering."""
+    table: str
+    """The config's :attr:`CloudConfig.table` mode."""
+    cameras: tuple[Camera, ...]
+    """The cameras fused; a point's ``camera_index`` indexes the camera list the frame came with."""
+    camera_indices: tuple[int, ...]
+    """Index of each of :attr:`cameras` in that list."""
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    """Wall time of the stages (features, cloud, labels), milliseconds."""
+
+    def object_mask(self, role: str) -> np.ndarray:
+        """(N,) bool points of the object ``role``."""
+        if role not in self.roles:
+            raise InputError(f"object {role!r} is not in this frame; objects: {', '.join(self.roles) or 'none'}")
+        return self.labels == self.roles.index(role)
+
+    def match_cloud(self) -> SemanticCloud:
+        """The cloud templates are matched in: every object point (labels >= 0), or the whole
+        cloud when the table mode is ``keep``.
+
+        Raises:
+            InputError: no point is left (nothing but table inside the workspace).
+        """
+        cloud = self.cloud if self.table == "keep" else self.cloud.select(np.flatnonzero(self.labels >= 0))
+        if len(cloud) == 0:
+            raise InputError("the scene has no object points inside the workspace (check the cloud's workspace box "
+                             "and cameras)")
+        return cloud
+
+
+def scene_cloud(rgb: Sequence[np.ndarray], depth: Sequence[np.ndarray], cameras: Sequence[Camera],
+                config: CloudConfig, extractor: Extractor | None = None,
+                segmentation: Sequence[np.ndarray | None] | None = None, roles: Sequence[str] = (),
+                feature_maps: Sequence[np.ndarray] | None = None) -> SceneCloud:
+    """The scene cloud of one frame of several cameras (module docstring).
+
+    Args:
+        rgb: per camera (H, W, 3) uint8 images, in ``cameras`` order.
+        depth: per camera (H, W) uint16 millimetres (0 = invalid) or float metres.
+        cameras: intrinsics and ``T_base_cam`` of each image; only those named by
+            ``config.cameras`` (all when empty) are fused.
+        config: workspace, voxel, cameras and table mode.
+        extractor: the feature backend; each fused camera's image is extracted once.
+        segmentation: per camera (H, W) int16 object index (-1 none) or None; used for the
+            labels when every fused camera has one and ``roles`` is given.
+        roles: object names the segmentation indexes (e.g. a dataset episode's ``objects``).
+        feature_maps: per camera precomputed (h, w, D) maps instead of ``extractor`` (a cache).
+
+    Returns:
+        The :class:`SceneCloud`; features None when neither ``extractor`` nor ``feature_maps`` is given.
+
+    Raises:
+        InputError: lists of different lengths, no camera selected, a named camera missing, or
+            ``config.table`` needs a segmentation the frame does not have.
+    """
+    timings: dict[str, float] = {}
+    clock = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        timings[name] = 1000 * (now - clock)
+        clock = now
+
+    n = len(cameras)
+    if len(rgb) != n or len(depth) != n or (segmentation is not None and len(segmentation) != n) \
+            or (feature_maps is not None and len(feature_maps) != n):
+        raise InputError(f"scene_cloud: {n} cameras need {n} RGB images, depths (and segmentations or feature maps)")
+    names = [c.name for c in cameras]
+    missing = [c for c in config.cameras if c not in names]
+    if missing:
+        raise InputError(f"the cloud's cameras {missing} are not in the frame; its cameras: {', '.join(names)}")
+    chosen = [i for i, c in enumerate(cameras) if not config.cameras or c.name in config.cameras]
+    if not chosen:
+        raise InputError(f"no camera selected; cameras: {', '.join(names)}")
+    views = []
+    for i in chosen:
+        fmap = None
+        if feature_maps is not None:
+            fmap = feature_maps[i]
+        elif extractor is not None:
+            fmap = extractor.extract(np.asarray(rgb[i])).features
+        views.append(View(np.asarray(rgb[i]), np.asarray(depth[i]), cameras[i], i, features=fmap))
+    lap("features")
+    cloud = lift_views(views, config.workspace, config.voxel)
+    lap("cloud")
+    segs = [None if segmentation is None else segmentation[i] for i in chosen]
+    from_seg = bool(roles) and all(s is not None for s in segs)
+    if config.table == "segmentation" and not from_seg:
+        raise InputError("the cloud's table mode is 'segmentation' but the frame has no segmentation for every camera")
+    if from_seg and config.table != "plane":
+        labels = np.full(len(cloud), -1, dtype=np.int16)
+        for i, seg in zip(chosen, segs):
+            sel = cloud.camera_index == i
+            px = cloud.pixels[sel]
+            labels[sel] = np.asarray(seg)[px[:, 1], px[:, 0]]
+        out_roles = tuple(roles)
+    else:
+        from_seg = False
+        labels = cluster_labels(cloud)
+        n_clusters = int(labels.max()) + 1 if len(labels) else 0
+        out_roles = tuple(roles) if len(roles) == n_clusters else tuple(f"cluster{j}" for j in range(n_clusters))
+    lap("labels")
+    return SceneCloud(cloud=cloud, labels=labels, roles=out_roles, from_segmentation=from_seg, table=config.table,
+                      cameras=tuple(cameras[i] for i in chosen), camera_indices=tuple(chosen), timings_ms=timings)
+
+
+def frame_cloud(frame: Mapping[str, np.ndarray], cameras: Sequence[Camera], config: CloudConfig,
+                extractor: Extractor | None = None, roles: Sequence[str] = (),
+                features: FeatureCache | None = None, key: tuple = ()) -> SceneCloud:
+    """:func:`scene_cloud` of a frame dict as datasets and the simulator store one:
+    ``<cam>/rgb``, ``<cam>/depth`` and optional ``<cam>/segmentation`` per camera.
+
+    Args:
+        features: a cache to take the feature maps from, keyed ``(*key, <camera name>)``
+            (instead of ``extractor``).
+    """
+    fused = {i for i, c in enumerate(cameras) if not config.cameras or c.name in config.cameras}
+    for i in sorted(fused):
+        for kind in ("rgb", "depth"):
+            if f"{cameras[i].name}/{kind}" not in frame:
+                raise InputError(f"the frame has no {cameras[i].name}/{kind}; a scene cloud needs RGB and depth "
+                                 "of every camera")
+    # Cameras left out of the cloud get placeholders that are never read.
+    empty = np.zeros((0,), np.uint8)
+    rgb = [frame[f"{c.name}/rgb"] if i in fused else empty for i, c in enumerate(cameras)]
+    depth = [frame[f"{c.name}/depth"] if i in fused else empty for i, c in enumerate(cameras)]
+    seg = [frame.get(f"{c.name}/segmentation") for c in cameras]
+    maps = None
+    if features is not None:
+        maps = [features.get((*key, c.name), rgb[i]) if i in fused else empty for i, c in enumerate(cameras)]
+    return scene_cloud(rgb, depth, cameras, config, extractor=None if maps is not None else extractor,
+                       segmentation=seg, roles=roles, feature_maps=maps)
+
+
+def cluster_labels(cloud: SemanticCloud, plane_distance: float = 0.006, eps: float = 0.012,
+                   min_points: int = 20) -> np.ndarray:
+    """(N,) int16 object labels without a segmentation: remove the table plane (RANSAC,
+    open3d, fixed seed), cluster the rest (DBSCAN); clusters ordered by size, largest first;
+    -1 = none (the plane and points in no cluster)."""
+    import open3d as o3d
+
+    labels = np.full(len(cloud), -1, dtype=np.int16)
+    if len(cloud) < 10:
+        return labels
+    o3d.utility.random.seed(0)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.points.astype(np.float64)))
+    _, inliers = pcd.segment_plane(distance_threshold=plane_distance, ransac_n=3, num_iterations=200)
+    rest = np.setdiff1d(np.arange(len(cloud)), np.asarray(inliers, dtype=np.int64))
+    if len(rest) == 0:
+        return labels
+    sub = pcd.select_by_index(rest.tolist())
+    found = np.asarray(sub.cluster_dbscan(eps=eps, min_points=min_points))
+    ids, counts = np.unique(found[found >= 0], return_counts=True)
+    for rank, cluster in enumerate(ids[np.argsort(-counts)]):
+        labels[rest[found == cluster]] = rank
+    return labels
