@@ -17,9 +17,11 @@ from kdil_studio.geometry.transforms import random_rotation, rotation_from_6d, r
 from kdil_studio.policy.augment import augment_batch, sample_rigid, transform_points, transform_poses
 from kdil_studio.policy.config import PolicyConfig, tiny_config
 from kdil_studio.policy.dataset import WindowSampler, from_arrays, oracle_episode
-from kdil_studio.policy.diffusion import KeypointDiffusionPolicy, load_policy
+from kdil_studio.policy.checkpoint import load_policy
+from kdil_studio.policy.diffusion import KeypointDiffusionPolicy
 from kdil_studio.policy.normalizer import Normalizer
-from kdil_studio.policy.train import CHECKPOINT_FORMAT, read_checkpoint, train
+from kdil_studio.policy.checkpoint import CHECKPOINT_FORMAT, read_checkpoint
+from kdil_studio.policy.train import train
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

@@ -15,7 +15,8 @@ import torch
 from kdil_studio.errors import InputError
 from kdil_studio.policy.config import tiny_config
 from kdil_studio.policy.dataset import from_arrays
-from kdil_studio.policy.diffusion import KeypointDiffusionPolicy, load_policy
+from kdil_studio.policy.checkpoint import load_policy
+from kdil_studio.policy.diffusion import KeypointDiffusionPolicy
 from kdil_studio.policy.onnx_chunk import OnnxChunkPolicy, cached_chunk, export_chunk, graph_key
 from kdil_studio.policy.train import train
 

@@ -8,6 +8,9 @@ import numpy as np
 
 from kdil_studio.geometry.camera import Camera
 
+CONTROL_HZ = 10
+"""Control rate of recorded episodes and of the policy, steps per second (one frame per step)."""
+
 
 @dataclass
 class Episode:

@@ -95,6 +95,11 @@ class WindowSampler:
         """Mean episode length in steps: the "total steps" of progress at execution [paper]."""
         return float(np.mean([e.length for e in self.episodes]))
 
+    @property
+    def steps(self) -> np.ndarray:
+        """(len,) int64 step t of every window within its episode, in window order."""
+        return self._t
+
     def episode_starts(self) -> np.ndarray:
         """(E,) int64 index of each episode's t = 0 window, in episode order."""
         return np.flatnonzero(self._t == 0)

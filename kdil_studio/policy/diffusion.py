@@ -11,9 +11,6 @@ normalised action chunk (epsilon prediction, MSE loss); at inference diffusers'
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import TYPE_CHECKING
-
 import numpy as np
 import torch
 from diffusers import DDIMScheduler
@@ -25,9 +22,6 @@ from kdil_studio.policy.config import STATE_DIM, PolicyConfig
 from kdil_studio.policy.normalizer import Normalizer
 from kdil_studio.policy.symmetry import canonical_yaw
 from kdil_studio.policy.unet1d import ConditionalUnet1D
-
-if TYPE_CHECKING:
-    from kdil_studio.policy.onnx_chunk import OnnxChunkPolicy
 
 
 def make_scheduler(config: PolicyConfig) -> DDIMScheduler:
@@ -145,31 +139,3 @@ class KeypointDiffusionPolicy(nn.Module):
         out = self.denoise_chunk(obs, noise)
         self.train(was_training)
         return out[0].numpy().astype(np.float32)
-
-
-def load_policy(path, use_ema: bool | None = None, runtime: str = "torch",
-                echo: Callable[[str], None] | None = None) -> tuple[KeypointDiffusionPolicy | OnnxChunkPolicy, dict]:
-    """Load a policy from a training checkpoint (``train.py``); returns (policy, info).
-
-    ``use_ema``: take the EMA weights (default: when the run used EMA). ``runtime``
-    ``"onnx"`` returns an :class:`~kdil_studio.policy.onnx_chunk.OnnxChunkPolicy` (same
-    ``predict_action``) whose graph is cached in ``checkpoints/onnx/`` beside the checkpoint,
-    exported first when missing (``echo`` says so). ``info`` holds ``mean_length``
-    (progress total at execution), ``step``, ``keypoint_names``.
-    """
-    from kdil_studio.policy.onnx_chunk import check_runtime, onnx_policy
-    from kdil_studio.policy.train import read_checkpoint
-
-    check_runtime(runtime)
-    ckpt = read_checkpoint(path)
-    config = PolicyConfig.from_dict(ckpt["config"])
-    policy = KeypointDiffusionPolicy(config)
-    weights = ckpt["model"]
-    if (config.use_ema if use_ema is None else use_ema) and ckpt.get("ema") is not None:
-        weights = ckpt["ema"]
-    policy.load_state_dict(weights)
-    policy.eval()
-    info = {k: ckpt[k] for k in ("mean_length", "step", "keypoint_names") if k in ckpt}
-    if runtime == "onnx":
-        return onnx_policy(policy, path, echo=echo), info
-    return policy, info

@@ -36,7 +36,6 @@ from torch import nn
 from kdil_studio.errors import InputError
 from kdil_studio.io import atomic_write_bytes
 from kdil_studio.policy.config import STATE_DIM
-from kdil_studio.policy.train import checkpoint_path
 
 RUNTIMES = ("torch", "onnx")
 """Executors of the action chunk: eager PyTorch, or the exported graph on ONNX Runtime."""
@@ -172,9 +171,8 @@ class OnnxChunkPolicy:
         return actions[0].astype(np.float32)
 
 
-def onnx_policy(policy: nn.Module, checkpoint: str | Path, threads: int | None = None,
+def onnx_policy(policy: nn.Module, cache_dir: str | Path, threads: int | None = None,
                 echo: Callable[[str], None] | None = None) -> OnnxChunkPolicy:
-    """The :class:`OnnxChunkPolicy` of ``policy``, loaded from ``checkpoint`` (a run folder or
-    its checkpoint file); its graph is cached in ``onnx/`` beside the checkpoint file
-    (:func:`cached_chunk`)."""
-    return OnnxChunkPolicy(policy, cached_chunk(policy, checkpoint_path(checkpoint).parent / "onnx", echo), threads)
+    """The :class:`OnnxChunkPolicy` of ``policy``, its graph cached in ``cache_dir`` (the
+    ``onnx/`` folder beside its checkpoint file, :func:`cached_chunk`)."""
+    return OnnxChunkPolicy(policy, cached_chunk(policy, cache_dir, echo), threads)

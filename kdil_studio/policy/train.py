@@ -7,10 +7,10 @@
 - ``run_dir/metrics.jsonl``: one line ``{"step", "loss", "lr", "elapsed_s"}`` every
   ``log_every`` steps; at checkpoint steps it also holds the first-chunk error on the
   demonstrations (:func:`kdil_studio.policy.fitcheck.first_chunk_error`, of the EMA
-  weights when EMA is on): ``t0_pos_mm``, ``t0_rot_deg``, ``t0_rot_deg_max``;
+  weights when EMA is on): ``t0_pos_mm``, ``t0_rot_deg``, ``t0_rot_deg_max``, and with
+  held-out episodes their offline evaluation (:mod:`kdil_studio.policy.evaluate`);
 - ``run_dir/checkpoints/latest.pt``: every ``checkpoint_every`` steps and at the end,
-  written atomically (``torch.save`` to bytes + :func:`kdil_studio.io.atomic_write_bytes`).
-  It holds the model (with both normalizers), the EMA weights, optimizer, LR scheduler,
+  written atomically (:func:`kdil_studio.policy.checkpoint.write_checkpoint`). It holds the model (with both normalizers), the EMA weights, optimizer, LR scheduler,
   the step, the RNG states (torch generator of the diffusion noise, torch global,
   numpy generator of batches/augmentation, python ``random``) and ``mean_length``.
 
@@ -25,7 +25,6 @@ by epochs, so the position in the data is just the numpy generator's state.
 from __future__ import annotations
 
 import copy
-import io
 import json
 import random
 import time
@@ -37,18 +36,16 @@ import numpy as np
 import torch
 from diffusers.optimization import get_cosine_schedule_with_warmup
 
-from kdil_studio.errors import FormatError, InputError, NotFoundError, first_line
-from kdil_studio.io import atomic_write_bytes, atomic_write_json
+from kdil_studio.errors import InputError, NotFoundError
+from kdil_studio.io import atomic_write_json
 from kdil_studio.policy.augment import augment_batch
+from kdil_studio.policy.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, read_checkpoint, write_checkpoint
 from kdil_studio.policy.config import PolicyConfig
 from kdil_studio.policy.dataset import PolicyEpisode, WindowSampler
 from kdil_studio.policy.diffusion import KeypointDiffusionPolicy
+from kdil_studio.policy.evaluate import heldout_error
 from kdil_studio.policy.fitcheck import first_chunk_error
 
-CHECKPOINT_FORMAT = "kdil-policy-checkpoint"
-CHECKPOINT_VERSION = 2
-"""2: observation normalizers leave constant dimensions unscaled (version 1 scaled them by
-2e4, which broke closed-loop rollouts; such runs must be retrained)."""
 NORMALIZER_AUG_SAMPLES = 4096
 """Augmented windows added to the data the normalizers are fit on, so that augmented
 keypoints and actions stay inside [-1, 1] (``clip_sample`` clips there at inference)."""
@@ -65,30 +62,6 @@ class TrainResult:
     """Loss of every step run by this call, in order."""
     checkpoint: Path | None = None
     """The latest checkpoint written."""
-
-
-def checkpoint_path(path: str | Path) -> Path:
-    """The checkpoint file ``path`` names: itself, or a run folder's ``checkpoints/latest.pt``."""
-    path = Path(path)
-    return path / "checkpoints" / "latest.pt" if path.is_dir() else path
-
-
-def read_checkpoint(path: str | Path) -> dict:
-    """Load a checkpoint written by :func:`train` (checks its format tag)."""
-    path = checkpoint_path(path)
-    if not path.exists():
-        raise NotFoundError(f"no checkpoint at {path}")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # any unpickling failure (truncated, not a torch file) means no checkpoint
-        raise FormatError(f"{path} is not a readable policy checkpoint ({first_line(exc)}); "
-                          "retrain the run") from exc
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise FormatError(f"{path} is not a kdil-studio policy checkpoint")
-    if ckpt.get("version") != CHECKPOINT_VERSION:
-        hint = "; version 1 normalised observations wrongly: retrain the run" if ckpt.get("version") == 1 else ""
-        raise FormatError(f"{path}: checkpoint version {ckpt.get('version')} is not {CHECKPOINT_VERSION}{hint}")
-    return ckpt
 
 
 class _EMA:
@@ -150,7 +123,7 @@ def _truncate_metrics(path: Path, step: int) -> None:
 def train(episodes: list[PolicyEpisode], config: PolicyConfig, steps: int, seed: int, run_dir: str | Path,
           resume: bool = False, progress: Callable[[int, float], None] | None = None,
           stop_after: int | None = None, keypoint_names: list[str] | None = None,
-          device: str = "cpu") -> TrainResult:
+          device: str = "cpu", eval_episodes: list[PolicyEpisode] | None = None) -> TrainResult:
     """Train a :class:`KeypointDiffusionPolicy` for ``steps`` optimizer steps.
 
     Args:
@@ -169,6 +142,9 @@ def train(episodes: list[PolicyEpisode], config: PolicyConfig, steps: int, seed:
             moved there; the diffusion noise comes from a generator on that device, so a
             run resumes exactly on the device it started on (CPU and CUDA runs of one
             seed draw different noise).
+        eval_episodes: held-out demonstrations; at every checkpoint their offline evaluation
+            (:func:`kdil_studio.policy.evaluate.heldout_error`, of the EMA weights when EMA
+            is on) joins the metrics row and is written to ``checkpoints/eval.json``.
     """
     dev = resolve_device(device)
     if steps < 1:
@@ -233,9 +209,7 @@ def train(episodes: list[PolicyEpisode], config: PolicyConfig, steps: int, seed:
             "rng": {"numpy": rng.bit_generator.state, "torch_generator": gen.get_state(),
                     "torch_global": torch.get_rng_state(), "python": random.getstate()},
         }
-        buf = io.BytesIO()
-        torch.save(ckpt, buf)
-        atomic_write_bytes(ckpt_path, buf.getvalue())
+        write_checkpoint(ckpt_path, ckpt)
         return ckpt_path
 
     result = TrainResult(run_dir=run_dir, step=step, checkpoint=ckpt_path if resume else None)
@@ -264,7 +238,13 @@ def train(episodes: list[PolicyEpisode], config: PolicyConfig, steps: int, seed:
         if checkpoint_due or step % config.log_every == 0:
             row = {"step": step, "loss": value, "lr": lr, "elapsed_s": round(time.perf_counter() - t0, 3)}
             if checkpoint_due:
-                row.update(first_chunk_error(ema.model if ema is not None else policy, sampler))
+                model = ema.model if ema is not None else policy
+                row.update(first_chunk_error(model, sampler))
+                if eval_episodes:
+                    held = heldout_error(model, eval_episodes)
+                    row.update(held)
+                    atomic_write_json(run_dir / "checkpoints" / "eval.json",
+                                      {"step": step, "episodes": len(eval_episodes), **held})
             with metrics_path.open("a") as f:
                 f.write(json.dumps(row) + "\n")
         if checkpoint_due:
