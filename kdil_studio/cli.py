@@ -26,6 +26,9 @@ app.add_typer(bench_app, name="bench")
 app.add_typer(sim_app, name="sim")
 features_app = typer.Typer(no_args_is_help=True, help="Semantic feature backends.")
 app.add_typer(features_app, name="features")
+session_app = typer.Typer(no_args_is_help=True, help="Sessions: a task, its datasets, templates and runs.")
+app.add_typer(session_app, name="session")
+ROOT_OPTION = typer.Option(Path("sessions"), "--root", help="Folder holding the sessions.")
 
 
 def _writable_folder(path: Path | None) -> Path | None:
@@ -83,25 +86,44 @@ def template_show(file: Path) -> None:
 @app.command("train")
 def train_cmd(
     session: str = typer.Argument(..., help="Session name (folder sessions/<name>/)."),
-    task: str = typer.Option(..., help="mug, tool or drawer."),
+    task: str = typer.Option(None, help="The session's task; a session that declares none (made by an older "
+                                        "kdil-studio) gets this simulator preset: mug, tool or drawer."),
     obs: str = typer.Option("fine", help="Keypoint source: fine, coarse, top1 or oracle."),
     steps: int = typer.Option(1000, help="Total optimizer steps."),
     device: str = typer.Option("cpu", help="cpu or cuda: where matching's feature extractor and training run."),
-    seed: int = typer.Option(0, help="Training seed."),
-    demos: int = typer.Option(None, help="Train on the first N seen demonstrations only (default: all)."),
+    seed: int = typer.Option(0, min=0, max=2**31 - 1, help="Training seed."),
+    demos: int = typer.Option(None, help="Train on the first N training demonstrations only (default: all)."),
     tiny: bool = typer.Option(False, help="The small smoke-test network (down dims 32,64; seconds per run)."),
     resume: bool = typer.Option(False, help="Continue the run from its last checkpoint."),
     run: str = typer.Option(None, help="Run name (default <task>_<obs>_s<seed>)."),
-    root: Path = typer.Option(Path("sessions"), help="Folder holding the sessions."),
+    templates: Path = typer.Option(None, help="Folder of <role>.json templates (default: the session's templates/)."),
+    root: Path = ROOT_OPTION,
 ) -> None:
     """Match the templates on every demonstration's first frame (cached), then train the policy."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from kdil_studio.policy.commands import train_session
+    from kdil_studio.errors import InputError
     from kdil_studio.policy.config import tiny_config
+    from kdil_studio.policy.evaluate import describe_heldout
     from kdil_studio.policy.fitcheck import describe_fit, latest_fit
+    from kdil_studio.policy.train_session import train_session
+    from kdil_studio.session.session import Session
     from kdil_studio.studio.jobs import read_metrics
 
+    sess = Session.open(session, root)
+    if sess.task is None:
+        if task is None:
+            sess.require_task()  # the one-line refusal naming what to do
+        from kdil_studio.sim.presets import apply_preset
+
+        for line in apply_preset(sess, task):
+            typer.echo(line)
+    elif task is not None and task != sess.task.name:
+        raise InputError(f"session {session} declares task {sess.task.name!r}, not {task!r}")
+    if run is not None:
+        from kdil_studio.session.task import check_name
+
+        check_name(run, "run name")
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                TextColumn("{task.fields[loss]}"), TimeRemainingColumn())
     with Progress(*columns) as progress:
@@ -109,18 +131,22 @@ def train_cmd(
 
         def on_progress(stage: str, done: int, total: int, info: dict) -> None:
             if stage not in bars:
-                label = "matching first frames" if stage == "match" else f"training {task} ({obs})"
+                label = "matching first frames" if stage == "match" else f"training ({obs})"
                 bars[stage] = progress.add_task(label, total=total, loss="")
             loss = f"loss {info['loss']:.4f}" if "loss" in info else ""
             progress.update(bars[stage], completed=done, total=total, loss=loss)
 
-        run_dir = train_session(session, task, obs=obs, steps=steps, device=device, seed=seed, resume=resume,
+        run_dir = train_session(session, obs=obs, steps=steps, device=device, seed=seed, resume=resume,
                                 root=root, progress=on_progress, run=run, max_demos=demos,
-                                config=tiny_config() if tiny else None)
+                                config=tiny_config() if tiny else None, templates_dir=templates)
     typer.echo(f"run: {run_dir}")
-    fit = latest_fit(read_metrics(run_dir / "metrics.jsonl"))
+    rows = read_metrics(run_dir / "metrics.jsonl")
+    fit = latest_fit(rows)
     if fit is not None:
         typer.echo(describe_fit(fit))
+    held = next((r for r in reversed(rows) if "heldout_pos_mm" in r), None)
+    if held is not None:
+        typer.echo(describe_heldout(held))
 
 
 @app.command("rollout")
@@ -140,7 +166,7 @@ def rollout_cmd(
     """Execute a trained policy open loop (keypoints from the first frame) and print a summary table."""
     from rich.progress import Progress
 
-    from kdil_studio.policy.commands import rollout_result_path, rollout_run, summary_table
+    from kdil_studio.sim.rollouts import rollout_result_path, rollout_run, summary_table
 
     with Progress() as progress:
         bars: list[int] = []  # drawn from the first call, once the run has been checked and loaded
@@ -187,10 +213,10 @@ def demo(seed: int = typer.Option(0, help="Seed of the generated scenes.")) -> N
     """Build the demo session (when missing), then match a template on generated scenes."""
     from kdil_studio.demo import ensure_demo_session, run_demo
 
-    root = Path("sessions/demo")
-    for path in ensure_demo_session(root, echo=typer.echo):
-        typer.echo(f"dataset: {path}")
-    run_demo(seed=seed, out_dir=root, echo=typer.echo)
+    sess = ensure_demo_session(Path("sessions"), echo=typer.echo)
+    for name in sess.dataset_names():
+        typer.echo(f"dataset: {sess.folder / name}")
+    run_demo(seed=seed, out_dir=sess.folder, echo=typer.echo)
 
 
 @features_app.command("train")
@@ -238,12 +264,12 @@ def bench_matching(
 
 @template_app.command("build-shipped")
 def template_build_shipped(
-    out: Path = typer.Option(Path("templates"), help="Folder of the template files."),
+    out: Path = typer.Option(None, help="Folder of the template files (default: the package's kdil_studio/templates/)."),
     features: str = typer.Option("kdil-dense", "--features", help="Feature backend."),
     weights: Path = typer.Option(None, "--weights", help="Backend weights (default: shipped)."),
     seed: int = typer.Option(0, help="Reset seed of the seen instances' scenes."),
 ) -> None:
-    """Build templates/<object>.json for every task object on the seen instances."""
+    """Build the shipped templates <object>.json for every task object on the seen instances."""
     from kdil_studio.template.shipped import build_shipped_templates
 
     for info in build_shipped_templates(out, backend=features, weights=weights, seed=seed).values():
@@ -281,13 +307,101 @@ def serve_cmd(
 def export_template_cmd(
     session: str,
     name: str = typer.Option(..., help="Template name or object role (mug, coaster, tool, holder, drawer)."),
-    out: Path = typer.Option(Path("templates"), help="Folder (writes NAME.json inside) or a .json path."),
-    root: Path = typer.Option(Path("sessions"), help="Folder holding the sessions."),
+    out: Path = typer.Option(None, help="Folder (writes <template name>.json inside) or a .json path "
+                                        "(default: the session's templates/exports/)."),
+    root: Path = ROOT_OPTION,
 ) -> None:
-    """Write a session's template as a validated template file."""
+    """Write a copy of a session's template as a validated template file."""
     from kdil_studio.studio.app import export_template
 
     typer.echo(f"wrote {export_template(session, name, out, root=root)}")
+
+
+@session_app.command("new")
+def session_new(
+    name: str = typer.Argument(..., help="Session name: the folder <root>/<name>/ (created)."),
+    preset: str = typer.Option(None, help="A simulated task: mug, tool or drawer (roles, cloud, held-out split)."),
+    roles: str = typer.Option(None, help="Comma-separated object roles in observation order, e.g. coaster,mug."),
+    yaw_symmetric: str = typer.Option("", help="Comma-separated roles that look the same turned about the vertical."),
+    task: str = typer.Option(None, help="Task name (default: the last role)."),
+    workspace: str = typer.Option(None, help="Crop box x0,y0,z0,x1,y1,z1 in metres, robot base frame."),
+    voxel: float = typer.Option(None, help="Voxel edge of the cloud, metres (default 0.004)."),
+    cameras: str = typer.Option(None, help="Comma-separated cameras fused into the cloud (default: all)."),
+    root: Path = ROOT_OPTION,
+) -> None:
+    """Create a session that declares its task (a simulator preset, or your own object roles)."""
+    from kdil_studio.errors import InputError
+    from kdil_studio.session.format import FILE_NAME
+    from kdil_studio.session.store import session_folder
+    from kdil_studio.session.task import Role, TaskSpec
+
+    if (preset is None) == (roles is None):
+        raise InputError("give either --preset mug|tool|drawer or --roles a,b[,...]")
+    if (session_folder(name, root) / FILE_NAME).exists():
+        raise InputError(f"session {session_folder(name, root)} already exists")
+    if preset is not None:
+        if yaw_symmetric or task:
+            raise InputError("--yaw-symmetric and --task come with --roles; a preset sets them")
+        from kdil_studio.sim.presets import create_preset_session
+
+        sess = create_preset_session(name, preset, root)
+        if workspace or voxel or cameras:
+            sess.store.update(lambda d: d.__setitem__("cloud", _cloud_option(d["cloud"], workspace, voxel, cameras)))
+    else:
+        from kdil_studio.session.format import DEFAULT_CLOUD
+        from kdil_studio.session.store import open_or_create
+
+        names = [r.strip() for r in roles.split(",") if r.strip()]
+        symmetric = [r.strip() for r in yaw_symmetric.split(",") if r.strip()]
+        unknown = [r for r in symmetric if r not in names]
+        if unknown:
+            raise InputError(f"--yaw-symmetric names {unknown}, which are not among --roles {names}")
+        spec = TaskSpec(task or (names[-1] if names else ""), tuple(Role(r, r in symmetric) for r in names))
+        from kdil_studio.geometry.scene import CloudConfig
+
+        cloud = CloudConfig.from_dict(_cloud_option(DEFAULT_CLOUD, workspace, voxel, cameras), where="--workspace")
+        open_or_create(name, root, task=spec, cloud=cloud)
+    typer.echo(f"created {session_folder(name, root)}")
+    _show_session(name, root, as_json=False)
+
+
+def _cloud_option(cloud: dict, workspace: str | None, voxel: float | None, cameras: str | None) -> dict:
+    """``cloud`` (a CloudConfig dict) with the ``session new`` options applied."""
+    from kdil_studio.errors import InputError
+
+    out = {**cloud, "workspace": dict(cloud["workspace"])}
+    if workspace is not None:
+        try:
+            v = [float(x) for x in workspace.split(",")]
+        except ValueError:
+            raise InputError(f"--workspace must be 6 numbers x0,y0,z0,x1,y1,z1, got {workspace!r}") from None
+        if len(v) != 6:
+            raise InputError(f"--workspace must be 6 numbers x0,y0,z0,x1,y1,z1, got {len(v)}")
+        out["workspace"] = {"lower": v[:3], "upper": v[3:]}
+    if voxel is not None:
+        out["voxel"] = voxel
+    if cameras is not None:
+        out["cameras"] = [c.strip() for c in cameras.split(",") if c.strip()]
+    return out
+
+
+@session_app.command("show")
+def session_show(
+    name: str = typer.Argument(..., help="Session name."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of text."),
+    root: Path = ROOT_OPTION,
+) -> None:
+    """A session's task, templates (with sha256), datasets and episodes."""
+    _show_session(name, root, as_json)
+
+
+def _show_session(name: str, root: Path, as_json: bool) -> None:
+    import json
+
+    from kdil_studio.session.summary import describe_session, session_summary
+
+    summary = session_summary(name, root)
+    typer.echo(json.dumps(summary, indent=2) if as_json else describe_session(summary))
 
 
 @bench_app.command("studio")
@@ -321,17 +435,28 @@ def sim_generate(
     task: str = typer.Option(..., help="mug, tool or drawer."),
     episodes: int = typer.Option(..., help="Number of demonstrations."),
     instances: str = typer.Option("seen", help="seen, unseen (cycled) or one instance name."),
-    seed: int = typer.Option(0, help="Seed of the first episode (episode i uses seed + i)."),
-    out: Path = typer.Option(..., callback=_writable_folder, help="Dataset path (a .zarr folder)."),
+    seed: int = typer.Option(0, min=0, max=2**31 - 1, help="Seed of the first episode (episode i uses seed + i)."),
+    out: Path = typer.Option(None, callback=_writable_folder, help="Dataset path (a .zarr folder)."),
+    session: str = typer.Option(None, help="Write <task>_<instances>.zarr into this session instead (created with "
+                                           "the task's preset when missing; appends)."),
+    root: Path = ROOT_OPTION,
     depth_noise: bool = typer.Option(True, help="Apply the depth noise model."),
     append: bool = typer.Option(False, help="Add to an existing dataset."),
 ) -> None:
     """Record scripted expert demonstrations with both cameras into a zarr dataset."""
     from rich.progress import Progress
 
+    from kdil_studio.errors import InputError
     from kdil_studio.sim.generate import episode_plan, generate
 
+    if (out is None) == (session is None):
+        raise InputError("give either --out PATH.zarr or --session NAME")
     plan = episode_plan(task, instances, episodes, seed)
+    if session is not None:
+        from kdil_studio.sim.presets import create_preset_session
+
+        out = create_preset_session(session, task, root).folder / f"{task}_{instances}.zarr"
+        append = True
     with Progress() as progress:
         bar = progress.add_task(f"{task} demonstrations", total=len(plan))
         summary = generate(

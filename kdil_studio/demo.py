@@ -1,8 +1,9 @@
 """The built-in demo: a small demo session of simulated demonstrations, and the KDIL
 matching core end to end on generated scenes.
 
-The demo session (``sessions/demo/``) holds a few expert demonstrations per task, seen
-and unseen instances, recorded by both cameras; it is generated once when missing. A knowledge template is sampled (farthest point sampling over position + color +
+The demo session (``sessions/demo/``) is the mug task's: a few expert demonstrations on the
+seen and unseen mugs, recorded by both cameras, generated once when missing, with the
+shipped templates to start from. A knowledge template is sampled (farthest point sampling over position + color +
 feature) on one canonical procedural mug, saved and validated like a user's template,
 then matched onto scenes where the mug is scaled, rotated, tilted, 30 % occluded and
 surrounded by look-alike clutter. The error of every method against the known answer
@@ -25,8 +26,11 @@ from kdil_studio.template.model import KnowledgeTemplate
 from kdil_studio.template.sampling import sample_keypoints
 
 METHODS = ("top1", "coarse", "fine")
-DEMO_EPISODES = {"seen": 2, "unseen": 2}
-"""Demonstrations per split and task in the demo session (a few, so it builds in minutes)."""
+DEMO_SESSION = "demo"
+DEMO_TASK = "mug"
+"""The demo session's task (its preset)."""
+DEMO_EPISODES = {"seen": 3, "unseen": 2}
+"""Demonstrations per split in the demo session (a few, so it builds in about a minute)."""
 MATCHED_CM = 3.0
 """A keypoint counts as matched when it lies within this distance of the truth (the paper's Table IV)."""
 
@@ -43,30 +47,33 @@ def object_cloud(obj: synthetic.SyntheticObject) -> SemanticCloud:
     )
 
 
-def ensure_demo_session(root: Path, echo: Callable[[str], None] = print) -> list[Path]:
-    """Create ``root/<task>_<split>.zarr`` for every task and split when missing.
+def ensure_demo_session(root: Path, name: str = DEMO_SESSION, echo: Callable[[str], None] = print):
+    """The demo session ``root/<name>``: the mug task's preset, ``mug_seen.zarr`` and
+    ``mug_unseen.zarr`` (generated when missing), and the shipped templates as its starting
+    templates (drafts and files, so that Match all and Train work at once; annotate your own
+    to replace them). Returns the :class:`~kdil_studio.session.session.Session`.
 
     Generation writes to a temporary name and renames it when complete, so an
     interrupted run leaves no half dataset that later looks finished.
     """
     from kdil_studio.sim.generate import generate
-    from kdil_studio.sim.objects.registry import TASKS
+    from kdil_studio.sim.presets import create_preset_session, seed_templates
 
-    paths = []
-    for task in TASKS:
-        for split, episodes in DEMO_EPISODES.items():
-            path = root / f"{task}_{split}.zarr"
-            paths.append(path)
-            if path.exists():
-                EpisodeDataset.open(path)  # a broken store is reported, not silently reused
-                continue
-            partial = path.with_name(path.name + ".partial")
-            if partial.exists():
-                shutil.rmtree(partial)
-            echo(f"generating {episodes} {split} {task} demonstrations -> {path}")
-            generate(task, episodes, split, seed=0, out=partial)
-            partial.rename(path)
-    return paths
+    sess = create_preset_session(name, DEMO_TASK, root)
+    for split, episodes in DEMO_EPISODES.items():
+        path = sess.folder / f"{DEMO_TASK}_{split}.zarr"
+        if path.exists():
+            EpisodeDataset.open(path)  # a broken store is reported, not silently reused
+            continue
+        partial = path.with_name(path.name + ".partial")
+        if partial.exists():
+            shutil.rmtree(partial)
+        echo(f"generating {episodes} {split} {DEMO_TASK} demonstrations -> {path}")
+        generate(DEMO_TASK, episodes, split, seed=0, out=partial)
+        partial.rename(path)
+    for role in seed_templates(sess):
+        echo(f"template {role}: the shipped {role} template to start from (annotate your own in the studio)")
+    return sess
 
 
 def run_demo(

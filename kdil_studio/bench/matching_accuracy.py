@@ -38,6 +38,7 @@ from kdil_studio.errors import InputError
 from kdil_studio.matching.params import MatchParams
 from kdil_studio.matching.pipeline import match
 from kdil_studio.template.model import FeatureBackend, KnowledgeTemplate, Keypoint
+from kdil_studio.template.packaged import SHIPPED_DIR
 from kdil_studio.template.shipped import TEMPLATE_SEED, build_template
 
 CATEGORIES = ("mug", "tool", "drawer")
@@ -270,7 +271,7 @@ def run(
     seed: int = 0,
     categories: tuple[str, ...] = CATEGORIES,
     scans: bool = True,
-    templates_dir: Path | None = Path("templates"),
+    templates_dir: Path | None = SHIPPED_DIR,
     echo: Callable[[str], None] = lambda s: None,
 ) -> dict:
     """The whole benchmark: ``{"rows": [...], "instance_rows": [...], "opening_rows": [...], "keypoint_rows": [...],

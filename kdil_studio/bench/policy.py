@@ -1,18 +1,19 @@
 """``kdil-studio bench policy``: success of the keypoint policy per observation source ([paper] Tables I, II).
 
 For each task, expert demonstrations of the seen instance (the paper's counts: mug 45,
-tool 20, drawer 20) are recorded once into the bench session ``<root>/<session>/``
-(``<task>_seen.zarr``, demo seeds 0, 1, ...). On the same demonstrations one policy is
-trained per observation source (``oracle``, ``top1``, ``fine`` by default) with
-:func:`kdil_studio.policy.commands.train_session`, then evaluated open loop with
-:func:`kdil_studio.policy.commands.rollout_run` on the seen instance (20 trials) and
+tool 20, drawer 20) are recorded once into the task's bench session
+``<root>/<session>/<task>/`` (the task's preset, the shipped templates; ``<task>_seen.zarr``,
+demo seeds 0, 1, ...). On the same demonstrations one policy is trained per observation
+source (``oracle``, ``top1``, ``fine`` by default) with
+:func:`kdil_studio.policy.train_session.train_session`, then evaluated open loop with
+:func:`kdil_studio.sim.rollouts.rollout_run` on the seen instance (20 trials) and
 on the unseen instances (10 trials, cycled), from rollout seeds that no demonstration
 used. The data-efficiency question (mug, ``fine``, 12 / 24 / 45 demos) trains on the
 first N of the same demonstrations.
 
 Everything is resumable: datasets are topped up, a finished run (checkpoint at the full
-step count) is reused, a cut one resumes (a run whose keypoints came from other templates
-or another matching version is refused), and rollout results are read back when they
+step count) is reused, a cut one resumes (a run whose keypoints came from another matching
+version is refused), and rollout results are read back when they
 exist for the same checkpoint. ``inference_ms`` is the median wall time of one DDIM
 action chunk (``predict_action``, eager torch) of the first trained policy, timed after
 training; :func:`latency` (``kdil-studio bench latency RUN``) times one run alone, eager
@@ -132,24 +133,29 @@ def make_config(quick: bool = False, tasks: str | None = None, steps: int | None
     return dataclasses.replace(cfg, **changes)
 
 
-def ensure_demos(session_dir: Path, task: str, n: int, echo: Callable[[str], None]) -> Path:
-    """``session_dir/<task>_seen.zarr`` holding at least ``n`` demos (seeds 0..); records the missing ones."""
+def ensure_demos(sessions: Path, task: str, n: int, echo: Callable[[str], None]) -> Path:
+    """The task's bench session ``sessions/<task>/`` (its preset, the shipped templates) with
+    ``<task>_seen.zarr`` holding at least ``n`` demos (seeds 0..); records the missing ones.
+    Returns the session folder."""
     from kdil_studio.data.dataset import EpisodeDataset
     from kdil_studio.sim.generate import generate
+    from kdil_studio.sim.presets import create_preset_session, seed_templates
 
-    path = session_dir / f"{task}_seen.zarr"
+    sess = create_preset_session(task, task, sessions)
+    seed_templates(sess)
+    path = sess.folder / f"{task}_seen.zarr"
     have = len(EpisodeDataset.open(path)) if path.exists() else 0
     if have < n:
         echo(f"recording {n - have} {task} demonstrations (seeds {have}..{n - 1}) into {path}")
         generate(task, n - have, "seen", have, path, append=have > 0,
                  on_episode=lambda i, ep: echo(f"  demo {have + i + 1}/{n}: {'ok' if ep.success else 'expert failed'}"))
-    return path
+    return sess.folder
 
 
 def _checkpoint_step(run_dir: Path, cfg: PolicyBenchConfig | None = None) -> int:
     """Steps done by the run in ``run_dir`` (-1: none); with ``cfg``, refuses a run of another configuration."""
     from kdil_studio.errors import InputError
-    from kdil_studio.policy.train import read_checkpoint
+    from kdil_studio.policy.checkpoint import read_checkpoint
 
     cfg_path = run_dir / "config.json"
     if not (run_dir / "checkpoints" / "latest.pt").exists() or not cfg_path.exists():
@@ -168,12 +174,13 @@ def train_or_reuse(session_dir: Path, task: str, obs: str, n_demos: int, cfg: Po
                    echo: Callable[[str], None]) -> Path:
     """Train run ``<task>_<obs>_d<n>_s<seed>`` (or reuse / resume it); returns its folder."""
     from kdil_studio.errors import InputError
-    from kdil_studio.policy.commands import provenance_change, read_run_info, train_session
+    from kdil_studio.policy.run import matching_change, read_run_info
+    from kdil_studio.policy.train_session import train_session
 
     run = f"{task}_{obs}_d{n_demos}_s{cfg.seed}"
     run_dir = session_dir / "runs" / run
     done = _checkpoint_step(run_dir, cfg)
-    change = provenance_change(read_run_info(run_dir)) if done >= 0 and (run_dir / "run.json").exists() else None
+    change = matching_change(read_run_info(run_dir)) if done >= 0 else None
     if change is not None:
         raise InputError(f"{run_dir}: {change}; pass another --session")
     if done >= cfg.steps:
@@ -187,7 +194,7 @@ def train_or_reuse(session_dir: Path, task: str, obs: str, n_demos: int, cfg: Po
             last[0] = time.perf_counter()
             echo(f"  step {k}/{total} loss {info['loss']:.4f}")
 
-    train_session(session_dir.name, task, obs=obs, steps=cfg.steps, seed=cfg.seed, resume=done >= 0,
+    train_session(session_dir.name, obs=obs, steps=cfg.steps, seed=cfg.seed, resume=done >= 0,
                   root=session_dir.parent, run=run, config=cfg.policy, max_demos=n_demos, progress=progress)
     return run_dir
 
@@ -204,7 +211,7 @@ def training_minutes(run_dir: Path) -> float:
 def evaluate(run_dir: Path, split: str, trials: int, cfg: PolicyBenchConfig,
              echo: Callable[[str], None]) -> dict:
     """Rollouts of a run on ``split`` (reads back a complete result of the same checkpoint)."""
-    from kdil_studio.policy.commands import rollout_result_path, rollout_run
+    from kdil_studio.sim.rollouts import rollout_result_path, rollout_run
 
     path = rollout_result_path(run_dir, split, ROLLOUT_SEED)
     step = _checkpoint_step(run_dir)
@@ -256,7 +263,7 @@ def chunk_gflop(policy) -> float:
 
 def inference_ms(run_dir: Path, repeats: int = 20) -> float:
     """Median wall ms of one eager DDIM action chunk of a trained run (:func:`chunk_times_ms`)."""
-    from kdil_studio.policy.diffusion import load_policy
+    from kdil_studio.policy.checkpoint import load_policy
 
     return float(np.median(chunk_times_ms({"torch": load_policy(run_dir)[0]}, repeats)["torch"]))
 
@@ -288,7 +295,7 @@ def latency(run_dir: Path, repeats: int = 60, threads: int | None = 1, runtimes=
 
     from kdil_studio.bench.host import StealMeter, torch_threads
     from kdil_studio.errors import InputError
-    from kdil_studio.policy.diffusion import load_policy
+    from kdil_studio.policy.checkpoint import checkpoint_path, load_policy
     from kdil_studio.policy.onnx_chunk import RUNTIMES, check_runtime, onnx_policy
 
     if repeats < 1:
@@ -300,7 +307,8 @@ def latency(run_dir: Path, repeats: int = 60, threads: int | None = 1, runtimes=
         raise InputError(f"--runtime must name some of {', '.join(RUNTIMES)}, got none")
     policy, _ = load_policy(run_dir)
     gflop = chunk_gflop(policy)
-    policies = {r: policy if r == "torch" else onnx_policy(policy, run_dir, threads, echo) for r in runtimes}
+    onnx_dir = checkpoint_path(run_dir).parent / "onnx"
+    policies = {r: policy if r == "torch" else onnx_policy(policy, onnx_dir, threads, echo) for r in runtimes}
     load = os.getloadavg()[0]
     with torch_threads(threads) as used, StealMeter() as steal:
         ms = chunk_times_ms(policies, repeats)
@@ -346,18 +354,18 @@ def run(cfg: PolicyBenchConfig, root: Path = Path("sessions"), session: str = "b
 
     A row is ``{"task", "obs", "split", "successes", "trials", "demos", "run"}``.
     """
-    session_dir = Path(root) / session
-    session_dir.mkdir(parents=True, exist_ok=True)
+    from kdil_studio.session.task import check_name
+
+    sessions = Path(root) / check_name(session, "bench session")
     start = time.perf_counter()
     need = {t: max([cfg.demos[t]] + ([max(cfg.efficiency_demos)] if t == "mug" and cfg.efficiency_demos else []))
             for t in cfg.tasks}
-    for task in cfg.tasks:
-        ensure_demos(session_dir, task, need[task], echo)
+    folders = {task: ensure_demos(sessions, task, need[task], echo) for task in cfg.tasks}
     rows, efficiency, minutes, latency = [], [], {}, None
 
     def evaluate_run(task: str, obs: str, n: int) -> list[dict]:
         nonlocal latency
-        run_dir = train_or_reuse(session_dir, task, obs, n, cfg, echo)
+        run_dir = train_or_reuse(folders[task], task, obs, n, cfg, echo)
         minutes[run_dir.name] = round(training_minutes(run_dir), 2)
         if latency is None:
             latency = inference_ms(run_dir)

@@ -54,8 +54,9 @@ def run(session: str = "demo", root: Path = Path("sessions"), repeats: int = 10,
         dataset: str | None = None) -> dict[str, Any]:
     """Median latencies (ms) of click, heatmap repaint (100k points) and frame switch."""
     from kdil_studio.studio.app import StudioServer
+    from kdil_studio.session.store import open_or_create
+    from kdil_studio.studio.model import Studio
     from kdil_studio.studio.scene import FrameScene, pick
-    from kdil_studio.studio.state import Studio, open_or_create
 
     source = Path(root) / session
     zarrs = sorted(p for p in source.glob("*.zarr") if p.is_dir())
@@ -104,9 +105,7 @@ def run(session: str = "demo", root: Path = Path("sessions"), repeats: int = 10,
             big = scene.cloud.select(idx)
             jitter = np.random.default_rng(1).normal(0, 0.001, big.points.shape).astype(np.float32)
             big = dataclasses.replace(big, points=big.points + jitter)
-            studio._scene = FrameScene(key=scene.key, cloud=big, labels=scene.labels[idx], roles=scene.roles,
-                                       cameras=scene.cameras, camera_indices=scene.camera_indices,
-                                       from_segmentation=scene.from_segmentation)
+            studio._scene = FrameScene(scene.key, dataclasses.replace(scene.scene, cloud=big, labels=scene.labels[idx]))
             app.draw_cloud()
             app.show_heatmap(0)  # switches the color mode (first paint)
             heat = []

@@ -7,7 +7,9 @@ TARGET is a ``.rrd`` file or a session name:
   ``sessions/<name>/rollouts/<run>/*_ep<NNN>.rrd``; the run is the one recorded last
   unless named, and among its ``<instances>_s<seed>`` groups the newest file wins;
 - with ``demo``, episode N of one of the session's datasets (default its first), recorded
-  on the fly (:func:`kdil_studio.replay.demo.record_demo`).
+  on the fly (:func:`kdil_studio.replay.demo.record_demo`), its first frame matched with the
+  session's templates when it has one for every role of its task, the cloud cropped to the
+  session's workspace.
 
 ``save`` writes the recording to a file instead of opening a viewer.
 """
@@ -65,6 +67,24 @@ def session_dataset(session_dir: Path, dataset: str | None = None) -> EpisodeDat
     return EpisodeDataset.open(paths[0])
 
 
+def demo_matcher(session_dir: Path, device: str = "cpu"):
+    """``(FrameMatcher | None, workspace | None)`` of a session's demonstration recordings: the
+    session's templates and cloud (None, None for a folder without ``session.json``; no matcher
+    when the session declares no task or lacks a template)."""
+    from kdil_studio.policy.observe import Observer, make_extractor
+    from kdil_studio.replay.matches import FrameMatcher
+    from kdil_studio.session.session import Session
+
+    if not (session_dir / "session.json").is_file():
+        return None, None
+    sess = Session(session_dir)
+    if sess.task is None or not all((sess.templates_dir / f"{r}.json").is_file() for r in sess.task.role_names):
+        return None, sess.cloud.workspace
+    extractor = make_extractor(sess.data["backend"], device=device, folder=sess.folder)
+    observer = Observer.create(sess.task.role_names, "fine", sess.templates_dir, sess.cloud, extractor)
+    return FrameMatcher(observer.matcher), sess.cloud.workspace
+
+
 def replay(target: str, episode: int | None = None, demo: bool = False, web: bool = False,
            save: str | Path | None = None, run: str | None = None, dataset: str | None = None,
            image_every: int = 1, port: int = 9090, root: str | Path = Path("sessions"), device: str = "cpu",
@@ -107,8 +127,9 @@ def replay(target: str, episode: int | None = None, demo: bool = False, web: boo
                 from kdil_studio.replay.demo import record_demo
 
                 ds = session_dataset(session_dir, dataset)
+                matcher, workspace = demo_matcher(session_dir, device)
                 out = Path(save) if save is not None else Path(tmp) / f"{ds.path.stem}_ep{episode or 0:03d}.rrd"
-                record_demo(ds, episode or 0, out, image_every=image_every, device=device)
+                record_demo(ds, episode or 0, out, image_every=image_every, matcher=matcher, workspace=workspace)
                 source = out
             else:
                 source = rollout_recording(session_dir, episode or 0, run)

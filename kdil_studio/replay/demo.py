@@ -2,8 +2,8 @@
 
 A dataset holds images on every step, so every step's images and cloud are logged unless
 ``image_every`` decimates them; the state and action are logged every step. The first
-frame is matched with top-1, coarse and fine (the episode's ``objects`` name the
-templates) and its ground-truth keypoints are logged beside them. A dataset recorded
+frame is matched with top-1, coarse and fine (the session's templates, when it has them) and
+its ground-truth keypoints are logged beside them. A dataset recorded
 without cameras (``<cam>/rgb``, ``<cam>/depth``) gives the robot, the actions and the
 ground truth only.
 """
@@ -14,14 +14,14 @@ from pathlib import Path
 
 from kdil_studio.data.dataset import EpisodeDataset
 from kdil_studio.errors import InputError
-from kdil_studio.policy.observe import TEMPLATES_DIR, Observer
+from kdil_studio.geometry.cloud import Box
 from kdil_studio.replay.matches import FrameMatcher
 from kdil_studio.replay.record import (Recording, log_action, log_cameras, log_frame, log_info, log_keypoints,
                                        log_matches, log_outcome, log_robot)
 
 
 def record_demo(dataset: EpisodeDataset, episode: int, path: str | Path, image_every: int = 1,
-                device: str = "cpu", templates_dir: str | Path = TEMPLATES_DIR) -> Path:
+                matcher: FrameMatcher | None = None, workspace: Box | None = None) -> Path:
     """Record episode ``episode`` of ``dataset`` to ``path`` (atomically); returns ``path``.
 
     Args:
@@ -29,11 +29,11 @@ def record_demo(dataset: EpisodeDataset, episode: int, path: str | Path, image_e
         episode: episode index (negative counts from the end).
         path: the ``.rrd`` to write.
         image_every: log images and the cloud on every this-many-th step (0, k, 2k...).
-        device: feature extractor device of the first-frame matching.
-        templates_dir: where the ``<role>.json`` templates of the episode's objects live.
+        matcher: matches the first frame with every method (None: no matches logged).
+        workspace: the box the logged cloud is cropped to, or None.
 
     Raises:
-        NotFoundError: no such episode, or no template for one of its objects.
+        NotFoundError: no such episode.
         InputError: ``image_every`` < 1.
     """
     if image_every < 1:
@@ -42,10 +42,8 @@ def record_demo(dataset: EpisodeDataset, episode: int, path: str | Path, image_e
     meta = ep.meta
     cameras = dataset.cameras
     images = all(f"{c.name}/{k}" in dataset.keys for c in cameras for k in ("rgb", "depth"))
-    matcher = FrameMatcher(Observer(meta["objects"], "fine", templates_dir=templates_dir, device=device)) \
-        if images else None
     states, actions = ep.array("state"), ep.array("action")
-    with Recording(path, cameras) as rec:
+    with Recording(path, cameras, workspace) as rec:
         log_info(rec, f"# demonstration {Path(dataset.path).name}, episode {ep.index}\n\n"
                       f"- task {meta.get('task')}, instance {meta.get('instance')}, seed {meta.get('seed')}\n"
                       f"- {ep.length} steps, expert {'succeeded' if meta.get('success', True) else 'failed'}\n"
@@ -58,7 +56,7 @@ def record_demo(dataset: EpisodeDataset, episode: int, path: str | Path, image_e
             if images and t % image_every == 0:
                 frame = ep.frame(t)
                 log_frame(rec, frame, cameras)
-                if t == 0:
+                if t == 0 and matcher is not None:
                     log_matches(rec, matcher(frame, cameras))
             log_robot(rec, states[t])
             log_action(rec, actions[t])

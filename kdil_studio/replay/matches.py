@@ -1,9 +1,9 @@
 """The first frame's template matches for a recording: top-1, coarse and fine on one cloud.
 
-The cloud is built exactly as :class:`kdil_studio.policy.observe.Observer` builds it
-(the studio's scene build on the frame, table points dropped by the segmentation), once
-per frame; the three methods then match every task template in it with the observer's
-seed, so the recorded keypoints of the policy's own source are the ones it observed.
+The cloud is built by the policy's own :class:`~kdil_studio.matching.dataset.DatasetMatcher`
+(the one scene-cloud builder, the run's cloud config, the object points), once per frame;
+the three methods then match every task template in it with the matcher's seed, so the
+recorded keypoints of the policy's own source are the ones it observed.
 """
 
 from __future__ import annotations
@@ -14,10 +14,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.sparse.csgraph import minimum_spanning_tree
 
-from kdil_studio.errors import InputError
 from kdil_studio.geometry.camera import Camera
-from kdil_studio.matching.pipeline import METHODS, KeypointStatus, MatchResult
-from kdil_studio.policy.observe import Observer
+from kdil_studio.matching.dataset import DatasetMatcher
+from kdil_studio.matching.pipeline import METHODS, KeypointStatus, MatchResult, match
 from kdil_studio.template.model import KnowledgeTemplate
 
 
@@ -66,16 +65,17 @@ class FrameMatcher:
     """Matches the task templates on frames with every method (see module docstring).
 
     Args:
-        observer: an :class:`Observer` of a matching source ("top1", "coarse" or "fine"):
-            its templates, feature extractor, crop box, voxel edge and seed are used.
+        matcher: its templates (roles order), feature cache, cloud config and seed are used.
     """
 
-    def __init__(self, observer: Observer) -> None:
-        if not observer.templates:
-            raise InputError("FrameMatcher needs an Observer of a matching source (top1, coarse, fine), not 'oracle'")
-        self.observer = observer
+    def __init__(self, matcher: DatasetMatcher) -> None:
+        self.matcher = matcher
 
     def __call__(self, frame: dict[str, np.ndarray], cameras: Sequence[Camera]) -> FrameMatches:
-        """Matches of one frame (``<cam>/rgb``, ``<cam>/depth``, ``<cam>/segmentation``)."""
-        cloud = self.observer.cloud(frame, cameras)
-        return FrameMatches(self.observer.templates, {m: self.observer.match(cloud, m) for m in METHODS})
+        """Matches of one frame (``<cam>/rgb``, ``<cam>/depth``, optional ``<cam>/segmentation``
+        indexing the matcher's roles)."""
+        m = self.matcher
+        cloud = m.scene(frame, cameras, m.roles).match_cloud()
+        templates = [m.templates[r] for r in m.roles]
+        return FrameMatches(templates, {method: [match(t, cloud, method=method, seed=m.seed, backend=m.backend)
+                                                 for t in templates] for method in METHODS})

@@ -35,12 +35,11 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from kdil_studio.bench.scenes import WORKSPACE
+from kdil_studio.data.episode import CONTROL_HZ
 from kdil_studio.geometry.camera import Camera
-from kdil_studio.geometry.cloud import View, lift_views
+from kdil_studio.geometry.cloud import Box, View, lift_views
 from kdil_studio.geometry.transforms import rotation_from_6d
 from kdil_studio.io import new_file_mode
-from kdil_studio.sim.world import CONTROL_HZ
 
 if TYPE_CHECKING:
     from kdil_studio.replay.matches import FrameMatches
@@ -74,10 +73,12 @@ class Recording:
     Args:
         path: the ``.rrd`` file to write (parent folders are created).
         cameras: the cameras whose views the blueprint shows.
+        workspace: the box the logged cloud is cropped to (the run's or session's cloud config), or None.
     """
 
-    def __init__(self, path: str | Path, cameras: Sequence[Camera]) -> None:
+    def __init__(self, path: str | Path, cameras: Sequence[Camera], workspace: Box | None = None) -> None:
         self.path = Path(path)
+        self.workspace = workspace
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
         os.fchmod(fd, new_file_mode())  # the mode of a plain new file, not the temp file's 0o600
@@ -171,13 +172,13 @@ def log_images(rec: Recording, frame: dict[str, np.ndarray], cameras: Sequence[C
 def log_cloud(rec: Recording, frame: dict[str, np.ndarray], cameras: Sequence[Camera],
               stride: int = CLOUD_STRIDE, voxel: float = CLOUD_VOXEL_M) -> None:
     """``world/cloud``: every ``stride``-th pixel of the frame's cameras lifted, fused, cropped
-    to the workspace and voxel-downsampled (edge ``voxel`` metres), colored by RGB."""
+    to the recording's workspace and voxel-downsampled (edge ``voxel`` metres), colored by RGB."""
     views = []
     for i, cam in enumerate(cameras):
         mask = np.zeros((cam.height, cam.width), dtype=bool)
         mask[::stride, ::stride] = True
         views.append(View(frame[f"{cam.name}/rgb"], frame[f"{cam.name}/depth"], cam, i, mask=mask))
-    cloud = lift_views(views, WORKSPACE, voxel)
+    cloud = lift_views(views, rec.workspace, voxel)
     rec.stream.log("world/cloud", rr.Points3D(cloud.points, colors=cloud.colors, radii=voxel / 2))
 
 

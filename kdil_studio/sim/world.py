@@ -21,6 +21,7 @@ import numpy as np
 
 import mujoco
 
+from kdil_studio.data.episode import CONTROL_HZ
 from kdil_studio.errors import InputError
 from kdil_studio.geometry.transforms import quat_slerp, rotation_from_6d, rotation_to_6d
 from kdil_studio.sim.cameras import Renderer, camera_mjcf, default_cameras
@@ -28,7 +29,6 @@ from kdil_studio.sim.objects.base import ObjectInstance, fmt, quat_about_z, quat
 from kdil_studio.sim.objects.registry import get_instance, list_instances
 from kdil_studio.sim.tasks import Task, make_task
 
-CONTROL_HZ = 10
 TIMESTEP = 0.002
 N_SUBSTEPS = int(round(1.0 / CONTROL_HZ / TIMESTEP))  # 50
 N_INTERP = 10  # mocap/finger target updates per control step

@@ -1,4 +1,4 @@
-"""The shipped knowledge templates (``templates/<object>.json``), one per task object.
+"""Building the shipped knowledge templates (``kdil_studio/templates/<object>.json``), one per task object.
 
 Each is built on the *seen* instance of its task, in the layout of reset seed
 :data:`TEMPLATE_SEED`, from the fused cloud of both cameras (depth noise on, features of
@@ -117,12 +117,13 @@ def build_template(
 
 
 def build_shipped_templates(
-    out_dir: Path = Path("templates"), backend: str = "kdil-dense", weights: Path | None = None, seed: int = 0,
+    out_dir: Path | None = None, backend: str = "kdil-dense", weights: Path | None = None, seed: int = 0,
 ) -> dict[str, dict]:
     """Build and write ``<out_dir>/<object>.json`` for every object of :data:`OBJECTS`.
 
     Args:
-        out_dir: folder of the template files (created).
+        out_dir: folder of the template files (created); default
+            :data:`kdil_studio.template.packaged.SHIPPED_DIR`.
         backend: feature backend registry name.
         weights: the backend's weights, or None for its shipped ones.
         seed: seed of the FPS first pick and of the depth noise.
@@ -132,8 +133,10 @@ def build_shipped_templates(
     """
     from kdil_studio.features.registry import get_extractor
 
+    from kdil_studio.template.packaged import SHIPPED_DIR
+
     extractor = get_extractor(backend, weights=weights)
-    out_dir = Path(out_dir)
+    out_dir = SHIPPED_DIR if out_dir is None else Path(out_dir)
     report: dict[str, dict] = {}
     scenes: dict[str, tuple] = {}
     for stem, (task, role) in OBJECTS.items():
