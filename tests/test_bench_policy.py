@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 from kdil_studio.bench.policy import (PolicyBenchConfig, chunk_gflop, format_latency, format_tables, latency,
                                       make_config, quick_config, run)
 from kdil_studio.errors import InputError, NotFoundError
-from kdil_studio.policy.diffusion import load_policy
+from kdil_studio.policy.checkpoint import load_policy
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -30,7 +30,7 @@ def test_quick_bench_trains_rolls_out_and_resumes(tmp_path):
         assert sum(r["reasons"].values()) == r["trials"]
     assert [(r["demos"], r["split"]) for r in result["efficiency"]] == [(2, "seen"), (2, "unseen")]
     assert result["train_minutes"] > 0 and result["inference_ms"] > 0
-    session = tmp_path / "b"
+    session = tmp_path / "b" / "mug"  # the mug task's bench session
     assert len(json.loads((session / "runs" / "mug_fine_d2_s0" / "run.json").read_text())["episodes"]) == 2
     for obs in cfg.obs:
         ckpt = session / "runs" / f"mug_{obs}_d3_s0" / "checkpoints" / "latest.pt"

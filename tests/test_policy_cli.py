@@ -1,4 +1,4 @@
-"""train_session / rollout_run on a tiny drawer session, and observe() on a rendered frame."""
+"""train_session / rollout_run on a tiny drawer session (the drawer preset), and an observer on a rendered frame."""
 
 from __future__ import annotations
 
@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from kdil_studio.policy.commands import rollout_run, summary_table, train_session
 from kdil_studio.policy.config import tiny_config
+from kdil_studio.policy.train_session import train_session
+from kdil_studio.sim.rollouts import rollout_run, summary_table
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -20,7 +21,10 @@ def session_root(tmp_path_factory):
     from kdil_studio.data.dataset import EpisodeDataset
     from kdil_studio.sim.experts import run_expert_episode
 
+    from kdil_studio.sim.presets import create_preset_session
+
     root = tmp_path_factory.mktemp("sessions")
+    create_preset_session("tiny", "drawer", root)
     demos = [run_expert_episode("drawer", seed=s, render=False) for s in range(2)]
     ds = EpisodeDataset.create(root / "tiny" / "drawer_seen.zarr", demos[0].cameras)
     for d in demos:
@@ -35,7 +39,7 @@ def _losses(run_dir):
 def test_train_resume_and_rollout(session_root):
     cfg = tiny_config(log_every=1, checkpoint_every=10)
     steps: list[int] = []
-    run = train_session("tiny", "drawer", obs="oracle", steps=20, seed=3, root=session_root, config=cfg,
+    run = train_session("tiny", obs="oracle", steps=20, seed=3, root=session_root, config=cfg,
                         run="full", progress=lambda stage, done, total, info: steps.append(done))
     assert run == session_root / "tiny" / "runs" / "full"
     for name in ("config.json", "run.json", "normalizer.json", "metrics.jsonl", "checkpoints/latest.pt"):
@@ -53,9 +57,9 @@ def test_train_resume_and_rollout(session_root):
             raise Stop
 
     with pytest.raises(Stop):
-        train_session("tiny", "drawer", obs="oracle", steps=20, seed=3, root=session_root, config=cfg,
+        train_session("tiny", obs="oracle", steps=20, seed=3, root=session_root, config=cfg,
                       run="cut", progress=stop_at_10)
-    part = train_session("tiny", "drawer", obs="oracle", steps=20, seed=3, root=session_root, config=cfg,
+    part = train_session("tiny", obs="oracle", steps=20, seed=3, root=session_root, config=cfg,
                          run="cut", resume=True)
     assert _losses(part) == pytest.approx(full, rel=0, abs=0)
     # the checkpoints' first-chunk errors (steps 10 and 20) agree too: measuring them draws
@@ -77,7 +81,7 @@ def test_train_resume_and_rollout(session_root):
 
 def test_rollout_on_the_onnx_runtime(session_root):
     """The same episode executed with ONNX Runtime chunks (a 2-step sampler keeps the export short)."""
-    run = train_session("tiny", "drawer", obs="oracle", steps=5, seed=3, root=session_root,
+    run = train_session("tiny", obs="oracle", steps=5, seed=3, root=session_root,
                         config=tiny_config(num_inference_steps=2, checkpoint_every=10**6), run="onnx")
     said: list[str] = []
     res = rollout_run(run, episodes=1, instances="seen", seed=7, time_limit=16, record=False, write=False,
@@ -92,12 +96,16 @@ def test_rollout_on_the_onnx_runtime(session_root):
 
 
 def test_observe_fine_on_a_rendered_frame():
-    from kdil_studio.policy.observe import Observer, observe_env
+    from kdil_studio.features.registry import get_extractor
+    from kdil_studio.policy.observe import Observer
+    from kdil_studio.sim.presets import CLOUD
+    from kdil_studio.sim.rollouts import observe_env
     from kdil_studio.sim.world import SimEnv
+    from kdil_studio.template.packaged import SHIPPED_DIR
 
     env = SimEnv("drawer", seed=3, render=True)
     try:
-        kp = observe_env(env, Observer(env.roles, "fine"))
+        kp = observe_env(env, Observer.create(env.roles, "fine", SHIPPED_DIR, CLOUD, get_extractor()))
         gt = env.keypoints_gt()[0]
     finally:
         env.close()
@@ -109,18 +117,18 @@ def test_max_demos_and_device_are_checked(session_root):
     from kdil_studio.errors import InputError, NotFoundError
 
     cfg = tiny_config(checkpoint_every=10)
-    run = train_session("tiny", "drawer", obs="oracle", steps=2, seed=0, root=session_root, config=cfg,
+    run = train_session("tiny", obs="oracle", steps=2, seed=0, root=session_root, config=cfg,
                         run="one", max_demos=1)
     assert json.loads((run / "run.json").read_text())["episodes"] == [{"dataset": "drawer_seen.zarr", "episode": 0}]
     with pytest.raises(NotFoundError, match="fewer than the 5"):
-        train_session("tiny", "drawer", obs="oracle", steps=2, root=session_root, config=cfg, run="five", max_demos=5)
+        train_session("tiny", obs="oracle", steps=2, root=session_root, config=cfg, run="five", max_demos=5)
     with pytest.raises(InputError, match="--demos"):
-        train_session("tiny", "drawer", obs="oracle", steps=2, root=session_root, config=cfg, run="zero", max_demos=0)
+        train_session("tiny", obs="oracle", steps=2, root=session_root, config=cfg, run="zero", max_demos=0)
     with pytest.raises(InputError, match="--device"):
-        train_session("tiny", "drawer", obs="oracle", steps=2, root=session_root, config=cfg, run="tpu", device="tpu")
+        train_session("tiny", obs="oracle", steps=2, root=session_root, config=cfg, run="tpu", device="tpu")
     if not torch.cuda.is_available():
         with pytest.raises(InputError, match="no CUDA device"):
-            train_session("tiny", "drawer", obs="oracle", steps=2, root=session_root, config=cfg, run="gpu",
+            train_session("tiny", obs="oracle", steps=2, root=session_root, config=cfg, run="gpu",
                           device="cuda")
     assert not (session_root / "tiny" / "runs" / "tpu").exists()  # refused before anything is written
     # rollout counts are checked before any episode runs
@@ -139,11 +147,13 @@ def test_a_damaged_run_is_refused_in_one_line(session_root, tmp_path):
 
     from kdil_studio.errors import FormatError
 
-    good = train_session("tiny", "drawer", obs="oracle", steps=2, seed=0, root=session_root,
+    good = train_session("tiny", obs="oracle", steps=2, seed=0, root=session_root,
                          config=tiny_config(checkpoint_every=10), run="damaged-src")
+    info = json.loads((good / "run.json").read_text())
     cases = {"not-json": ("run.json", "{task", "not valid JSON"),
-             "no-task": ("run.json", json.dumps({"obs": "oracle", "roles": []}), "missing task"),
-             "bad-obs": ("run.json", json.dumps({"task": "drawer", "obs": "nope", "roles": []}), "obs 'nope'"),
+             "v1": ("run.json", json.dumps({"task": "drawer", "obs": "oracle", "roles": ["drawer"]}), "version 1"),
+             "no-task": ("run.json", json.dumps({k: v for k, v in info.items() if k != "task"}), "missing task"),
+             "bad-obs": ("run.json", json.dumps({**info, "obs": "nope"}), "obs 'nope'"),
              "truncated": ("checkpoints/latest.pt", None, "not a readable policy checkpoint")}
     for name, (file, text, needle) in cases.items():
         run = tmp_path / name

@@ -15,8 +15,9 @@ import torch
 from rerun.chunk import RrdReader
 
 from kdil_studio.errors import FormatError, InputError, KdilError, NotFoundError
-from kdil_studio.policy.commands import rollout_run, train_session
 from kdil_studio.policy.config import tiny_config
+from kdil_studio.policy.train_session import train_session
+from kdil_studio.sim.rollouts import rollout_run
 
 CAMERAS = ("front", "side")
 METHODS = ("top1", "coarse", "fine")
@@ -47,11 +48,11 @@ def _steps(path, entity: str) -> list[int]:
     return sorted(steps)
 
 
-def _demo_dataset(path, length: int):
+def _demo_dataset(path, length: int, success: bool = False):
     """A rendered drawer demonstration of ``length`` steps (the gripper creeping in x)."""
     from kdil_studio.data.dataset import EpisodeDataset
     from kdil_studio.data.episode import Episode
-    from kdil_studio.policy.observe import env_frame
+    from kdil_studio.sim.rollouts import env_frame
     from kdil_studio.sim.world import SimEnv
 
     env = SimEnv("drawer", seed=1, render=True)
@@ -67,7 +68,7 @@ def _demo_dataset(path, length: int):
             env.step(action)
         ep = Episode(task="drawer", instance=env.instance.name, seed=1, cameras=env.cameras, objects=env.roles,
                      keypoint_names=env.keypoint_names, frames={k: np.stack(v) for k, v in frames.items()},
-                     success=False)
+                     success=success)
     finally:
         env.close()
     ds = EpisodeDataset.create(path, ep.cameras)
@@ -81,14 +82,17 @@ def session(tmp_path_factory):
     from kdil_studio.data.dataset import EpisodeDataset
     from kdil_studio.sim.experts import run_expert_episode
 
+    from kdil_studio.sim.presets import create_preset_session, seed_templates
+
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("sessions")
+    seed_templates(create_preset_session("tiny", "drawer", root))
     demos = [run_expert_episode("drawer", seed=s, render=False) for s in range(2)]
     ds = EpisodeDataset.create(root / "tiny" / "drawer_seen.zarr", demos[0].cameras)
     for d in demos:
         ds.append(d)
-    run = train_session("tiny", "drawer", obs="oracle", steps=20, seed=3, root=root, config=tiny_config(), run="r")
+    run = train_session("tiny", obs="oracle", steps=20, seed=3, root=root, config=tiny_config(), run="r")
     partial = []
 
     def on_progress(stage, done, total, row):
@@ -182,17 +186,21 @@ def test_rollout_without_recording_and_with_record_every(session):
 
 def test_frame_matcher_fine_equals_the_observer():
     """The recorded matches of a source are the keypoints that source's Observer gives the policy."""
-    from kdil_studio.policy.observe import Observer, env_frame
+    from kdil_studio.features.registry import get_extractor
+    from kdil_studio.policy.observe import Observer
     from kdil_studio.replay.matches import FrameMatcher
+    from kdil_studio.sim.presets import CLOUD
+    from kdil_studio.sim.rollouts import env_frame
     from kdil_studio.sim.world import SimEnv
+    from kdil_studio.template.packaged import SHIPPED_DIR
 
     env = SimEnv("drawer", seed=3, render=True)
     try:
         frame = env_frame(env)
     finally:
         env.close()
-    observer = Observer(env.roles, "fine")
-    matches = FrameMatcher(observer)(frame, env.cameras)
+    observer = Observer.create(env.roles, "fine", SHIPPED_DIR, CLOUD, get_extractor())
+    matches = FrameMatcher(observer.matcher)(frame, env.cameras)
     np.testing.assert_array_equal(matches.positions("fine"), observer(frame, env.cameras))
     assert set(matches.results) == set(METHODS)
     (links,) = matches.links()
@@ -214,8 +222,14 @@ def test_demo_recording_logs_every_step_or_decimated(tmp_path):
     from kdil_studio.io import new_file_mode
     from kdil_studio.replay.demo import record_demo
 
+    from kdil_studio.replay.commands import demo_matcher
+    from kdil_studio.sim.presets import create_preset_session, seed_templates
+
+    seed_templates(create_preset_session("tiny", "drawer", tmp_path))
     ds = _demo_dataset(tmp_path / "tiny" / "demo.zarr", length=5)
-    path = record_demo(ds, 0, tmp_path / "demo.rrd")
+    matcher, workspace = demo_matcher(tmp_path / "tiny")
+    assert matcher is not None and workspace is not None
+    path = record_demo(ds, 0, tmp_path / "demo.rrd", matcher=matcher, workspace=workspace)
     assert path.stat().st_mode & 0o777 == new_file_mode()  # a plain file's mode, not the temp file's
     ents = _chunks(path)
     assert ents["plots/state/position"]["rows"] == 5 and ents["plots/action/gripper"]["rows"] == 5
@@ -224,7 +238,8 @@ def test_demo_recording_logs_every_step_or_decimated(tmp_path):
     for m in (*METHODS, "gt"):
         assert _steps(path, f"world/keypoints/{m}") == [0]
     assert _steps(path, "episode/outcome") == [5]
-    sparse = record_demo(ds, 0, tmp_path / "sparse.rrd", image_every=4)
+    sparse = record_demo(ds, 0, tmp_path / "sparse.rrd", image_every=4)  # no matcher: no matches logged
+    assert "world/keypoints/fine" not in _chunks(sparse)
     assert _steps(sparse, "world/camera/front/rgb") == [0, 4]
     assert _chunks(sparse)["plots/state/rotation"]["rows"] == 5
     with pytest.raises(NotFoundError):
@@ -300,49 +315,48 @@ def test_web_viewer_answers_on_its_port_then_stops(session):
     open_viewer(path, web=True, port=port, browser=False).close()  # and the port can be served again
 
 
-def test_rollout_refuses_a_run_trained_on_other_keypoints(tmp_path, monkeypatch):
-    """run.json records the templates hash and matching version of the run's keypoints;
-    rollout (and resume) refuse a run when either changed, unless told to go on."""
-    import shutil
+def test_a_run_observes_with_its_own_templates_and_refuses_another_matching_version(tmp_path, monkeypatch):
+    """A run copies its templates (run.json: their sha256): editing the session's templates later
+    changes nothing for it; a tampered copy, or a run of another matching version, is refused."""
+    from kdil_studio.matching import pipeline
+    from kdil_studio.policy import run as runmod
+    from kdil_studio.session.templates import file_hash
+    from kdil_studio.sim.presets import create_preset_session, seed_templates
 
-    from kdil_studio.policy import commands
-    from kdil_studio.policy.observe import TEMPLATES_DIR
-
-    _demo_dataset(tmp_path / "tiny" / "drawer_seen.zarr", length=6)
-    templates = tmp_path / "templates"
-    shutil.copytree(TEMPLATES_DIR, templates)
-    run = train_session("tiny", "drawer", obs="top1", steps=2, root=tmp_path, config=tiny_config(), run="t",
-                        templates_dir=templates, only_successful=False)
+    sess = create_preset_session("tiny", "drawer", tmp_path)
+    seed_templates(sess)
+    _demo_dataset(tmp_path / "tiny" / "drawer_seen.zarr", length=6, success=True)
+    run = train_session("tiny", obs="top1", steps=2, root=tmp_path, config=tiny_config(), run="t")
     info = json.loads((run / "run.json").read_text())
-    assert info["matching_version"] == commands.MATCHING_VERSION and info["templates_hash"].startswith("sha256:")
+    session_file = sess.templates_dir / "drawer.json"
+    assert info["templates"] == {"drawer": file_hash(session_file)} == {"drawer": file_hash(run / "templates" /
+                                                                                            "drawer.json")}
+    assert info["matching_version"] == pipeline.VERSION
 
     def go(**kw):
         return rollout_run(run, episodes=1, seed=5, time_limit=2, record=False, write=False, **kw)
 
-    assert go(templates_dir=templates)["summary"]["episodes"] == 1
-    edited = json.loads((templates / "drawer.json").read_text())
+    assert go()["summary"]["episodes"] == 1
+    edited = json.loads(session_file.read_text())
     edited["name"] += "-edited"
-    (templates / "drawer.json").write_text(json.dumps(edited))
-    with pytest.raises(InputError, match="trained on keypoints of templates sha256:.*, matching v.* now they come "
-                                         "from templates sha256:.*--allow-changed-matching"):
-        go(templates_dir=templates)
-    assert go()["summary"]["episodes"] == 1  # the shipped templates are the bytes it was trained on
+    session_file.write_text(json.dumps(edited))
+    assert go()["summary"]["episodes"] == 1  # the run's own copy is what it observes with
+    with pytest.raises(InputError, match="cannot resume .*templates"):
+        train_session("tiny", obs="top1", steps=4, root=tmp_path, config=tiny_config(), run="t", resume=True)
 
-    monkeypatch.setattr(commands, "MATCHING_VERSION", commands.MATCHING_VERSION + 1)
-    with pytest.raises(InputError, match=f"now they come from templates .*matching v{commands.MATCHING_VERSION};"):
+    monkeypatch.setattr(runmod, "MATCHING_VERSION", pipeline.VERSION + 1)
+    with pytest.raises(InputError, match=f"matching v{pipeline.VERSION}, this code matches with "
+                                         f"v{pipeline.VERSION + 1}.*--allow-changed-matching"):
         go()
     assert go(allow_changed_matching=True)["summary"]["episodes"] == 1
-    with pytest.raises(InputError, match="cannot resume .*matching version changed"):
-        train_session("tiny", "drawer", obs="top1", steps=4, root=tmp_path, config=tiny_config(), run="t",
-                      resume=True, only_successful=False)
     monkeypatch.undo()
 
-    del info["matching_version"]  # a run.json written before the version was recorded
-    (run / "run.json").write_text(json.dumps(info))
-    with pytest.raises(InputError, match="matching unrecorded"):
+    copy = run / "templates" / "drawer.json"
+    copy.write_text(copy.read_text().replace('"drawer"', '"drawer2"', 1))
+    with pytest.raises(FormatError, match="template is missing or changed"):
         go()
     cli = subprocess.run([sys.executable, "-m", "kdil_studio.cli", "rollout", str(run), "--episodes", "1"],
                          capture_output=True, text=True, timeout=300)
     assert cli.returncode == 2 and "Traceback" not in cli.stderr
     (line,) = cli.stderr.strip().splitlines()
-    assert line.startswith("error: ") and "matching unrecorded" in line and "--allow-changed-matching" in line
+    assert line.startswith("error: ") and "template is missing or changed" in line

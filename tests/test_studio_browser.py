@@ -11,6 +11,7 @@ Screenshots go to test-artifacts/.
 
 from __future__ import annotations
 
+import json
 import socket
 import time
 import urllib.parse
@@ -134,9 +135,11 @@ def test_studio_in_a_real_browser(tmp_path, studio_data, extractor):  # noqa: F8
 
             # --- export from the Annotate tab; the file validates and matches back.
             page.get_by_role("tab", name="Annotate").click()
-            page.get_by_role("button", name="Export template").click()
-            out = st.folder / "templates" / "mug.json"
+            assert (st.folder / "templates" / "mug.json").is_file()  # written from the draft by every edit
+            page.get_by_role("button", name="Export a copy").click()
+            out = st.folder / "templates" / "exports" / "mug.json"
             wait_for(out.exists, what="the exported template")
+            assert out.read_bytes() == (st.folder / "templates" / "mug.json").read_bytes()
             template = KnowledgeTemplate.load(out)
             assert len(template.keypoints) == 7 and template.category == "mug"
             from kdil_studio.matching.pipeline import match
@@ -148,31 +151,56 @@ def test_studio_in_a_real_browser(tmp_path, studio_data, extractor):  # noqa: F8
     finally:
         app.stop()
     # Everything was autosaved: the session file holds the 7 keypoints and the heatmap view.
-    from kdil_studio.studio.session import load_session
+    from kdil_studio.session.format import load_session
 
     saved = load_session(tmp_path / "demo" / "session.json")
     assert len(saved["templates"]["mug"]["keypoints"]) == 7 and saved["view"]["color_mode"] == "similarity"
 
 
 
+def _chart_points(page) -> list[int]:
+    """Points of every uPlot chart the page draws (viser's E2E testpoint), x range finite."""
+    return page.evaluate("""() => Object.values(window.__viserTestpoints?.uplots ?? {}).map(u =>
+        Number.isFinite(u.chart.scales.x.min) && Number.isFinite(u.chart.scales.x.max) ? u.chart.data[0].length : -1)""")
+
+
 def test_training_from_the_train_tab(tmp_path, studio_data, extractor, monkeypatch):  # noqa: F811
-    """Start training in the Train tab; after a browser reload and a server restart the tab shows
-    the same job, its progress bar advances in the browser and the loss plot fills."""
+    """Annotate the templates, start training in the Train tab: the run names the session
+    templates' hashes, the loss plot draws while it trains (before any reload); after a browser
+    reload and a server restart the tab shows the same job and its progress bar advances."""
     from playwright.sync_api import sync_playwright
+
+    from kdil_studio.session.templates import file_hash
 
     monkeypatch.setenv("OMP_NUM_THREADS", "1")  # the job's torch: one thread on the shared machine
     ARTIFACTS.mkdir(exist_ok=True)
-    make_session(tmp_path, "demo", studio_data)
+    make_session(tmp_path, "demo", studio_data, preset="mug")
     app = serve("demo", port=free_port(), root=tmp_path, block=False, extractor=extractor)
+    st = app.studio
     try:
         with sync_playwright() as p:
             browser, page = open_studio(p, app.url, 900)
             page.get_by_role("tab", name="Train").click()
-            app.jobs.train.obs.value, app.jobs.train.steps.value = "oracle", 600
+            page.get_by_text("Cannot train yet").first.wait_for(timeout=30_000)  # no templates yet: it says so
+            page.get_by_role("tab", name="Annotate").click()
+            app._handles["fps_k"].value = 6
+            page.get_by_role("button", name="Sample").click()  # the mug's template, in the browser
+            wait_for(lambda: len(st.draft("mug")["keypoints"]) == 6, what="FPS keypoints")
+            st.set_object("coaster")
+            st.sample(k=4)
+            hashes = {r: file_hash(st.folder / "templates" / f"{r}.json") for r in ("coaster", "mug")}
+            page.get_by_role("tab", name="Train").click()
+            page.get_by_text(hashes["mug"][7:19]).first.wait_for(timeout=30_000)  # the tab names what trains
+            app.jobs.train.obs.value, app.jobs.train.steps.value = "fine", 600
             app.jobs.train.tiny.value = True  # `kdil-studio train --tiny`: seconds, not minutes
             page.get_by_role("button", name="Start training").click()
             job = wait_for(app.jobs.train.shown, what="the job the click started")
-            assert (job.run, job.params["steps"], job.params["obs"]) == ("mug_oracle_s0", 600, "oracle")
+            assert (job.run, job.params["steps"], job.params["obs"]) == ("mug_fine_s0", 600, "fine")
+            run_json = st.folder / "runs" / "mug_fine_s0" / "run.json"
+            wait_for(run_json.exists, timeout=120, what="the run's run.json")
+            assert json.loads(run_json.read_text())["templates"] == hashes  # what was annotated is what trains
+            wait_for(lambda: max(_chart_points(page), default=0) > 1, timeout=150,
+                     what="loss points in the browser's plot before any reload")
             label = f"{job.id} ({job.run})"
             page.reload()  # the GUI is the server's: a reloaded page shows the same job
             page.get_by_role("tab", name="Train").click()
@@ -210,7 +238,7 @@ def test_training_from_the_train_tab(tmp_path, studio_data, extractor, monkeypat
             # restarted server runs the unmodified `kdil-studio rollout` (the run's network is small).
             page.get_by_role("tab", name="Rollout").click()
             panel = app.jobs.rollout
-            wait_for(lambda: panel.run.value == "mug_oracle_s0", what="the trained run in the Run dropdown")
+            wait_for(lambda: panel.run.value == "mug_fine_s0", what="the trained run in the Run dropdown")
             panel.episodes.value = 1
             page.get_by_role("button", name="Start rollouts").click()
             roll = wait_for(panel.shown, what="the rollout job")

@@ -40,20 +40,20 @@ def wait_job(jobs: JobManager, job_id: str, timeout: float = 150.0) -> Job:
 
 
 def test_train_job_finishes_then_rollouts_record_every_episode(tmp_path, studio_data):  # noqa: F811
-    folder = make_session(tmp_path, "s", studio_data)
+    folder = make_session(tmp_path, "s", studio_data, preset="mug")
     jobs = JobManager(folder)
     with pytest.raises(NotFoundError, match="has no checkpoint"):
         jobs.start_rollout("mug_oracle_s0", episodes=1)
 
-    job = jobs.start_train("mug", "oracle", steps=30, seed=0, tiny=True)
+    job = jobs.start_train("oracle", steps=30, seed=0, tiny=True)
     assert job.run == "mug_oracle_s0" and job.status == "running" and job.pid > 0
     assert job.argv[:3] == (sys.executable, "-m", "kdil_studio.cli")
-    assert job.argv[3:] == ("train", "s", "--task", "mug", "--obs", "oracle", "--steps", "30", "--seed", "0",
+    assert job.argv[3:] == ("train", "s", "--obs", "oracle", "--steps", "30", "--seed", "0",
                             "--device", "cpu", "--root", str(tmp_path.resolve()), "--tiny")
     record = json.loads((folder / "jobs" / f"{job.id}.json").read_text())
     assert record["kind"] == "train" and record["pid"] == job.pid and record["status"] == "running"
     with pytest.raises(InputError, match="already training"):
-        jobs.start_train("mug", "oracle", steps=30, seed=0)
+        jobs.start_train("oracle", steps=30, seed=0)
 
     done = wait_job(jobs, job.id)
     assert (done.status, done.returncode) == ("finished", 0), jobs.log_tail(done)
@@ -66,9 +66,9 @@ def test_train_job_finishes_then_rollouts_record_every_episode(tmp_path, studio_
     assert "first chunk on the demos:" in jobs.log_tail(done)  # the train command's last line
     assert json.loads((folder / "jobs" / f"{job.id}.json").read_text())["status"] == "finished"
     with pytest.raises(InputError, match="already holds a checkpoint"):
-        jobs.start_train("mug", "oracle", steps=30, seed=0)
+        jobs.start_train("oracle", steps=30, seed=0)
     with pytest.raises(InputError, match="no checkpoint to resume"):
-        jobs.start_train("mug", "oracle", steps=30, seed=1, resume=True)
+        jobs.start_train("oracle", steps=30, seed=1, resume=True)
     assert jobs.runs() == ["mug_oracle_s0"]
 
     with pytest.raises(InputError, match="runtime must be one of torch, onnx"):
@@ -89,9 +89,9 @@ def test_train_job_finishes_then_rollouts_record_every_episode(tmp_path, studio_
 
 
 def test_a_restarted_manager_finds_a_running_job_and_stops_it(tmp_path, studio_data):  # noqa: F811
-    folder = make_session(tmp_path, "s", studio_data)
+    folder = make_session(tmp_path, "s", studio_data, preset="mug")
     first = JobManager(folder)
-    job = first.start_train("mug", "oracle", steps=100_000, seed=1, tiny=True)
+    job = first.start_train("oracle", steps=100_000, seed=1, tiny=True)
     metrics = folder / "runs" / "mug_oracle_s1" / "metrics.jsonl"
     checkpoint = folder / "runs" / "mug_oracle_s1" / "checkpoints" / "latest.pt"
     end = time.time() + 120
@@ -116,19 +116,20 @@ def test_a_restarted_manager_finds_a_running_job_and_stops_it(tmp_path, studio_d
     with pytest.raises(InputError, match="not running"):
         again.stop(job.id)
     with pytest.raises(InputError, match="already holds a checkpoint"):
-        again.start_train("mug", "oracle", steps=100_000, seed=1)
+        again.start_train("oracle", steps=100_000, seed=1)
 
 
 def test_a_failing_command_is_failed_with_its_error_line(tmp_path):
-    (tmp_path / "s" / "runs" / "r" / "checkpoints").mkdir(parents=True)
-    (tmp_path / "s" / "runs" / "r" / "checkpoints" / "latest.pt").write_bytes(b"")
+    from kdil_studio.sim.presets import create_preset_session
+
+    create_preset_session("s", "mug", tmp_path)
     fail = (sys.executable, "-c", "import sys; print('working'); print('error: no such thing', file=sys.stderr); "
                                   "print('bye'); sys.exit(2)")
     jobs = JobManager(tmp_path / "s", cli=fail)
-    job = wait_job(jobs, jobs.start_rollout("r", episodes=3).id, timeout=30)
+    job = wait_job(jobs, jobs.start_train("oracle", steps=3).id, timeout=30)
     assert (job.status, job.returncode) == ("failed", 2)
     assert jobs.log_tail(job) == "error: no such thing"
-    assert jobs.rollout_progress(job).done == 0  # no result file yet
+    assert jobs.train_progress(job).done == 0  # nothing logged
 
 
 def _record(folder, **changes) -> Job:

@@ -21,9 +21,12 @@ import torch
 
 from kdil_studio.errors import FormatError, InputError, NotFoundError
 from kdil_studio.geometry.cloud import SemanticCloud
-from kdil_studio.studio import session as fmt
-from kdil_studio.studio.scene import FrameKey, cluster_labels, nearest_point, pick
-from kdil_studio.studio.state import SessionStore, Studio, confine, open_or_create
+import kdil_studio.session.format as fmt
+from kdil_studio.geometry.scene import cluster_labels
+from kdil_studio.session.store import SessionStore, open_or_create
+from kdil_studio.session.templates import file_hash
+from kdil_studio.studio.model import Studio, confine
+from kdil_studio.studio.scene import FrameKey, nearest_point, pick
 from kdil_studio.template.model import KnowledgeTemplate
 
 
@@ -55,12 +58,19 @@ def extractor(studio_data):
     return get_extractor("kdil-dense", weights=studio_data["weights"])
 
 
-def make_session(root: Path, name: str, studio_data: dict[str, Path]) -> Path:
-    """``root/name/`` with the shared dataset linked in (a listed dataset may be a link)."""
+def make_session(root: Path, name: str, studio_data: dict[str, Path], preset: str | None = None) -> Path:
+    """``root/name/`` with the shared dataset linked in (a listed dataset may be a link); with
+    ``preset``, the session declares that simulated task (else none)."""
     folder = root / name
     folder.mkdir(parents=True)
     (folder / "mug_seen.zarr").symlink_to(studio_data["dataset"], target_is_directory=True)
-    open_or_create(name, root, backend={"name": "kdil-dense", "weights": str(studio_data["weights"]), "device": "cpu"})
+    backend = {"name": "kdil-dense", "weights": str(studio_data["weights"]), "device": "cpu"}
+    if preset is None:
+        open_or_create(name, root, backend=backend)
+    else:
+        from kdil_studio.sim.presets import create_preset_session
+
+        create_preset_session(name, preset, root, backend=backend)
     return folder
 
 
@@ -118,15 +128,20 @@ def test_confine_refuses_paths_out_of_the_session(tmp_path):
 def test_session_file_validation_names_the_field(tmp_path):
     good = fmt.new_session("s", ["a.zarr"])
     assert fmt.validate(good)["view"]["color_mode"] == "rgb"
+    cloud = good["cloud"]
     cases = [
         ({"schema_version": 9}, "schema_version"),
-        ({"workspace": {"lower": [0, 0], "upper": [1, 1, 1]}}, "workspace.lower"),
-        ({"workspace": {"lower": [1, 0, 0], "upper": [0, 1, 1]}}, "workspace"),
+        ({"cloud": {**cloud, "workspace": {"lower": [0, 0], "upper": [1, 1, 1]}}}, "cloud.workspace.lower"),
+        ({"cloud": {**cloud, "workspace": {"lower": [1, 0, 0], "upper": [0, 1, 1]}}}, "cloud: cloud workspace"),
         ({"view": {**good["view"], "color_mode": "rainbow"}}, "view.color_mode"),
         ({"templates": {"mug": {"name": "m", "keypoints": [{"name": "a", "position": [0, 0], "feature": [1.0]}]}}},
          r"templates.mug.keypoints\[0\].position"),
         ({"typo": 1}, "typo: unknown field"),
-        ({"voxel_size": 0}, "voxel_size"),
+        ({"cloud": {**cloud, "voxel": 0}}, "cloud voxel"),
+        ({"task": {"name": "t", "roles": [{"name": "../x"}]}}, "role '../x'"),
+        ({"templates": {"a/b": fmt.empty_template("x")}}, "role 'a/b'"),
+        ({"view": {**good["view"], "fps_k": 10**400}}, "view.fps_k"),
+        ({"datasets": ["../../etc.zarr"]}, "datasets"),
     ]
     for patch, field in cases:
         with pytest.raises(FormatError, match=field):
@@ -256,7 +271,7 @@ def test_autosave_restart_resumes_exactly(tmp_path, studio_data, extractor):
 def _hammer(folder: str, tag: str, n: int) -> None:
     store = SessionStore(Path(folder))
     for i in range(n):
-        store.update(lambda d: d["matches"].__setitem__(f"{tag}{i}", "x"))
+        store.update(lambda d: d["datasets"].append(f"{tag}{i}.zarr"))
 
 
 def test_concurrent_writers_never_corrupt_or_lose_edits(tmp_path):
@@ -271,10 +286,10 @@ def test_concurrent_writers_never_corrupt_or_lose_edits(tmp_path):
         w.join(60)
     assert all(p.exitcode == 0 for p in procs)
     final = fmt.load_session(tmp_path / "s" / "session.json")
-    assert len(final["matches"]) == 100  # every edit of every writer is there
+    assert len(final["datasets"]) == 100  # every edit of every writer is there
     assert final["revision"] == start_rev + 100
     # Two clients of one server share one Studio; a second Studio (another server) sees the edits.
-    assert store.refresh() and len(store.data["matches"]) == 100
+    assert store.refresh() and len(store.data["datasets"]) == 100
 
 
 def test_heatmap_match_and_export_matches_back_onto_its_frame(studio, tmp_path):
@@ -289,9 +304,10 @@ def test_heatmap_match_and_export_matches_back_onto_its_frame(studio, tmp_path):
     result = studio.run_match()
     assert result.ok and result.inliers.all()
     assert np.abs(result.positions - studio.template().positions).max() < 1e-6
-    # Export (UI: confined to the session) and read back.
-    path = studio.export(out="templates")
-    assert path == studio.folder / "templates" / "mug.json"
+    # Export (UI: a copy in the session's templates/exports/) and read back.
+    path = studio.export()
+    assert path == studio.folder / "templates" / "exports" / "mug.json"
+    assert path.read_bytes() == (studio.folder / "templates" / "mug.json").read_bytes()  # the file training reads
     template = KnowledgeTemplate.load(path)
     assert template.category == "mug" and len(template.keypoints) == 8
     assert template.backend == studio.extractor.backend()
@@ -321,20 +337,27 @@ def test_export_template_function_for_the_cli(studio, tmp_path):
         export_template("s", "coaster", tmp_path, root=studio.folder.parent)
     with pytest.raises(NotFoundError, match="no template"):
         export_template("s", "teapot", tmp_path, root=studio.folder.parent)
-    with pytest.raises(NotFoundError, match="does not exist"):
+    with pytest.raises(NotFoundError, match="no session"):
         export_template("nope", "mug", tmp_path, root=studio.folder.parent)
 
 
-def test_match_all_stores_results_and_flags_failures(studio):
+def test_match_all_caches_results_that_survive_a_restart_and_follow_the_template(studio, extractor):
     studio.sample(k=6)
     seen = []
     out = studio.match_all(progress=lambda i, n: seen.append((i, n)))
     assert seen == [(1, 1)] and out["count"] == 1
     row = out["rows"][0]
     assert row["ok"] and row["failure"] is None and row["inliers"] == 6
-    stored = studio.load_matches()
-    assert stored["rows"][0]["result"]["status"] == ["matched"] * 6
-    assert studio.data["matches"]["mug"] == "matches/mug.json"
+    assert out["sha256"] == file_hash(studio.folder / "templates" / "mug.json")
+    # A restarted server finds the same results in the matches cache, without matching again.
+    again = Studio(SessionStore(studio.folder), extractor=extractor).match_all(cached_only=True)
+    assert again["count"] == 1
+    np.testing.assert_array_equal(again["rows"][0]["result"].positions, row["result"].positions)
+    assert len(list((studio.folder / "matches" / "mug").rglob("*.json"))) == 1
+    # An edited template is another cache key: the cache holds nothing for it yet.
+    studio.delete_keypoint(5)
+    assert studio.match_all(cached_only=True)["count"] == 0
+    assert studio.match_all()["rows"][0]["keypoints"] == 5
 
 
 def test_bad_input_is_an_error_not_a_crash(studio):

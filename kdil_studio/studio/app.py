@@ -23,7 +23,9 @@ import numpy as np
 from kdil_studio.errors import KdilError
 from kdil_studio.studio.jobs import JobManager
 from kdil_studio.studio.panels.jobs import JobPanels
-from kdil_studio.studio.state import Studio, open_or_create
+from kdil_studio.session.store import open_or_create
+from kdil_studio.studio.model import Studio
+from kdil_studio.studio.scene import FrameKey
 
 KEYPOINT_COLOR = (255, 215, 0)
 """Gold: template keypoints (on their own frame; grey on other frames)."""
@@ -69,6 +71,7 @@ class StudioServer:
         studio.on_change(self._on_state_change)
         try:
             self.redraw_all()
+            self._restore_matches()
         except KdilError as exc:
             self.notify("could not show the session", str(exc))
         self._poll = threading.Thread(target=self._poll_file, daemon=True, name="kdil-session-poll")
@@ -123,10 +126,11 @@ class StudioServer:
     def _build_gui(self) -> None:
         gui, st, h = self.server.gui, self.studio, self._handles
         gui.configure_theme(control_width="large")
-        datasets = st.data["datasets"] or ["(none)"]
+        datasets = st.datasets() or ["(none)"]
+        key = st.key
         tabs = gui.add_tab_group()
         with tabs.add_tab("Scene"):
-            h["dataset"] = gui.add_dropdown("Dataset", datasets, initial_value=st.data["current"]["dataset"] or datasets[0])
+            h["dataset"] = gui.add_dropdown("Dataset", datasets, initial_value=key.dataset if key else datasets[0])
             h["episode"] = gui.add_slider("Episode", min=0, max=1, step=1, initial_value=0)
             h["frame"] = gui.add_slider("Frame", min=0, max=1, step=1, initial_value=0)
             h["object"] = gui.add_dropdown("Object", ["-"], initial_value="-")
@@ -139,7 +143,8 @@ class StudioServer:
                 self._camera_boxes: dict[str, Any] = {}
                 names = [c.name for c in self._dataset_cameras()]
                 for name in names:
-                    box = gui.add_checkbox(name, initial_value=not st.data["cameras"] or name in st.data["cameras"])
+                    chosen = st.data["cloud"]["cameras"]
+                    box = gui.add_checkbox(name, initial_value=not chosen or name in chosen)
                     box.on_update(self._guard(self._on_cameras))
                     self._camera_boxes[name] = box
                 h["show_frustums"] = gui.add_checkbox("Show frustums", initial_value=True)
@@ -153,6 +158,8 @@ class StudioServer:
             h["kp_buttons"] = gui.add_button_group("Edit", ("Up", "Down", "Delete", "Clear"))
             h["undo_redo"] = gui.add_button_group("History", ("Undo", "Redo"))
             h["gizmo"] = gui.add_checkbox("Move with gizmo (snaps to cloud)", initial_value=False)
+            h["shipped"] = gui.add_button("Start from shipped template",
+                                          hint="Replace this object's draft by the shipped template of its name")
             h["keypoints_table"] = gui.add_markdown("")
             with gui.add_folder("Sample (FPS in the object mask)"):
                 v = st.data["view"]
@@ -163,8 +170,7 @@ class StudioServer:
                 h["fps_seed"] = gui.add_number("Seed", initial_value=int(v["fps_seed"]), step=1)
                 h["sample"] = gui.add_button("Sample")
             with gui.add_folder("Export"):
-                h["export_path"] = gui.add_text("Folder (in session)", initial_value="templates")
-                h["export"] = gui.add_button("Export template")
+                h["export"] = gui.add_button("Export a copy", hint="templates/exports/<template name>.json in the session")
                 h["export_info"] = gui.add_markdown("")
         with tabs.add_tab("Inspect"):
             h["heatmap"] = gui.add_button("Heatmap of selected keypoint")
@@ -174,7 +180,9 @@ class StudioServer:
             h["progress"] = gui.add_progress_bar(0.0, visible=False)
             h["match_all_info"] = gui.add_markdown("")
             h["jump"] = gui.add_dropdown("Jump to result", ["-"], initial_value="-")
-        self.jobs = JobPanels(gui, tabs, JobManager(st.folder), self._guard)
+            h["run_matches"] = gui.add_dropdown("Matches a run trained on", ["-"], initial_value="-")
+        self._jumps: dict[str, tuple[dict, Any]] = {}  # jump label -> (stored row, its template)
+        self.jobs = JobPanels(gui, tabs, JobManager(st.folder), self._guard, st)
         """The Train and Rollout tabs (background ``kdil-studio train`` / ``rollout`` jobs)."""
         g = self._guard
         h["dataset"].on_update(g(lambda e: self.set_frame(dataset=h["dataset"].value)))
@@ -191,12 +199,14 @@ class StudioServer:
         h["kp_buttons"].on_click(g(self._on_kp_button))
         h["undo_redo"].on_click(g(lambda e: st.undo() if h["undo_redo"].value == "Undo" else st.redo()))
         h["gizmo"].on_update(g(lambda e: self.draw_keypoints()))
+        h["shipped"].on_click(g(lambda e: st.start_from_template()))
         h["sample"].on_click(g(self._on_sample))
         h["export"].on_click(g(self._on_export))
         h["heatmap"].on_click(g(lambda e: self.show_heatmap()))
         h["match"].on_click(g(lambda e: self.studio.run_match()))
         h["match_all"].on_click(g(self._on_match_all))
         h["jump"].on_update(g(self._on_jump))
+        h["run_matches"].on_update(g(self._on_run_matches))
 
     def _dataset_cameras(self) -> list[Any]:
         key = self.studio.key
@@ -221,7 +231,7 @@ class StudioServer:
 
     def _on_connect(self, client: Any) -> None:
         """Point a new browser's camera at the workspace from the front-right, above the table."""
-        ws = self.studio.data["workspace"]
+        ws = self.studio.data["cloud"]["workspace"]
         centre = (np.asarray(ws["lower"]) + np.asarray(ws["upper"])) / 2
         centre[2] = 0.05
         saved = self.studio.data["view"].get("camera")
@@ -276,7 +286,7 @@ class StudioServer:
         self.studio.set_view(selected_keypoint=0)
 
     def _on_export(self, event: Any) -> None:
-        path = self.studio.export(out=self._handles["export_path"].value)
+        path = self.studio.export()
         rel = path.relative_to(self.studio.folder) if path.is_relative_to(self.studio.folder) else path
         self._handles["export_info"].content = f"wrote `{rel}` (validated)"
         self.notify("exported", f"wrote {rel}", getattr(event, "client", None), color="green")
@@ -294,13 +304,20 @@ class StudioServer:
         self.draw_match_all(out)
 
     def _on_jump(self, event: Any) -> None:
-        value = self._handles["jump"].value
-        if value == "-":
+        chosen = self._jumps.get(self._handles["jump"].value)
+        if chosen is not None:
+            row, template = chosen
+            self.studio.show_stored(row, template)
+
+    def _on_run_matches(self, event: Any) -> None:
+        run = self._handles["run_matches"].value
+        if run == "-":
             return
-        parts = value.split(" | ")[0].split()
-        ds, ep, fr = parts[0], int(parts[1][1:]), int(parts[2][1:])
-        self.set_frame(dataset=ds, episode=ep, frame=fr)
-        self.studio.run_match()
+        data = self.studio.run_matches(run)
+        role = self.studio.role if self.studio.role in data["roles"] else data["roles"][-1]
+        rows = [{"dataset": r["dataset"], "episode": r["episode"], "frame": r["frame"], "result": r["results"][role],
+                 "failure": None} for r in data["rows"]]
+        self._set_jumps(rows, data["templates"][role], f"run {run} ({data['source']}, {role})")
 
     def _on_gizmo_drag_end(self, handle: Any, index: int) -> None:
         self.studio.move_keypoint(index, np.asarray(handle.position, dtype=np.float32))
@@ -343,6 +360,7 @@ class StudioServer:
                 self.sync_gui()
                 self.draw_cloud()
                 self.draw_keypoints()
+                self.jobs.train.describe_plan()
             elif what == "match":
                 self.draw_match()
 
@@ -393,14 +411,18 @@ class StudioServer:
         rows += [f"| {i} | {kp['name']} | " + " | ".join(f"{1000 * c:.1f}" for c in kp["position"]) + " |"
                  for i, kp in enumerate(kps)]
         src = draft.get("source")
-        where = "" if not src else f" from `{src['dataset']}` episode {src['episode']} frame {src['frame']}"
-        h["keypoints_table"].content = (f"**{draft['name']}** ({st.role}): {len(kps)} keypoints{where}\n\n"
+        where = "" if not src else f" from {src['template']}" if "template" in src else \
+            f" from `{src['dataset']}` episode {src['episode']} frame {src['frame']}"
+        status = next(t for t in st.templates_status() if t["role"] == st.role)
+        file = f"`templates/{st.role}.json` `{status['sha256'][:19]}…` (what training uses)" if status["sha256"] else \
+            f"no `templates/{st.role}.json` yet: training needs at least 3 keypoints"
+        h["keypoints_table"].content = (f"**{draft['name']}** ({st.role}): {len(kps)} keypoints{where}; {file}\n\n"
                                         + "\n".join(rows))
-        mask = scene.object_mask(st.role) if st.role in scene.roles else np.zeros(0, bool)
+        mask = st.object_mask()
         t = scene.timings_ms
         h["scene_info"].content = (
             f"`{key.dataset}` episode {key.episode} frame {key.frame}: **{len(scene.cloud):,} points** "
-            f"(voxel {1000 * st.data['voxel_size']:.0f} mm), object `{st.role}` {int(mask.sum()):,} points "
+            f"(voxel {1000 * st.data['cloud']['voxel']:.0f} mm), object `{st.role}` {int(mask.sum()):,} points "
             f"({'segmentation' if scene.from_segmentation else 'plane removal + clustering'}); "
             f"built in {sum(t.values()):.0f} ms; backend `{st.data['backend']['name']}`"
         )
@@ -409,13 +431,13 @@ class StudioServer:
         """Base frame, workspace box, camera frustums."""
         scene_api, st = self.server.scene, self.studio
         scene_api.add_frame("/base", axes_length=0.1, axes_radius=0.003)
-        ws = st.data["workspace"]
+        ws = st.data["cloud"]["workspace"]
         lo, hi = np.asarray(ws["lower"], np.float32), np.asarray(ws["upper"], np.float32)
         corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
         edges = [(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1]
         scene_api.add_line_segments("/workspace", corners[np.array(edges)], (120, 120, 120), thickness=0.002,
                                     visible=bool(self._handles["show_workspace"].value))
-        enabled = set(st.data["cameras"]) or {c.name for c in self._dataset_cameras()}
+        enabled = set(st.data["cloud"]["cameras"]) or {c.name for c in self._dataset_cameras()}
         for cam in self._dataset_cameras():
             fov = 2 * np.arctan(cam.height / (2 * cam.fy))
             scene_api.add_camera_frustum(
@@ -500,7 +522,7 @@ class StudioServer:
         if result is None or st.last_match_key != st.key:
             h["match_info"].content = "Press **Match this frame**: top-1 orange, coarse blue, fine green."
             return
-        template = st.template()
+        template = st.last_match_template
         for name, pts, color in (("top1", result.top1_positions, TOP1_COLOR),
                                  ("coarse", result.coarse_positions, COARSE_COLOR),
                                  ("fine", result.positions, FINE_COLOR)):
@@ -532,19 +554,27 @@ class StudioServer:
     def draw_match_all(self, out: dict[str, Any]) -> None:
         h = self._handles
         fails = [r for r in out["rows"] if r["failure"] is not None]
-        lines = [f"**{out['count']} episodes** matched, **{len(fails)} failures** "
-                 f"(stored in `matches/{out['role']}.json`)", "",
+        lines = [f"**{out['count']} episodes** matched with `{out['role']}` template **{out['template'].name}** "
+                 f"(`{out['sha256'][:19]}…`), **{len(fails)} failures**; cached in `matches/`, "
+                 "the matches `kdil-studio train --obs fine` uses", "",
                  "| dataset | ep | frame | inliers | inferred | failure |", "|---|---|---|---|---|---|"]
-        lines += [f"| {r['dataset']} | {r['episode']} | {r['frame']} | {r['inliers']} | {r['inferred']} | "
-                  f"{r['failure'] or 'ok'} |" for r in out["rows"]]
+        lines += [f"| {r['dataset']} | {r['episode']} | {r['frame']} | {r['inliers']}/{r['keypoints']} | "
+                  f"{r['inferred']} | {r['failure'] or 'ok'} |" for r in out["rows"]]
         h["match_all_info"].content = "\n".join(lines)
-        options = [f"{r['dataset']} e{r['episode']} f{r['frame']} | {r['failure'] or 'ok'}" for r in out["rows"]]
+        self._set_jumps(out["rows"], out["template"], "Match all")
+
+    def _set_jumps(self, rows: list[dict[str, Any]], template: Any, what: str) -> None:
+        """List stored matches in the Jump dropdown (label -> row and the template it matched)."""
+        jumps = {f"{FrameKey(r['dataset'], r['episode'], r['frame']).label()} | {r['failure'] or 'ok'}": (r, template)
+                 for r in rows}
+        self._jumps = jumps
         self._local.syncing = True
         try:
-            h["jump"].options = ["-", *options]
-            h["jump"].value = "-"
+            self._handles["jump"].options = ["-", *jumps]
+            self._handles["jump"].value = "-"
         finally:
             self._local.syncing = False
+        self._handles["match_info"].content = f"{len(rows)} stored matches of {what}: choose one in *Jump to result*."
 
     # ---- lifetime
 
@@ -561,6 +591,28 @@ class StudioServer:
     def _refresh_session(self) -> None:
         if self.studio.store.refresh():
             self.redraw_all()
+        self._list_runs()
+
+    def _list_runs(self) -> None:
+        """The runs whose matches the Inspect tab can show (those with a ``matches.json``)."""
+        runs = ["-", *sorted(p.parent.name for p in (self.studio.folder / "runs").glob("*/matches.json"))]
+        handle = self._handles["run_matches"]
+        if list(handle.options) != runs:
+            self._local.syncing = True
+            try:
+                handle.options = runs
+            finally:
+                self._local.syncing = False
+
+    def _restore_matches(self) -> None:
+        """What a restarted server shows again: the cached "Match all" results of the current object."""
+        self._list_runs()
+        try:
+            out = self.studio.match_all(cached_only=True)
+        except KdilError:
+            return  # no template yet
+        if out["rows"]:
+            self.draw_match_all(out)
 
     def stop(self) -> None:
         """Stop serving (background jobs keep running; a new server finds them again)."""
@@ -599,16 +651,12 @@ def serve(session: str, host: str = "127.0.0.1", port: int = 8080, root: Path = 
 
 def export_template(session: str, name: str, out: Path | None = None, root: Path = Path("sessions"),
                     extractor: Any = None) -> Path:
-    """Write the session's template ``name`` (a draft name or object role) as a validated file.
+    """Write a copy of the session's template ``name`` (a draft name or object role) as a validated file.
 
-    ``out``: a folder (``<name>.json`` inside) or a ``.json`` path; default ``<session>/templates/``.
+    ``out``: a folder (``<template name>.json`` inside) or a ``.json`` path; default the
+    session's ``templates/exports/``.
     """
-    from kdil_studio.studio.state import SessionStore, session_folder
-    from kdil_studio.errors import NotFoundError
-    from kdil_studio.studio.session import FILE_NAME
+    from kdil_studio.session.session import Session
 
-    folder = session_folder(session, Path(root))
-    if not (folder / FILE_NAME).exists():
-        raise NotFoundError(f"session {folder} does not exist; start it with `kdil-studio serve {session}`")
-    studio = Studio(SessionStore(folder), extractor=extractor)
-    return studio.export(name=name, out=out, confined=False)
+    store = Session.open(session, Path(root)).store
+    return Studio(store, extractor=extractor).export(name=name, out=out, confined=False)

@@ -99,6 +99,10 @@ class TrainProgress:
     first_chunk: dict[str, float] | None = None
     """The last checkpoint's first-chunk error on the demonstrations (``t0_pos_mm``,
     ``t0_rot_deg``, ``t0_rot_deg_max``; :mod:`kdil_studio.policy.fitcheck`); None before one."""
+    heldout: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    """The offline evaluation at the checkpoints so far (:mod:`kdil_studio.policy.evaluate`):
+    (M,) steps, held-out action position error (mm) and held-out first-chunk position error
+    (mm), float64; None for a run without held-out demonstrations."""
 
     @property
     def done(self) -> int:
@@ -209,8 +213,11 @@ class JobManager:
         if len(rows) >= 2 and "elapsed_s" in rows[-1] and "elapsed_s" in rows[-2]:
             dt, ds = rows[-1]["elapsed_s"] - rows[-2]["elapsed_s"], rows[-1]["step"] - rows[-2]["step"]
             rate = dt / ds if dt > 0 and ds > 0 else None  # not across a resume, where elapsed restarts
+        evals = [r for r in rows if "heldout_pos_mm" in r]
+        heldout = None if not evals else tuple(np.array([r[k] for r in evals], np.float64)
+                                              for k in ("step", "heldout_pos_mm", "heldout_t0_pos_mm"))
         return TrainProgress(steps=int(job.params["steps"]), step=step, loss=loss, seconds_per_step=rate,
-                             first_chunk=latest_fit(rows))
+                             first_chunk=latest_fit(rows), heldout=heldout)
 
     def rollout_progress(self, job: Job) -> RolloutProgress:
         """The episodes the rollout ``job`` has written (none while its result file is missing or older)."""
@@ -237,20 +244,23 @@ class JobManager:
 
     # ---- starting and stopping
 
-    def start_train(self, task: str, obs: str, steps: int, seed: int = 0, device: str = "cpu",
+    def start_train(self, obs: str, steps: int, seed: int = 0, device: str = "cpu",
                     resume: bool = False, tiny: bool = False) -> Job:
-        """Start ``kdil-studio train <session> --task --obs --steps --seed --device [--resume] [--tiny]``.
+        """Start ``kdil-studio train <session> --obs --steps --seed --device [--resume] [--tiny]``
+        on the session's task.
 
         The run is the command's default, ``runs/<task>_<obs>_s<seed>/``.
 
         Raises:
-            InputError: ``steps`` < 1; the run is being trained by another job; the run
-                already holds a checkpoint (without ``resume``) or none (with it).
+            InputError: ``steps`` < 1; the session declares no task; the run is being trained by
+                another job; the run already holds a checkpoint (without ``resume``) or none (with it).
         """
-        from kdil_studio.policy.commands import default_run_name
+        from kdil_studio.policy.run import default_run_name
+        from kdil_studio.session.session import Session
 
-        if steps < 1:
-            raise InputError(f"steps must be >= 1, got {steps}")
+        if isinstance(steps, bool) or not isinstance(steps, int) or not 1 <= steps <= 10**7:
+            raise InputError(f"steps must be an integer in [1, 10000000], got {steps!r}")
+        task = Session(self.session_dir).require_task().name
         run = default_run_name(task, obs, seed)
         busy = [j for j in self.jobs("train") if j.run == run and j.status == "running"]
         if busy:
@@ -261,7 +271,7 @@ class JobManager:
             raise InputError(f"run {run} already holds a checkpoint; tick Resume to continue it or pick another seed")
         if resume and not has_checkpoint:
             raise InputError(f"run {run} has no checkpoint to resume; start it without Resume")
-        argv = [*self.cli, "train", self.session_dir.name, "--task", task, "--obs", obs, "--steps", str(int(steps)),
+        argv = [*self.cli, "train", self.session_dir.name, "--obs", obs, "--steps", str(int(steps)),
                 "--seed", str(int(seed)), "--device", device, "--root", str(self.session_dir.parent)]
         if resume:
             argv.append("--resume")
@@ -288,7 +298,11 @@ class JobManager:
         check_runtime(runtime)
         if run not in self.runs():
             raise NotFoundError(f"run {run!r} has no checkpoint in {self.session_dir / RUNS_DIR}; train it first")
-        from kdil_studio.policy.commands import rollout_result_path
+        from kdil_studio.policy.run import read_run_info
+        from kdil_studio.sim.rollouts import simulator_of
+
+        simulator_of(read_run_info(self.session_dir / RUNS_DIR / run), self.session_dir / RUNS_DIR / run)
+        from kdil_studio.sim.rollouts import rollout_result_path
 
         output = rollout_result_path(Path(RUNS_DIR) / run, instances, seed).as_posix()
         busy = [j for j in self.jobs("rollout") if j.output == output and j.status == "running"]
@@ -385,7 +399,7 @@ class JobManager:
         if not _written_since(path, job.started):
             return False
         if job.kind == "train":
-            from kdil_studio.policy.train import read_checkpoint
+            from kdil_studio.policy.checkpoint import read_checkpoint
 
             try:
                 return int(read_checkpoint(path)["step"]) == int(job.params["steps"])

@@ -1,45 +1,47 @@
-"""The studio's state, without a browser: the session file (atomic, locked autosave),
-undo/redo, path confinement and every action the UI offers, each a call into the library.
+"""The studio's model, without a browser: the current frame's scene, the template drafts and
+their files, undo/redo, path confinement, and every action the UI offers, each a call into
+the library.
 
 :class:`Studio` is what :mod:`kdil_studio.studio.app` wires to viser and what the tests
 drive directly. All of its public methods are thread-safe (viser runs callbacks in a
-thread pool) and every change is saved before the method returns, so killing the server
-at any moment loses nothing that was acknowledged.
+thread pool) and every change is saved (``session.json`` through a
+:class:`~kdil_studio.session.store.SessionStore`) before the method returns, so killing the
+server at any moment loses nothing that was acknowledged.
 
-Multi-process safety: :class:`SessionStore` takes an exclusive ``fcntl`` lock on
-``.session.lock`` around each read-modify-write, re-reads the file when another process
-bumped its ``revision`` and applies the change on top, then writes atomically (temp file
-+ rename). Two servers (or a server and the CLI) on one session never corrupt it; the
-later edit wins field by field.
+What you annotate is what trains: every edit of a role's draft rewrites
+``templates/<role>.json`` from it (:func:`~kdil_studio.session.templates.write_draft`), the
+file ``kdil-studio train``, "Match all" and the Train tab read. The roles are the session
+task's (:class:`~kdil_studio.session.task.TaskSpec`), or, in a session that declares none,
+the objects of the frame.
 """
 
 from __future__ import annotations
 
 import copy
-import fcntl
 import json
-import math
-import os
 import threading
-import time
 from collections import OrderedDict
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from kdil_studio.errors import FormatError, InputError, NotFoundError
-from kdil_studio.geometry.cloud import Box
-from kdil_studio.io import atomic_write_json
-from kdil_studio.studio import session as fmt
-from kdil_studio.studio.scene import FeatureCache, FrameKey, FrameScene, build_scene, nearest_point, pick
+from kdil_studio.errors import InputError, KdilError, NotFoundError
+from kdil_studio.geometry.scene import CloudConfig, FeatureCache, frame_cloud
+from kdil_studio.matching.dataset import DatasetMatcher, FrameMatch, failure
+import kdil_studio.session.format as fmt
+from kdil_studio.session.store import SessionStore
+from kdil_studio.session.task import TaskSpec, check_name
+from kdil_studio.session.templates import (DIR_NAME, draft_from_template, draft_template, file_hash,
+                                           same_template, template_path, write_draft)
+from kdil_studio.studio.scene import FrameKey, FrameScene, nearest_point, pick
 
 HISTORY_LIMIT = 200
 """Undo steps kept per server."""
-MANY_INFERRED = 1.0 / 3.0
-"""A match counts as a failure when more than this fraction of its keypoints are inferred."""
+EXPORTS = "exports"
+"""Folder of exported copies inside the session's templates folder."""
 
 
 # --------------------------------------------------------------------------- paths
@@ -63,71 +65,6 @@ def confine(base: Path, user_path: str, roots: Sequence[Path] = ()) -> Path:
         if resolved.is_relative_to(Path(root).resolve()):
             return base / p
     raise InputError(f"{user_path!r} resolves outside the session and its datasets (a link out?); refused")
-
-
-# --------------------------------------------------------------------------- storage
-
-
-class SessionStore:
-    """``<folder>/session.json`` with locked read-modify-write and atomic saves."""
-
-    def __init__(self, folder: Path) -> None:
-        self.folder = Path(folder)
-        self.path = self.folder / fmt.FILE_NAME
-        self.lock_path = self.folder / ".session.lock"
-        self._thread_lock = threading.RLock()
-        self.data: dict[str, Any] = fmt.load_session(self.path)
-
-    @staticmethod
-    def create(folder: Path, data: dict[str, Any]) -> SessionStore:
-        """Write a new session (refuses to overwrite one) and open it."""
-        folder = Path(folder)
-        try:
-            folder.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:  # e.g. --root names a file
-            raise InputError(f"cannot create the session folder {folder}: {exc.strerror or exc}") from None
-        with _file_lock(folder / ".session.lock"):
-            if not (folder / fmt.FILE_NAME).exists():
-                atomic_write_json(folder / fmt.FILE_NAME, fmt.validate(data))
-        return SessionStore(folder)
-
-    def update(self, change: Callable[[dict[str, Any]], Any]) -> Any:
-        """Apply ``change(data)`` (mutating it) under the lock, bump ``revision``, save; returns its result."""
-        with self._thread_lock, _file_lock(self.lock_path):
-            disk = fmt.load_session(self.path)
-            if disk["revision"] != self.data["revision"]:
-                self.data = disk  # another process wrote: apply our change on top of theirs
-            work = copy.deepcopy(self.data)
-            result = change(work)
-            work["revision"] = max(disk["revision"], self.data["revision"]) + 1
-            fmt.validate(work)
-            atomic_write_json(self.path, work)
-            self.data = work
-            return result
-
-    def refresh(self) -> bool:
-        """Re-read the file if another process changed it; True when it did."""
-        with self._thread_lock:
-            try:
-                disk = fmt.load_session(self.path)
-            except (FormatError, NotFoundError):
-                return False
-            if disk["revision"] != self.data["revision"]:
-                self.data = disk
-                return True
-            return False
-
-
-@contextmanager
-def _file_lock(path: Path) -> Iterator[None]:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
-        yield
-    finally:
-        fcntl.flock(fd, fcntl.LOCK_UN)
-        os.close(fd)
 
 
 class History:
@@ -169,25 +106,6 @@ class History:
         return bool(self._redo)
 
 
-# --------------------------------------------------------------------------- sessions on disk
-
-
-def session_folder(name: str, root: Path) -> Path:
-    """``root/<name>``; refuses names that are not a single plain folder name."""
-    if not name or "/" in name or "\\" in name or name in (".", "..") or name.startswith("."):
-        raise InputError(f"session name {name!r} must be a plain folder name (no '/', not '..')")
-    return Path(root) / name
-
-
-def open_or_create(name: str, root: Path, backend: dict[str, Any] | None = None) -> SessionStore:
-    """Open ``root/<name>/session.json``, or create it listing every ``*.zarr`` in the folder."""
-    folder = session_folder(name, root)
-    if (folder / fmt.FILE_NAME).exists():
-        return SessionStore(folder)
-    datasets = sorted(p.name for p in folder.glob("*.zarr") if p.is_dir()) if folder.is_dir() else []
-    return SessionStore.create(folder, fmt.new_session(name, datasets, backend=backend))
-
-
 # --------------------------------------------------------------------------- the studio
 
 
@@ -211,12 +129,15 @@ class Studio:
         self._scene: FrameScene | None = None
         self._scenes: OrderedDict[tuple, FrameScene] = OrderedDict()
         self._scenes_lock = threading.Lock()
+        self._clusters: dict[tuple[FrameKey, str], int] = {}
         self.scene_cache_size = 12
         """Built scenes kept in memory (a 40k-point scene with D = 32 features is ~6 MB)."""
         self._listeners: list[Callable[[str], None]] = []
         self.last_match: Any = None
-        """The :class:`~kdil_studio.matching.pipeline.MatchResult` of the last :meth:`run_match`."""
+        """The :class:`~kdil_studio.matching.pipeline.MatchResult` shown (the last :meth:`run_match` or a stored one)."""
         self.last_match_key: FrameKey | None = None
+        self.last_match_template: Any = None
+        """The :class:`~kdil_studio.template.model.KnowledgeTemplate` :attr:`last_match` matched."""
 
     # ---- plumbing
 
@@ -224,6 +145,23 @@ class Studio:
     def data(self) -> dict[str, Any]:
         """The session dict (read it; change it only through the methods)."""
         return self.store.data
+
+    @property
+    def name(self) -> str:
+        return self.data["name"]
+
+    @property
+    def task(self) -> TaskSpec | None:
+        """The session's task, or None when it declares none."""
+        return None if self.data["task"] is None else TaskSpec.from_dict(self.data["task"])
+
+    @property
+    def cloud(self) -> CloudConfig:
+        return CloudConfig.from_dict(self.data["cloud"])
+
+    @property
+    def templates_dir(self) -> Path:
+        return self.folder / DIR_NAME
 
     def on_change(self, listener: Callable[[str], None]) -> None:
         """Call ``listener(what)`` after every change; ``what`` is "scene", "template", "view" or "match"."""
@@ -236,11 +174,10 @@ class Studio:
     @property
     def extractor(self) -> Any:
         if self._extractor is None:
-            from kdil_studio.features.registry import get_extractor
+            from kdil_studio.policy.observe import make_extractor
 
-            b = self.data["backend"]
-            weights = None if b.get("weights") is None else (self.folder / b["weights"])
-            self._extractor = get_extractor(b["name"], device=b.get("device", "cpu"), weights=weights)
+            self._extractor = make_extractor(self.data["backend"], device=self.data["backend"].get("device", "cpu"),
+                                             folder=self.folder)
         return self._extractor
 
     @property
@@ -253,70 +190,91 @@ class Studio:
         b = self.extractor.backend()
         return {"name": b.name, "dim": b.dim, "weights_hash": b.weights_hash}
 
+    def datasets(self) -> list[str]:
+        """The session's datasets, relative to its folder: those listed in ``session.json`` and
+        every ``*.zarr`` folder inside it, sorted."""
+        found = {p.name for p in self.folder.glob("*.zarr") if p.is_dir()}
+        return sorted(found | set(self.data["datasets"]))
+
     def dataset(self, rel: str) -> Any:
         """The open dataset ``rel`` (a path inside the session folder)."""
         from kdil_studio.data.dataset import EpisodeDataset
 
         with self._lock:
             if rel not in self._datasets:
-                if rel not in self.data["datasets"]:
-                    raise InputError(f"dataset {rel!r} is not in session {self.data['name']}; "
-                                     f"datasets: {', '.join(self.data['datasets'])}")
+                if rel not in self.datasets():
+                    raise InputError(f"dataset {rel!r} is not in session {self.name}; "
+                                     f"datasets: {', '.join(self.datasets()) or 'none'}")
                 # Listed datasets may be links to a dataset elsewhere (the session owner put them
                 # there); they must still be plain relative names.
-                path = self.folder / rel
                 if Path(rel).is_absolute() or ".." in Path(rel).parts:
                     raise InputError(f"dataset path {rel!r} must be relative to the session folder, without '..'")
+                path = self.folder / rel
                 if not path.exists():
-                    raise NotFoundError(f"dataset {rel} does not exist in session {self.data['name']}")
+                    raise NotFoundError(f"dataset {rel} does not exist in session {self.name}")
                 self._datasets[rel] = EpisodeDataset.open(path)
             return self._datasets[rel]
 
     def dataset_roots(self) -> list[Path]:
-        return [(self.folder / d).resolve() for d in self.data["datasets"]]
+        return [(self.folder / d).resolve() for d in self.datasets()]
 
     # ---- frame and view
 
     @property
     def key(self) -> FrameKey | None:
         cur = self.data["current"]
-        if cur.get("dataset") is None:
-            return None
-        return FrameKey(cur["dataset"], int(cur["episode"]), int(cur["frame"]))
+        ds = cur.get("dataset")
+        names = self.datasets()
+        if ds not in names:
+            ds = names[0] if names else None  # the file names no dataset of the session: show its first
+            if ds is None:
+                return None
+            return FrameKey(ds, 0, 0)
+        return FrameKey(ds, int(cur["episode"]), int(cur["frame"]))
 
     def scene(self) -> FrameScene:
         """The current frame's scene (built on first use)."""
         with self._lock:
             key = self.key
             if key is None:
-                raise NotFoundError(f"session {self.data['name']} has no dataset; add a .zarr to {self.folder}")
+                raise NotFoundError(f"session {self.name} has no dataset; import recordings with `kdil-studio "
+                                    f"import ... --session {self.name}` or generate some with `kdil-studio sim "
+                                    f"generate --session {self.name}`")
             if self._scene is None or self._scene.key != key:
                 self._scene = self._build(key)
             return self._scene
 
-    def _cache_key(self, key: FrameKey) -> tuple:
-        d = self.data
-        return (key, tuple(d["cameras"]), tuple(d["workspace"]["lower"]), tuple(d["workspace"]["upper"]),
-                float(d["voxel_size"]))
-
     def _build(self, key: FrameKey, ensure: bool = True) -> FrameScene:
-        ck = self._cache_key(key)
+        cloud = self.cloud
+        ck = (key, cloud.key())
         with self._scenes_lock:
             scene = self._scenes.get(ck)
             if scene is not None:
                 self._scenes.move_to_end(ck)
         if scene is None:
-            ws = self.data["workspace"]
-            box = Box(np.asarray(ws["lower"], np.float32), np.asarray(ws["upper"], np.float32))
-            scene = build_scene(self.dataset(key.dataset), key, self.data["cameras"], box,
-                                float(self.data["voxel_size"]), self.features)
+            ds = self.dataset(key.dataset)
+            if not 0 <= key.episode < len(ds):
+                raise InputError(f"episode {key.episode} does not exist ({key.dataset} has {len(ds)} episodes)")
+            ep = ds.episode(key.episode)
+            if not 0 <= key.frame < ep.length:
+                raise InputError(f"frame {key.frame} does not exist (episode {key.episode} has {ep.length} frames)")
+            built = frame_cloud(ep.frame(key.frame), ds.cameras, cloud, roles=ep.meta.get("objects", ()),
+                                features=self.features, key=(key.dataset, key.episode, key.frame))
+            scene = FrameScene(key, built)
             with self._scenes_lock:
                 self._scenes[ck] = scene
                 while len(self._scenes) > self.scene_cache_size:
                     self._scenes.popitem(last=False)
         if ensure:
-            self._ensure_templates(scene.roles)
+            self._ensure_templates(self.roles(scene))
         return scene
+
+    def roles(self, scene: FrameScene | None = None) -> list[str]:
+        """The roles templates are made for: the task's, or the frame's objects when the session declares no task."""
+        task = self.task
+        if task is not None:
+            return task.role_names
+        return (scene or self.scene()).roles
 
     def prefetch(self, keys: Sequence[FrameKey]) -> threading.Thread:
         """Build the scenes of ``keys`` in a background thread (e.g. the neighbouring frames)."""
@@ -339,7 +297,7 @@ class Studio:
         return [FrameKey(key.dataset, key.episode, f) for f in (key.frame + 1, key.frame - 1) if 0 <= f < length]
 
     def build_scene_for(self, key: FrameKey) -> FrameScene:
-        """The scene of any frame, without making it current (matching over a dataset)."""
+        """The scene of any frame, without making it current."""
         with self._lock:
             if self._scene is not None and self._scene.key == key:
                 return self._scene
@@ -359,81 +317,100 @@ class Studio:
     def set_frame(self, dataset: str | None = None, episode: int | None = None, frame: int | None = None) -> FrameScene:
         """Switch the current frame (any argument left None stays); returns its scene."""
         with self._lock:
-            cur = self.data["current"]
-            ds_name = cur["dataset"] if dataset is None else dataset
-            if ds_name not in self.data["datasets"]:
-                raise InputError(f"dataset {ds_name!r} is not in this session; known: {', '.join(self.data['datasets'])}")
+            cur = self.key
+            ds_name = (cur.dataset if cur is not None else None) if dataset is None else dataset
+            if ds_name not in self.datasets():
+                raise InputError(f"dataset {ds_name!r} is not in this session; known: {', '.join(self.datasets())}")
             ds = self.dataset(ds_name)
-            ep = (cur["episode"] if dataset is None else 0) if episode is None else int(episode)
+            ep = (cur.episode if dataset is None else 0) if episode is None else int(episode)
             if not 0 <= ep < len(ds):
                 raise InputError(f"episode {ep} does not exist ({ds_name} has {len(ds)} episodes)")
             length = ds.episode(ep).length
-            fr = (cur["frame"] if episode is None and dataset is None else 0) if frame is None else int(frame)
+            fr = (cur.frame if episode is None and dataset is None else 0) if frame is None else int(frame)
             if not 0 <= fr < length:
                 raise InputError(f"frame {fr} does not exist (episode {ep} has {length} frames)")
             key = FrameKey(ds_name, ep, fr)
             scene = self._build(key) if self._scene is None or self._scene.key != key else self._scene
             self._scene = scene
+            roles = self.roles(scene)
 
             def change(d: dict) -> None:
                 d["current"].update(dataset=ds_name, episode=ep, frame=fr)
-                if d["current"].get("object") not in scene.roles and scene.roles:
-                    d["current"]["object"] = scene.roles[-1]
+                if d["current"].get("object") not in roles and roles:
+                    d["current"]["object"] = roles[-1]
             self.store.update(change)
         self._emit("scene")
         return scene
 
     def set_cameras(self, names: Sequence[str]) -> None:
-        """Fuse only these cameras (names of the dataset's cameras)."""
+        """Fuse only these cameras (names of the dataset's cameras) into the session's cloud."""
         with self._lock:
             if not names:
                 raise InputError("select at least one camera")
-            self.store.update(lambda d: d.__setitem__("cameras", list(names)))
+            self.store.update(lambda d: d["cloud"].__setitem__("cameras", list(names)))
             self._scene = None
             self.scene()
         self._emit("scene")
 
     def set_view(self, **values: Any) -> None:
         """Change view settings: color_mode, point_size, selected_keypoint, fps_k, fps_weights, fps_seed, camera."""
-        unknown = set(values) - set(fmt.DEFAULT_VIEW) - {"camera"}
+        unknown = set(values) - set(fmt.DEFAULT_VIEW)
         if unknown:
             raise InputError(f"unknown view setting {sorted(unknown)[0]!r}")
         if "color_mode" in values and values["color_mode"] not in fmt.COLOR_MODES:
             raise InputError(f"color mode must be one of {', '.join(fmt.COLOR_MODES)}")
-        self.store.update(lambda d: d["view"].update(values))
+        try:
+            self.store.update(lambda d: d["view"].update(values))
+        except KdilError as exc:  # the session format bounds every value
+            raise InputError(str(exc)) from None
         self._emit("view")
 
     def set_object(self, role: str) -> None:
         """Make ``role`` the object being annotated (its template is the one edited)."""
-        roles = self.scene().roles
+        roles = self.roles()
         if role not in roles:
-            raise InputError(f"object {role!r} is not in this frame; objects: {', '.join(roles)}")
+            raise InputError(f"object {role!r} is not a role of this session; roles: {', '.join(roles)}")
         self.store.update(lambda d: d["current"].__setitem__("object", role))
         self._emit("template")
 
     def select_object_at(self, origin: Sequence[float], direction: Sequence[float]) -> str | None:
-        """Select the object under a click ray (from segmentation or clustering); None if none."""
+        """The object under a click ray becomes the one annotated; None when the ray hits no object.
+
+        An object the frame knows by a role's name (segmentation) selects that role; a cluster
+        (a frame without segmentation) becomes the current role's points on this frame.
+        """
         scene = self.scene()
         i = pick(scene.cloud.points, origin, direction)
         if i is None or scene.labels[i] < 0:
             return None
-        role = scene.roles[int(scene.labels[i])]
-        self.set_object(role)
-        return role
+        found = scene.roles[int(scene.labels[i])]
+        if found in self.roles(scene):
+            self.set_object(found)
+            return found
+        with self._lock:
+            self._clusters[(scene.key, self.role)] = int(scene.labels[i])
+        self._emit("template")
+        return self.role
 
     @property
     def role(self) -> str:
         role = self.data["current"].get("object")
-        if role is None:
+        if role is None or role not in self.roles():
             self.scene()
             role = self.data["current"].get("object")
         if role is None:
             raise NotFoundError("no object to annotate in this frame")
         return role
 
-    def object_mask(self) -> np.ndarray:
-        """(N,) bool: the current object's points in the current scene."""
-        return self.scene().object_mask(self.role)
+    def object_mask(self, role: str | None = None) -> np.ndarray:
+        """(N,) bool: ``role``'s points (default the current object's) in the current scene: by
+        the segmentation, or the cluster picked for it on this frame, else every object point."""
+        scene = self.scene()
+        role = role or self.role
+        if role in scene.roles:
+            return scene.object_mask(role)
+        cluster = self._clusters.get((scene.key, role))
+        return scene.labels == cluster if cluster is not None else scene.labels >= 0
 
     # ---- template editing
 
@@ -442,8 +419,12 @@ class Studio:
         role = role or self.role
         return copy.deepcopy(self.data["templates"].get(role, fmt.empty_template(role)))
 
+    def _sync_file(self, role: str, draft: dict[str, Any]) -> None:
+        """Rewrite ``templates/<role>.json`` from the draft (removed when it has < 3 keypoints)."""
+        write_draft(self.templates_dir, role, draft, self.name)
+
     def _edit(self, change: Callable[[dict[str, Any]], Any], role: str | None = None) -> Any:
-        """Apply ``change(draft)`` to a template draft, record it for undo, save, notify."""
+        """Apply ``change(draft)`` to a template draft, record it for undo, save, write its file, notify."""
         with self._lock:
             role = role or self.role
             before = self.draft(role)
@@ -458,18 +439,21 @@ class Studio:
                 holder["after"] = copy.deepcopy(tpl)
             self.store.update(apply)
             self.history.record(role, before, holder["after"])
+            self._sync_file(role, holder["after"])
         self._emit("template")
         return holder["result"]
 
     def _check_source(self, tpl: dict[str, Any]) -> None:
         key = self.key
-        if tpl["keypoints"] and tpl["source"] is not None:
-            src = tpl["source"]
+        src = tpl["source"]
+        if tpl["keypoints"] and src is not None:
+            if "template" in src:
+                raise InputError(f"template {tpl['name']!r} was started from {src['template']}, made on another "
+                                 "frame; rename, reorder or delete its keypoints, or clear it to annotate this frame")
             if (src["dataset"], src["episode"], src["frame"]) != (key.dataset, key.episode, key.frame):
                 raise InputError(
                     f"template {tpl['name']!r} is built on {src['dataset']} episode {src['episode']} frame "
-                    f"{src['frame']}; go to that frame to edit it, or clear it first"
-                )
+                    f"{src['frame']}; go to that frame to edit it, or clear it first")
         backend = self.backend_dict()
         if tpl["keypoints"] and tpl.get("backend") not in (None, backend):
             raise InputError(f"template {tpl['name']!r} was made with another feature backend; clear it first")
@@ -489,8 +473,12 @@ class Studio:
         }
 
     def _stamp(self, tpl: dict[str, Any]) -> None:
+        """Mark the draft as made on the current frame (keeping its creation time if it already was)."""
         key = self.key
-        tpl["source"] = {"dataset": key.dataset, "episode": key.episode, "frame": key.frame}
+        src = tpl.get("source") or {}
+        here = {"dataset": key.dataset, "episode": key.episode, "frame": key.frame}
+        created = src.get("created") if all(src.get(k) == v for k, v in here.items()) and tpl["keypoints"] else None
+        tpl["source"] = {**here, "created": created or datetime.now(timezone.utc).isoformat(timespec="seconds")}
         tpl["backend"] = self.backend_dict()
 
     @staticmethod
@@ -504,33 +492,39 @@ class Studio:
     def add_keypoint(self, point_index: int, name: str | None = None) -> int:
         """Add the current scene's point ``point_index`` as a keypoint; returns its position in the list."""
         scene = self.scene()
-        if not 0 <= point_index < len(scene.cloud):
-            raise InputError(f"point {point_index} does not exist (the cloud has {len(scene.cloud)} points)")
+        if isinstance(point_index, bool) or not isinstance(point_index, (int, np.integer)) \
+                or not 0 <= point_index < len(scene.cloud):
+            raise InputError(f"point {point_index!r} does not exist (the cloud has {len(scene.cloud)} points)")
+        if name is not None:
+            name = _keypoint_name(name)
 
         def change(tpl: dict) -> int:
             self._check_source(tpl)
+            if len(tpl["keypoints"]) >= fmt.LIMITS["keypoints"]:
+                raise InputError(f"a template holds at most {fmt.LIMITS['keypoints']} keypoints")
             kp_name = name or self._free_name(tpl)
             if any(kp["name"] == kp_name for kp in tpl["keypoints"]):
                 raise InputError(f"keypoint name {kp_name!r} is already used")
             self._stamp(tpl)
-            tpl["keypoints"].append(self._keypoint(scene, point_index, kp_name))
+            tpl["keypoints"].append(self._keypoint(scene, int(point_index), kp_name))
             return len(tpl["keypoints"]) - 1
         return self._edit(change)
 
     def add_keypoint_at(self, origin: Sequence[float], direction: Sequence[float]) -> int | None:
-        """Add a keypoint at the cloud point nearest the click ray; None when the ray hits no point."""
-        i = pick(self.scene().cloud.points, origin, direction)
-        return None if i is None else self.add_keypoint(i)
+        """Add a keypoint at the current object's point nearest the click ray; None when the ray hits
+        none of its points (a click on the table or another object adds nothing)."""
+        mask = self.object_mask()
+        idx = np.flatnonzero(mask)
+        i = pick(self.scene().cloud.points[idx], origin, direction)
+        return None if i is None else self.add_keypoint(int(idx[i]))
 
     def _index(self, tpl: dict, i: int) -> int:
-        if not 0 <= i < len(tpl["keypoints"]):
-            raise InputError(f"keypoint {i} does not exist (the template has {len(tpl['keypoints'])})")
-        return i
+        if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not 0 <= i < len(tpl["keypoints"]):
+            raise InputError(f"keypoint {i!r} does not exist (the template has {len(tpl['keypoints'])})")
+        return int(i)
 
     def rename_keypoint(self, i: int, name: str) -> None:
-        name = name.strip()
-        if not name:
-            raise InputError("a keypoint name must not be empty")
+        name = _keypoint_name(name)
 
         def change(tpl: dict) -> None:
             self._index(tpl, i)
@@ -566,9 +560,7 @@ class Studio:
         self._edit(lambda tpl: tpl["keypoints"].clear())
 
     def rename_template(self, name: str) -> None:
-        name = name.strip()
-        if not name or "/" in name or name.startswith("."):
-            raise InputError("a template name must be non-empty, without '/', not starting with '.'")
+        name = check_name(name.strip() if isinstance(name, str) else name, "template name")
         self._edit(lambda tpl: tpl.__setitem__("name", name))
 
     def sample(self, k: int | None = None, weights: Sequence[float] | None = None, seed: int | None = None) -> list[int]:
@@ -577,8 +569,12 @@ class Studio:
 
         view = self.data["view"]
         k = int(view["fps_k"] if k is None else k)
+        if not 3 <= k <= fmt.LIMITS["fps_k"]:
+            raise InputError(f"K must be in [3, {fmt.LIMITS['fps_k']}], got {k}")
         weights = tuple(float(w) for w in (view["fps_weights"] if weights is None else weights))
         seed = int(view["fps_seed"] if seed is None else seed)
+        if not 0 <= seed <= fmt.LIMITS["seed"]:
+            raise InputError(f"the FPS seed must be in [0, {fmt.LIMITS['seed']}], got {seed}")
         scene = self.scene()
         mask = self.object_mask()
         if not mask.any():
@@ -589,12 +585,34 @@ class Studio:
             backend = self.backend_dict()
             if tpl["keypoints"] and tpl.get("backend") not in (None, backend):
                 raise InputError(f"template {tpl['name']!r} was made with another feature backend; clear it first")
+            tpl["keypoints"] = []
             self._stamp(tpl)
             tpl["keypoints"] = [self._keypoint(scene, int(p), f"kp{j:02d}") for j, p in enumerate(picked)]
             return [int(p) for p in picked]
         out = self._edit(change)
         self.store.update(lambda d: d["view"].update(fps_k=k, fps_weights=list(weights), fps_seed=seed))
         return out
+
+    def start_from_template(self, name: str | None = None, role: str | None = None) -> None:
+        """Replace a role's draft (default the current object's) by the shipped template ``name``
+        (default the role's name); its keypoints can then be renamed, reordered, deleted."""
+        from kdil_studio.template.packaged import load_shipped
+
+        role = role or self.role
+        name = name or role
+        template = load_shipped(name)
+        backend = self.backend_dict()
+        if {"name": template.backend.name, "dim": template.backend.dim,
+                "weights_hash": template.backend.weights_hash} != backend:
+            raise InputError(f"the shipped {name} template was made with {template.backend.name} weights "
+                             f"{template.backend.weights_hash[:19]}…; this session's features are {backend['name']} "
+                             f"weights {backend['weights_hash'][:19]}…")
+        draft = draft_from_template(template, f"shipped:{name}.json")
+
+        def change(tpl: dict) -> None:
+            tpl.clear()
+            tpl.update(draft)
+        self._edit(change, role=role)
 
     def undo(self) -> bool:
         return self._restore(self.history.undo())
@@ -608,6 +626,7 @@ class Studio:
         role, draft = entry
         with self._lock:
             self.store.update(lambda d: d["templates"].__setitem__(role, draft))
+            self._sync_file(role, draft)
         self._emit("template")
         return True
 
@@ -621,47 +640,47 @@ class Studio:
         for role, tpl in tpls.items():
             if tpl["name"] == name:
                 return role
-        raise NotFoundError(f"no template {name!r} in session {self.data['name']}; templates: "
+        raise NotFoundError(f"no template {name!r} in session {self.name}; templates: "
                             + ", ".join(f"{t['name']} ({r})" for r, t in tpls.items()))
 
     def template(self, role: str | None = None) -> Any:
         """The draft of ``role`` as a validated :class:`~kdil_studio.template.model.KnowledgeTemplate`."""
-        from kdil_studio.template.model import FeatureBackend, KnowledgeTemplate, Keypoint, Provenance
-
-        tpl = self.draft(role)
         role = role or self.role
-        if len(tpl["keypoints"]) < 3:
-            raise InputError(f"template {tpl['name']!r} has {len(tpl['keypoints'])} keypoints; "
-                             "click on the object or press Sample (matching needs at least 3)")
-        src = tpl["source"] or {}
-        keypoints = tuple(
-            Keypoint(name=kp["name"], position=kp["position"], feature=kp["feature"],
-                     pixel=None if kp.get("pixel") is None else tuple(kp["pixel"]), camera=kp.get("camera"))
-            for kp in tpl["keypoints"]
-        )
-        return KnowledgeTemplate(
-            name=tpl["name"], category=role, backend=FeatureBackend(**tpl["backend"]), keypoints=keypoints,
-            provenance=Provenance.now(session=self.data["name"], episode=src.get("episode"), frame=src.get("frame")),
-        )
+        return draft_template(self.draft(role), role, self.name)
+
+    def templates_status(self) -> list[dict[str, Any]]:
+        """Per role: ``{"role", "name", "keypoints", "sha256" (None without a file), "in_sync"}``:
+        what a training run would use, and whether the file holds the draft."""
+        out = []
+        for role in self.roles():
+            draft = self.data["templates"].get(role, fmt.empty_template(role))
+            path = template_path(self.templates_dir, role)
+            has = path.is_file()
+            out.append({"role": role, "name": draft["name"], "keypoints": len(draft["keypoints"]),
+                        "sha256": file_hash(path) if has else None,
+                        "in_sync": has and same_template(draft, path) or (not has and len(draft["keypoints"]) < 3)})
+        return out
 
     def export(self, name: str | None = None, out: str | Path | None = None, confined: bool = True) -> Path:
-        """Write the template (draft ``name`` or the current object's) and validate it by reading it back.
+        """Write a copy of a template (draft ``name`` or the current object's), validated by reading it back.
 
-        ``out``: a folder (file ``<name>.json`` inside) or a ``.json`` path; default
-        ``<session>/templates/``. With ``confined`` (the UI) it must lie inside the session.
+        The UI (``confined``) writes only ``templates/exports/<template name>.json`` inside the
+        session; ``out`` (the command line's): a folder (``<template name>.json`` inside) or a
+        ``.json`` path; default the session's ``templates/exports/``.
         """
         from kdil_studio.template.model import KnowledgeTemplate
 
         role = self.find_draft(name) if name else self.role
         template = self.template(role)
-        if out is None:
-            target = self.folder / "templates"
-        elif confined:
-            target = confine(self.folder, str(out), self.dataset_roots())
+        file_name = f"{check_name(template.name, 'template name')}.json"
+        if confined:
+            if out is not None:
+                raise InputError("the studio exports only into the session's templates/exports/ folder")
+            target = confine(self.folder, f"{DIR_NAME}/{EXPORTS}/{file_name}")
         else:
-            target = Path(out)
-        if target.suffix != ".json":
-            target = target / f"{template.name}.json"
+            target = self.templates_dir / EXPORTS if out is None else Path(out)
+            if target.suffix != ".json":
+                target = target / file_name
         template.save(target)
         KnowledgeTemplate.load(target)  # the file on disk validates
         return target
@@ -682,73 +701,117 @@ class Studio:
         return similarity(np.asarray(tpl["keypoints"][i]["feature"], np.float32), scene.cloud.features)
 
     def run_match(self, method: str = "fine", seed: int = 0, role: str | None = None) -> Any:
-        """Match the current object's template on the current frame; keeps and returns the MatchResult."""
+        """Match the current object's template on the current frame's object points (the cloud
+        training matches in); keeps and returns the MatchResult."""
         from kdil_studio.matching.pipeline import match
         from kdil_studio.template.model import FeatureBackend
 
         template = self.template(role)
         scene = self.scene()
-        result = match(template, scene.cloud, method=method, seed=seed,
+        result = match(template, scene.scene.match_cloud(), method=method, seed=seed,
                        backend=FeatureBackend(**self.backend_dict()))
-        with self._lock:
-            self.last_match, self.last_match_key = result, scene.key
-        self._emit("match")
+        self._show(result, scene.key, template)
         return result
 
-    def match_all(self, role: str | None = None, frame: int = 0,
-                  progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
-        """Match the template on ``frame`` (default the first, as the paper's policy observes)
-        of every episode of every session dataset holding the object; saves the results in
-        ``<session>/matches/<role>.json`` for training. Returns the summary."""
-        from kdil_studio.matching.pipeline import KeypointStatus, match
-        from kdil_studio.template.model import FeatureBackend
+    def _show(self, result: Any, key: FrameKey, template: Any) -> None:
+        with self._lock:
+            self.last_match, self.last_match_key, self.last_match_template = result, key, template
+        self._emit("match")
 
-        role = role or self.role
-        template = self.template(role)
-        backend = FeatureBackend(**self.backend_dict())
-        jobs = []
-        for rel in self.data["datasets"]:
+    def matcher(self, roles: Sequence[str] | None = None) -> DatasetMatcher:
+        """The dataset matcher of ``roles`` (default all) over the session's template files, cache
+        and cloud: the one ``kdil-studio train --obs fine`` uses."""
+        from kdil_studio.session.templates import load_templates, template_hashes
+
+        roles = list(self.roles() if roles is None else roles)
+        templates = load_templates(self.templates_dir, roles)
+        return DatasetMatcher(dict(zip(roles, templates)), template_hashes(self.templates_dir, roles), self.cloud,
+                              self.extractor, method="fine", seed=0, cache_dir=self.folder / "matches")
+
+    def match_episodes(self) -> list[tuple[Any, str, int]]:
+        """``(dataset, name, episode)`` of every episode "Match all" visits: the task's (every
+        episode whose recorded objects, when recorded, are the task's roles), else all."""
+        task, out = self.task, []
+        for rel in self.datasets():
             ds = self.dataset(rel)
             for e in range(len(ds)):
-                if role in ds.episode(e).meta.get("objects", []):
-                    jobs.append(FrameKey(rel, e, min(frame, ds.episode(e).length - 1)))
-        rows = []
-        for n, key in enumerate(jobs):
-            t0 = time.perf_counter()
-            scene = self.build_scene_for(key)
-            result = match(template, scene.cloud, method="fine", seed=0, backend=backend)
-            inferred = sum(s == KeypointStatus.INFERRED for s in result.status)
-            failure = None
-            if not result.ok:
-                failure = "no transform"
-            elif inferred > MANY_INFERRED * len(result.status):
-                failure = f"{inferred} of {len(result.status)} keypoints inferred"
-            rows.append({"dataset": key.dataset, "episode": key.episode, "frame": key.frame,
-                         "ok": result.ok, "inliers": int(result.inliers.sum()), "inferred": inferred,
-                         "failure": failure, "ms": 1000 * (time.perf_counter() - t0), "result": result.to_dict()})
-            if progress is not None:
-                progress(n + 1, len(jobs))
-        out = {"template": template.to_dict(), "role": role, "rows": rows,
-               "failures": sum(r["failure"] is not None for r in rows), "count": len(rows)}
-        rel = f"matches/{role}.json"
-        atomic_write_json(self.folder / rel, _json_safe(out))
-        self.store.update(lambda d: d["matches"].__setitem__(role, rel))
-        self._emit("match")
+                objects = ds.episode(e).meta.get("objects")
+                if task is None or objects is None or objects == task.role_names:
+                    out.append((ds, rel, e))
         return out
 
-    def load_matches(self, role: str | None = None) -> dict[str, Any] | None:
-        """The stored results of :meth:`match_all` for ``role``, or None."""
-        rel = self.data["matches"].get(role or self.role)
-        if rel is None or not (self.folder / rel).exists():
-            return None
-        return json.loads((self.folder / rel).read_text())
+    def match_all(self, role: str | None = None, progress: Callable[[int, int], None] | None = None,
+                  cached_only: bool = False) -> dict[str, Any]:
+        """Match ``role``'s template (default the current object's) on the first frame of every
+        episode (:meth:`match_episodes`) through the session's matches cache, as training does.
+
+        ``cached_only`` reports only what the cache already holds (a restarted server's table).
+        Returns ``{"role", "template" (the file's KnowledgeTemplate), "sha256", "rows": [{"dataset",
+        "episode", "frame", "ok", "inliers", "keypoints", "inferred", "failure", "result"}], "count", "failures"}``.
+        """
+        role = role or self.role
+        if not template_path(self.templates_dir, role).is_file():
+            raise InputError(f"role {role!r} has no template yet (at least 3 keypoints); annotate it first")
+        matcher = self.matcher([role])
+        rows = []
+        jobs = self.match_episodes()
+        for n, (ds, rel, e) in enumerate(jobs):
+            if cached_only:
+                hit = matcher.cached(role, rel, e, 0, _identity(ds, e))
+                if hit is None:
+                    continue
+                fm = FrameMatch(rel, e, 0, (role,), (hit,))
+            else:
+                fm = matcher.match_episode(ds, rel, e, 0)
+            (result,) = fm.results
+            rows.append({"dataset": rel, "episode": e, "frame": 0, "ok": result.ok,
+                         "inliers": int(result.inliers.sum()), "keypoints": len(result.status),
+                         "inferred": sum(s.value == "inferred" for s in result.status), "failure": failure(result),
+                         "result": result})
+            if progress is not None:
+                progress(n + 1, len(jobs))
+        out = {"role": role, "template": matcher.templates[role], "sha256": matcher.hashes[role], "rows": rows, "count": len(rows), "failures": sum(r["failure"] is not None for r in rows)}
+        if not cached_only:
+            self._emit("match")
+        return out
+
+    def show_stored(self, row: dict[str, Any], template: Any) -> None:
+        """Show a stored match (a "Match all" row, or one a run trained on) on its frame."""
+        key = FrameKey(row["dataset"], int(row["episode"]), int(row["frame"]))
+        self.set_frame(key.dataset, key.episode, key.frame)
+        self._show(row["result"], key, template)
+
+    def run_matches(self, run: str) -> dict[str, Any]:
+        """The first-frame matches run ``runs/<run>`` trained (and was evaluated) on, with its templates:
+        ``{"run", "source", "roles", "templates": {role: KnowledgeTemplate}, "rows": [{dataset, episode, frame,
+        results: {role: MatchResult}}]}``."""
+        from kdil_studio.matching.pipeline import MatchResult
+        from kdil_studio.policy.run import TEMPLATES, read_run_info
+        from kdil_studio.session.templates import load_templates
+
+        run_dir = confine(self.folder, f"runs/{check_name(run, 'run name')}")
+        info = read_run_info(run_dir)
+        path = run_dir / "matches.json"
+        if not path.is_file():
+            raise NotFoundError(f"run {run} kept no matches (an oracle run, or trained before runs kept them)")
+        data = json.loads(path.read_text())
+        rows = [{**r, "results": {role: MatchResult.from_dict(d) for role, d in r["results"].items()}}
+                for r in data["episodes"]]
+        templates = dict(zip(info["roles"], load_templates(run_dir / TEMPLATES, info["roles"])))
+        return {"run": run, "source": data["source"], "roles": info["roles"], "templates": templates, "rows": rows}
 
 
-def _json_safe(obj: Any) -> Any:
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    return obj
+def _identity(ds: Any, episode: int) -> str:
+    from kdil_studio.matching.dataset import episode_identity
+
+    return episode_identity(ds.episode(episode).meta)
+
+
+def _keypoint_name(name: Any) -> str:
+    """A keypoint name typed by a user, stripped; InputError unless 1-64 printable characters."""
+    if not isinstance(name, str) or not name.strip():
+        raise InputError("a keypoint name must not be empty")
+    name = name.strip()
+    if len(name) > fmt.LIMITS["name"] or not name.isprintable():
+        raise InputError(f"a keypoint name has at most {fmt.LIMITS['name']} printable characters")
+    return name

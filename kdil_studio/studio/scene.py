@@ -1,24 +1,18 @@
-"""The viewable scene of one frame: lift + fuse + voxel the cameras, object labels,
-PCA colors of features, and picking the cloud point nearest to a click ray.
+"""The viewable scene of one dataset frame: the library's scene cloud (:mod:`kdil_studio.geometry.scene`)
+keyed by its frame, PCA colours of its features, and picking the cloud point nearest to a click ray.
 
-Everything here calls the library (:func:`~kdil_studio.geometry.cloud.lift`,
-:func:`~kdil_studio.geometry.cloud.fuse`, :func:`~kdil_studio.geometry.cloud.voxel_downsample`,
-the feature extractors); nothing here knows about viser.
+Nothing here knows about viser; nothing here builds a cloud another way than the library does.
 """
 
 from __future__ import annotations
 
-import threading
-import time
-from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from kdil_studio.errors import InputError
-from kdil_studio.geometry.camera import Camera
-from kdil_studio.geometry.cloud import Box, SemanticCloud, View, lift_views
+from kdil_studio.geometry.scene import SceneCloud
 
 PICK_RADIUS = 0.006
 """Largest distance (metres) of a cloud point from the click ray for it to be picked."""
@@ -35,27 +29,39 @@ class FrameKey:
     frame: int
     """Frame index in the episode."""
 
+    def label(self) -> str:
+        """``mug_seen.zarr e3 f0``: how the studio lists a frame."""
+        return f"{self.dataset} e{self.episode} f{self.frame}"
+
 
 @dataclass
 class FrameScene:
-    """The fused semantic cloud of one frame, ready to draw and pick."""
+    """The scene cloud of one frame, ready to draw and pick."""
 
     key: FrameKey
-    cloud: SemanticCloud
-    """Voxel-downsampled cloud, (N, 3) float32 base frame, with (N, D) features."""
-    labels: np.ndarray
-    """(N,) int16 object index per point into :attr:`roles`; -1 = no object (table, background)."""
-    roles: list[str]
-    """Object role names, the dataset episode's ``objects``."""
-    cameras: list[Camera]
-    """The cameras fused, in camera-index order (the cloud's ``camera_index`` indexes the dataset's cameras)."""
-    camera_indices: list[int]
-    """Dataset index of each camera in :attr:`cameras`."""
-    from_segmentation: bool
-    """True when :attr:`labels` come from the dataset's segmentation, False from clustering."""
-    timings_ms: dict[str, float] = field(default_factory=dict)
-    """Wall time of the build stages (read, features, cloud, labels), milliseconds."""
-    _pca: np.ndarray | None = None
+    scene: SceneCloud
+    """The library's scene cloud (cloud, labels, roles, cameras)."""
+    _pca: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def cloud(self):
+        return self.scene.cloud
+
+    @property
+    def labels(self) -> np.ndarray:
+        return self.scene.labels
+
+    @property
+    def roles(self) -> list[str]:
+        return list(self.scene.roles)
+
+    @property
+    def from_segmentation(self) -> bool:
+        return self.scene.from_segmentation
+
+    @property
+    def timings_ms(self) -> dict[str, float]:
+        return self.scene.timings_ms
 
     def pca_colors(self) -> np.ndarray:
         """(N, 3) uint8: the first 3 principal components of the features, each min-max scaled."""
@@ -65,9 +71,7 @@ class FrameScene:
 
     def object_mask(self, role: str) -> np.ndarray:
         """(N,) bool points of the object ``role``."""
-        if role not in self.roles:
-            raise InputError(f"object {role!r} is not in this frame; objects: {', '.join(self.roles)}")
-        return self.labels == self.roles.index(role)
+        return self.scene.object_mask(role)
 
 
 def pca_colors(features: np.ndarray | None) -> np.ndarray:
@@ -104,7 +108,7 @@ def pick(points: np.ndarray, origin: Sequence[float], direction: Sequence[float]
     o = np.asarray(origin, dtype=np.float32)
     d = np.asarray(direction, dtype=np.float32)
     norm = float(np.linalg.norm(d))
-    if norm == 0 or len(points) == 0:
+    if norm == 0 or len(points) == 0 or not (np.isfinite(o).all() and np.isfinite(d).all()):
         return None
     d = d / norm
     rel = points - o
@@ -127,109 +131,3 @@ def nearest_point(points: np.ndarray, position: Sequence[float]) -> int:
         raise InputError("the cloud is empty; nothing to snap to")
     diff = points - np.asarray(position, dtype=np.float32)
     return int(np.argmin(np.einsum("ij,ij->i", diff, diff)))
-
-
-def cluster_labels(cloud: SemanticCloud, plane_distance: float = 0.006, eps: float = 0.012,
-                   min_points: int = 20) -> np.ndarray:
-    """(N,) int16 object labels without a segmentation: remove the table plane (RANSAC,
-    open3d), cluster the rest (DBSCAN); clusters ordered by size, largest first; -1 = none."""
-    import open3d as o3d
-
-    labels = np.full(len(cloud), -1, dtype=np.int16)
-    if len(cloud) < 10:
-        return labels
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.points.astype(np.float64)))
-    _, inliers = pcd.segment_plane(distance_threshold=plane_distance, ransac_n=3, num_iterations=200)
-    rest = np.setdiff1d(np.arange(len(cloud)), np.asarray(inliers, dtype=np.int64))
-    if len(rest) == 0:
-        return labels
-    sub = pcd.select_by_index(rest.tolist())
-    found = np.asarray(sub.cluster_dbscan(eps=eps, min_points=min_points))
-    ids, counts = np.unique(found[found >= 0], return_counts=True)
-    for rank, cluster in enumerate(ids[np.argsort(-counts)]):
-        labels[rest[found == cluster]] = rank
-    return labels
-
-
-class FeatureCache:
-    """Per-(dataset, episode, frame, camera) feature maps of one extractor, in memory (LRU)."""
-
-    def __init__(self, extractor, capacity: int = 48) -> None:
-        self.extractor = extractor
-        self.capacity = capacity
-        self._maps: OrderedDict[tuple, np.ndarray] = OrderedDict()
-        self._lock = threading.Lock()
-
-    def get(self, key: tuple, rgb: np.ndarray) -> np.ndarray:
-        """(h, w, D) float32 feature map of ``rgb`` (H, W, 3) uint8, computed once per key."""
-        with self._lock:
-            if key in self._maps:
-                self._maps.move_to_end(key)
-                return self._maps[key]
-        fmap = self.extractor.extract(rgb).features
-        with self._lock:
-            self._maps[key] = fmap
-            while len(self._maps) > self.capacity:
-                self._maps.popitem(last=False)
-        return fmap
-
-
-def build_scene(dataset, key: FrameKey, camera_names: Sequence[str], workspace: Box, voxel_size: float,
-                features: FeatureCache) -> FrameScene:
-    """Lift, fuse and voxel-downsample the chosen cameras of one frame, label the objects.
-
-    Args:
-        dataset: an open :class:`~kdil_studio.data.dataset.EpisodeDataset`.
-        key: the frame.
-        camera_names: cameras to fuse (empty = all of the dataset's).
-        workspace: crop box, base frame.
-        voxel_size: voxel edge, metres.
-        features: the session's feature cache (its extractor makes the features).
-    """
-    timings: dict[str, float] = {}
-    clock = time.perf_counter()
-
-    def lap(name: str) -> None:
-        nonlocal clock
-        now = time.perf_counter()
-        timings[name] = timings.get(name, 0.0) + 1000 * (now - clock)
-        clock = now
-
-    if not 0 <= key.episode < len(dataset):
-        raise InputError(f"episode {key.episode} does not exist ({key.dataset} has {len(dataset)} episodes)")
-    episode = dataset.episode(key.episode)
-    if not 0 <= key.frame < episode.length:
-        raise InputError(f"frame {key.frame} does not exist (episode {key.episode} has {episode.length} frames)")
-    frame = episode.frame(key.frame)
-    roles = list(episode.meta.get("objects", []))
-    all_cams = dataset.cameras
-    wanted = list(camera_names) or [c.name for c in all_cams]
-    chosen = [(i, c) for i, c in enumerate(all_cams) if c.name in wanted]
-    if not chosen:
-        raise InputError(f"no camera selected; cameras: {', '.join(c.name for c in all_cams)}")
-    lap("read")
-    views, segs = [], {}
-    for i, cam in chosen:
-        rgb = frame[f"{cam.name}/rgb"]
-        fmap = features.get((key.dataset, key.episode, key.frame, cam.name), rgb)
-        views.append(View(rgb, frame[f"{cam.name}/depth"], cam, i, features=fmap))
-        if f"{cam.name}/segmentation" in frame:
-            segs[i] = frame[f"{cam.name}/segmentation"]
-    lap("features")
-    cloud = lift_views(views, workspace, voxel_size)
-    lap("cloud")
-    from_seg = len(segs) == len(chosen) and bool(roles)
-    if from_seg:
-        labels = np.full(len(cloud), -1, dtype=np.int16)
-        for i, seg in segs.items():
-            sel = cloud.camera_index == i
-            px = cloud.pixels[sel]
-            labels[sel] = seg[px[:, 1], px[:, 0]]
-    else:
-        labels = cluster_labels(cloud)
-        n = int(labels.max()) + 1 if len(labels) else 0
-        if not roles or n != len(roles):
-            roles = roles if len(roles) == n else [f"cluster{j}" for j in range(n)]
-    lap("labels")
-    return FrameScene(key=key, cloud=cloud, labels=labels, roles=roles, cameras=[c for _, c in chosen],
-                      camera_indices=[i for i, _ in chosen], from_segmentation=from_seg, timings_ms=timings)

@@ -19,9 +19,11 @@ import numpy as np
 from kdil_studio.errors import InputError
 from kdil_studio.policy.fitcheck import describe_fit
 from kdil_studio.policy.onnx_chunk import RUNTIMES
-from kdil_studio.studio.jobs import Job, JobManager
+from kdil_studio.studio.jobs import Job, JobManager, TrainProgress
 
 NONE = "-"
+_EMPTY = (np.zeros(1), np.full(1, np.nan))
+"""What an empty uPlot chart is given (see :meth:`TrainPanel._build_outputs`)."""
 """Dropdown value meaning "nothing to choose yet"."""
 
 
@@ -114,18 +116,25 @@ class _JobPanel:
 
 
 class TrainPanel(_JobPanel):
-    """Task, observation source, steps, seed → ``kdil-studio train``; progress bar and loss plot."""
+    """Observation source, steps, seed → ``kdil-studio train`` on the session's task; what the run
+    will train on (templates with their hashes, episodes), progress bar, loss and offline-evaluation plots."""
 
     kind = "train"
+    FIRST_CHUNK_HINT = ("First chunk: the error of the t = 0 action chunk on the demonstrations, where only the "
+                        "keypoints tell the policy where to go (mm of TCP position, degrees of rotation); it shows "
+                        "whether the policy reads the keypoints, which the loss does not.")
+
+    def __init__(self, gui: Any, manager: JobManager, guard: Callable, studio: Any) -> None:
+        self.studio = studio
+        super().__init__(gui, manager, guard)
 
     def _build_inputs(self, gui: Any, guard: Callable) -> None:
         from kdil_studio.policy.config import OBS_SOURCES
-        from kdil_studio.sim.objects.registry import TASKS
 
-        self.task = gui.add_dropdown("Task", TASKS, initial_value=TASKS[0])
+        self.plan = gui.add_markdown("")
         self.obs = gui.add_dropdown("Observation", OBS_SOURCES, initial_value=OBS_SOURCES[0])
-        self.steps = gui.add_number("Steps", 1000, min=1, step=1)
-        self.seed = gui.add_number("Seed", 0, min=0, step=1)
+        self.steps = gui.add_number("Steps", 1000, min=1, max=10_000_000, step=1)
+        self.seed = gui.add_number("Seed", 0, min=0, max=2**31 - 1, step=1)
         self.device = gui.add_dropdown("Device", _devices(), initial_value="cpu")
         self.resume = gui.add_checkbox("Resume the run's checkpoint", initial_value=False)
         self.tiny = gui.add_checkbox("Small smoke-test network", initial_value=False,
@@ -134,31 +143,65 @@ class TrainPanel(_JobPanel):
         self.stop_button = gui.add_button("Stop training")
         self.start_button.on_click(guard(lambda e: self.start()))
         self.stop_button.on_click(guard(lambda e: self._stop()))
+        self.obs.on_update(guard(lambda e: self.describe_plan()))
 
     def _build_outputs(self, gui: Any, guard: Callable) -> None:
+        # viser's uPlot keeps a chart's x range relative to its data; an empty first dataset would make
+        # that NaN and the chart would stay blank until a reload, so "no data" is one point at x = 0 with no y.
         self.plot = gui.add_uplot(
-            (np.zeros(0), np.zeros(0)),
-            ({"label": "step"}, {"label": "loss", "stroke": "#1e90ff", "width": 2}),
-            title="Training loss", scales={"x": {"time": False}, "y": {"distr": 3, "log": 10}},
-            aspect=1.6)
+            _EMPTY, ({"label": "step"}, {"label": "loss", "stroke": "#1e90ff", "width": 2}),
+            title="Training loss", scales={"x": {"time": False}, "y": {"distr": 3, "log": 10}}, aspect=1.6)
+        self.eval_plot = gui.add_uplot(
+            (*_EMPTY, _EMPTY[1]), ({"label": "step"}, {"label": "held-out mm", "stroke": "#e8590c", "width": 2},
+                     {"label": "first chunk mm", "stroke": "#2b8a3e", "width": 2}),
+            title="Offline evaluation (held-out demonstrations, TCP position error)",
+            scales={"x": {"time": False}}, aspect=1.6, visible=False)
+        self.first_chunk = gui.add_markdown("", visible=False)
         self._plotted = -1
+        self.describe_plan()
+
+    def describe_plan(self) -> None:
+        """What a run started now would train on: the session's task, its templates (name, K,
+        sha256) and episodes; or why it would be refused."""
+        from kdil_studio.errors import KdilError
+        from kdil_studio.policy.train_session import plan_training
+        from kdil_studio.session.session import Session
+
+        try:
+            plan = plan_training(Session(self.manager.session_dir), self.obs.value)
+        except KdilError as exc:
+            self.plan.content = f"**Cannot train yet**: {exc}"
+            return
+        task = plan["task"]
+        lines = [f"Task **{task.name}**: roles {', '.join(f'`{r}`' for r in plan['roles'])}; "
+                 f"**{len(plan['train'])} demonstrations** train, {len(plan['held_out'])} held out for the offline "
+                 f"evaluation; {'rollouts in the simulator' if task.simulator else 'no simulator: offline evaluation'}."]
+        if plan["templates"]:
+            lines += ["", "| role | template | K | sha256 |", "|---|---|---|---|"]
+            lines += [f"| {r} | {t['name']} | {t['keypoints']} | `{t['sha256'][7:19]}…` |"
+                      for r, t in plan["templates"].items()]
+            stale = [t["role"] for t in self.studio.templates_status() if not t["in_sync"]]
+            if stale:
+                lines += ["", f"The draft of {', '.join(stale)} differs from its template file: edit the draft to "
+                              "write it (training uses the file)."]
+        self.plan.content = "\n".join(lines)
 
     def start(self) -> Job:
         """Start training with the panel's values and show the new job."""
-        job = self.manager.start_train(self.task.value, self.obs.value, int(self.steps.value),
-                                       seed=int(self.seed.value), device=self.device.value,
-                                       resume=bool(self.resume.value), tiny=bool(self.tiny.value))
+        job = self.manager.start_train(self.obs.value, int(self.steps.value), seed=int(self.seed.value),
+                                       device=self.device.value, resume=bool(self.resume.value),
+                                       tiny=bool(self.tiny.value))
         self.show(job)
         return job
 
     def _draw_empty(self) -> None:
-        self.status.content = "No training job yet: choose a task and press **Start training**."
-        self._plot(np.zeros(0), np.zeros(0))
+        self.status.content = "No training job yet: choose the observation and press **Start training**."
+        self._plot(None)
 
     def _draw_job(self, job: Job) -> None:
         p = self.manager.train_progress(job)
         self.progress.value = 100.0 * p.fraction
-        self._plot(p.step, p.loss)
+        self._plot(p)
         where = f"`runs/{job.run}` ({job.params['task']}, {job.params['obs']})"
         at = f"step {p.done} / {p.steps}" + (f", loss {p.loss[-1]:.4f}" if len(p.loss) else "")
         if p.first_chunk is not None:
@@ -178,10 +221,19 @@ class TrainPanel(_JobPanel):
         else:
             self.status.content = f"**failed** {where} at {at}{self._failure(job)}"
 
-    def _plot(self, step: np.ndarray, loss: np.ndarray) -> None:
-        if len(step) != self._plotted:  # the log only grows: its length says whether it changed
-            self.plot.data = (step.astype(np.float64), loss.astype(np.float64))
-            self._plotted = len(step)
+    def _plot(self, p: TrainProgress | None) -> None:
+        n = -1 if p is None else len(p.step)
+        if n == self._plotted:  # the log only grows: its length says whether it changed
+            return
+        self._plotted = n
+        self.plot.data = _EMPTY if p is None or not n else (p.step.astype(np.float64), p.loss.astype(np.float64))
+        held = None if p is None else p.heldout
+        self.eval_plot.visible = held is not None and len(held[0]) > 0
+        if self.eval_plot.visible:
+            self.eval_plot.data = held
+        self.first_chunk.visible = p is not None and p.first_chunk is not None
+        if self.first_chunk.visible:
+            self.first_chunk.content = f"{describe_fit(p.first_chunk)}\n\n*{self.FIRST_CHUNK_HINT}*"
 
 
 class RolloutPanel(_JobPanel):
@@ -303,12 +355,13 @@ class JobPanels:
         tabs: the tab group to add the two tabs to.
         manager: the session's jobs.
         guard: wraps every callback (the server's: KdilError becomes a notification).
+        studio: the session's :class:`~kdil_studio.studio.model.Studio` (the Train tab shows its templates).
     """
 
-    def __init__(self, gui: Any, tabs: Any, manager: JobManager, guard: Callable) -> None:
+    def __init__(self, gui: Any, tabs: Any, manager: JobManager, guard: Callable, studio: Any) -> None:
         self.manager = manager
         with tabs.add_tab("Train"):
-            self.train = TrainPanel(gui, manager, guard)
+            self.train = TrainPanel(gui, manager, guard, studio)
         with tabs.add_tab("Rollout"):
             self.rollout = RolloutPanel(gui, manager, guard)
 
