@@ -53,6 +53,7 @@ def open_studio(p, url: str, height: int):
     """Chromium (the module's flags) with one 1280 x ``height`` page on the studio, its canvas up."""
     browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
     page = browser.new_page(viewport={"width": 1280, "height": height})
+    page.set_default_timeout(90_000)  # WebGL on SwiftShader is slow on a busy 2-core machine
     page.goto(url)
     page.wait_for_selector("canvas", timeout=60_000)
     return browser, page
