@@ -93,7 +93,7 @@ def run_demo(
     rng = np.random.default_rng(seed)
     obj = synthetic.make_object(rng, dim=dim)
     indices = sample_keypoints(object_cloud(obj), k, seed=seed)
-    path = out_dir / "templates" / "synthetic-mug.json"
+    path = out_dir / "synthetic" / "synthetic-mug.json"  # beside the session's own templates/, not among them
     synthetic.make_template(obj, indices).save(path)
     template = KnowledgeTemplate.load(path)
     echo(f"template: {path} — {k} keypoints sampled by FPS over position + color + feature")
