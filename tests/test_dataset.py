@@ -117,10 +117,12 @@ def test_errors(tmp_path: Path, two_episodes) -> None:
     with pytest.raises(InputError, match="read-only"):
         EpisodeDataset.open(path).append(episodes[0])
     dataset = EpisodeDataset.open(path, mode="a")
-    moved = make_cameras()
-    moved[1] = Camera.look_at("side", eye=(0.55, -0.80, 0.55), target=(0.52, 0.0, 0.02), width=40, height=32, fx=40.0, fy=40.0)
+    resized = make_cameras()
+    resized[1] = Camera.look_at("side", eye=(0.55, -0.85, 0.55), target=(0.52, 0.0, 0.02), width=48, height=32, fx=40.0, fy=40.0)
     with pytest.raises(InputError, match="differ from the dataset"):
-        dataset.append(make_episode(moved, 2, 3))
+        dataset.append(make_episode(resized, 2, 3))
+    with pytest.raises(InputError, match="differ from the dataset"):
+        dataset.append(make_episode(make_cameras()[::-1], 2, 3))
     bad = make_episode(make_cameras(), 3, 3)
     bad.frames["state"] = bad.frames["state"].astype(np.float64)
     with pytest.raises(InputError, match="state must be float32"):

@@ -199,6 +199,34 @@ class Camera:
             raise FormatError(f"bad camera field: {exc}") from exc
 
     @staticmethod
+    def from_K(K: np.ndarray, size: tuple[int, int], T_base_cam: np.ndarray, name: str = "camera",
+               depth_min: float = 0.1, depth_max: float = 3.0) -> Camera:
+        """A camera from a (3, 3) intrinsic matrix, an image ``size`` ``(W, H)`` in pixels and the
+        (4, 4) rigid ``T_base_cam`` (camera → base, metres), as calibration tools write them.
+
+        ``K`` follows the pixel-centre convention of this module (OpenCV's: the centre of the
+        top-left pixel is (0, 0)); a K whose principal point assumes pixel corners at integer
+        coordinates needs ``cx - 0.5, cy - 0.5``.
+
+        Raises:
+            InputError: K is not ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` with finite entries,
+                ``size`` is not two positive integers, or ``T_base_cam`` is not rigid.
+        """
+        k = np.asarray(K, dtype=np.float64)
+        where = f"camera {name!r}"
+        if k.shape != (3, 3) or not np.all(np.isfinite(k)):
+            raise InputError(f"{where}: K must be a finite 3x3 matrix, got shape {k.shape}")
+        if abs(k[0, 1]) > 1e-9 * abs(k[0, 0]) or k[1, 0] != 0 or not np.allclose(k[2], [0, 0, 1]):
+            raise InputError(f"{where}: K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew), got {k.tolist()}")
+        try:
+            width, height = size
+        except (TypeError, ValueError):
+            raise InputError(f"{where}: size must be (width, height) in pixels, got {size!r}") from None
+        return Camera(name=name, width=width, height=height, fx=float(k[0, 0]), fy=float(k[1, 1]),
+                      cx=float(k[0, 2]), cy=float(k[1, 2]), T_base_cam=np.asarray(T_base_cam),
+                      depth_min=depth_min, depth_max=depth_max)
+
+    @staticmethod
     def look_at(
         name: str,
         eye: np.ndarray,

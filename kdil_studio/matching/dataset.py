@@ -175,7 +175,7 @@ class DatasetMatcher:
                 results[role] = hit
         missing = [r for r in self.roles if r not in results]
         if missing:
-            scene = self.scene(ep.frame(frame), dataset.cameras, meta.get("objects", ()), key=(name, episode, frame))
+            scene = self.scene(ep.frame(frame), ep.cameras, meta.get("objects", ()), key=(name, episode, frame))
             for role, result in zip(missing, self.match_scene(scene, missing)):
                 results[role] = result
                 if self.cache_dir is not None:

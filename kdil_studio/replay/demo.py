@@ -5,7 +5,8 @@ A dataset holds images on every step, so every step's images and cloud are logge
 frame is matched with top-1, coarse and fine (the session's templates, when it has them) and
 its ground-truth keypoints are logged beside them. A dataset recorded
 without cameras (``<cam>/rgb``, ``<cam>/depth``) gives the robot, the actions and the
-ground truth only.
+ground truth only; one without ``state`` and ``action`` (imported static frames) gives the
+images and clouds only. Each episode's own cameras are used.
 """
 
 from __future__ import annotations
@@ -40,9 +41,10 @@ def record_demo(dataset: EpisodeDataset, episode: int, path: str | Path, image_e
         raise InputError(f"image_every must be >= 1, got {image_every}")
     ep = dataset.episode(episode)
     meta = ep.meta
-    cameras = dataset.cameras
+    cameras = ep.cameras
     images = all(f"{c.name}/{k}" in dataset.keys for c in cameras for k in ("rgb", "depth"))
-    states, actions = ep.array("state"), ep.array("action")
+    robot = "state" in dataset.keys and "action" in dataset.keys  # static frames record no robot
+    states, actions = (ep.array("state"), ep.array("action")) if robot else (None, None)
     with Recording(path, cameras, workspace) as rec:
         log_info(rec, f"# demonstration {Path(dataset.path).name}, episode {ep.index}\n\n"
                       f"- task {meta.get('task')}, instance {meta.get('instance')}, seed {meta.get('seed')}\n"
@@ -58,8 +60,9 @@ def record_demo(dataset: EpisodeDataset, episode: int, path: str | Path, image_e
                 log_frame(rec, frame, cameras)
                 if t == 0 and matcher is not None:
                     log_matches(rec, matcher(frame, cameras))
-            log_robot(rec, states[t])
-            log_action(rec, actions[t])
+            if robot:
+                log_robot(rec, states[t])
+                log_action(rec, actions[t])
         rec.set_step(ep.length)
         success = bool(meta.get("success", True))
         log_outcome(rec, success, "success" if success else "the expert failed")

@@ -258,7 +258,7 @@ class Studio:
             ep = ds.episode(key.episode)
             if not 0 <= key.frame < ep.length:
                 raise InputError(f"frame {key.frame} does not exist (episode {key.episode} has {ep.length} frames)")
-            built = frame_cloud(ep.frame(key.frame), ds.cameras, cloud, roles=ep.meta.get("objects", ()),
+            built = frame_cloud(ep.frame(key.frame), ep.cameras, cloud, roles=ep.meta.get("objects", ()),
                                 features=self.features, key=(key.dataset, key.episode, key.frame))
             scene = FrameScene(key, built)
             with self._scenes_lock:
