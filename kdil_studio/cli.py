@@ -28,6 +28,8 @@ features_app = typer.Typer(no_args_is_help=True, help="Semantic feature backends
 app.add_typer(features_app, name="features")
 session_app = typer.Typer(no_args_is_help=True, help="Sessions: a task, its datasets, templates and runs.")
 app.add_typer(session_app, name="session")
+dataset_app = typer.Typer(no_args_is_help=True, help="Episode datasets (zarr stores).")
+app.add_typer(dataset_app, name="dataset")
 ROOT_OPTION = typer.Option(Path("sessions"), "--root", help="Folder holding the sessions.")
 
 
@@ -288,6 +290,85 @@ def bench_matching_speed(
     result = run(quick=quick, repeats=repeats)
     typer.echo(format_table(result))
     _write_json(json_path, result)
+
+
+@app.command("import")
+def import_cmd(
+    fmt: str = typer.Argument(..., metavar="FORMAT", help="lerobot, knowledgeil, rosbag or folder."),
+    source: Path = typer.Argument(..., help="The recording: a dataset folder, a bag, a folder of frames."),
+    session: str = typer.Option(..., help="Session to import into: <root>/<session>/ (created when missing)."),
+    calibration: Path = typer.Option(None, help="Calibration YAML: K, size, T_base_cam, depth_scale per camera."),
+    cameras: str = typer.Option(None, help="Comma-separated cameras to import (default: all)."),
+    roles: str = typer.Option(None, help="Comma-separated object roles recorded as each episode's objects (a new "
+                                         "session gets them as its task; default: the session's task)."),
+    dataset: str = typer.Option(None, help="Writes <root>/<session>/<dataset>.zarr (default: the source's name)."),
+    mapping: Path = typer.Option(None, help="Mapping YAML (lerobot: state/action/camera keys; rosbag: topics)."),
+    quat: str = typer.Option(None, help="Quaternion order of recorded poses: xyzw or wxyz (default: the format's)."),
+    tolerance: float = typer.Option(0.02, min=0.0, help="Largest gap between associated messages, seconds."),
+    fps: float = typer.Option(30.0, min=0.001, help="Frame rate of a folder whose frames are numbered (timestamps)."),
+    gripper_scale: float = typer.Option(None, help="Metres of gripper width per recorded unit (default: the format's)."),
+    root: Path = ROOT_OPTION,
+) -> None:
+    """Import recordings into a session's dataset: appends, resumable, atomic per episode."""
+    import re
+    import shutil
+
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from kdil_studio.data.importers import ImportOptions, plan_import
+    from kdil_studio.data.importers.writer import write_episodes
+    from kdil_studio.errors import InputError
+    from kdil_studio.session.format import FILE_NAME
+    from kdil_studio.session.store import SessionStore, open_or_create, session_folder
+    from kdil_studio.session.task import Role, TaskSpec, check_name
+
+    folder = session_folder(session, root)
+    existed = folder.exists()
+    task = SessionStore(folder).data["task"] if (folder / FILE_NAME).is_file() else None
+    wanted = tuple(r.strip() for r in roles.split(",") if r.strip()) if roles else ()
+    if task is not None and wanted and list(wanted) != [r["name"] for r in task["roles"]]:
+        raise InputError(f"--roles {','.join(wanted)} differ from session {session}'s task roles "
+                         f"{','.join(r['name'] for r in task['roles'])}")
+    objects = wanted or (tuple(r["name"] for r in task["roles"]) if task is not None else ())
+    spec = TaskSpec(objects[-1], tuple(Role(r) for r in objects)) if wanted and task is None else None
+    name = dataset or re.sub(r"[^A-Za-z0-9_.-]", "_", source.resolve().name.removesuffix(".zarr")).lstrip("_.-")
+    check_name(name or fmt, "--dataset")
+    options = ImportOptions(calibration=calibration, objects=objects, quat=quat, mapping=mapping,
+                            tolerance=tolerance, fps=fps, gripper_scale=gripper_scale,
+                            cameras=tuple(c.strip() for c in cameras.split(",") if c.strip()) if cameras else ())
+    sources = plan_import(fmt, source, options)
+    open_or_create(session, root, task=spec)
+    try:
+        with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("frames"),
+                      TimeRemainingColumn()) as progress:
+            bar = progress.add_task(f"importing {fmt}", total=None)
+            summary = write_episodes(sources, folder / f"{name or fmt}.zarr",
+                                     lambda done, total, _desc: progress.update(bar, completed=done, total=total))
+    except KdilError:
+        if not existed:
+            shutil.rmtree(folder, ignore_errors=True)
+        raise
+    typer.echo(f"imported {summary.imported} episodes ({summary.frames} frames) into {summary.dataset}"
+               + (f"; {summary.skipped} already there" if summary.skipped else "")
+               + f"; it holds {summary.episodes}")
+
+
+@dataset_app.command("verify")
+def dataset_verify(path: Path = typer.Argument(..., help="A dataset folder (<name>.zarr).")) -> None:
+    """Check every chunk of a dataset is present and decodes, and the counts agree with episode_ends."""
+    from rich.progress import Progress
+
+    from kdil_studio.data.verify import verify_dataset
+    from kdil_studio.errors import FormatError
+
+    with Progress(transient=True) as progress:
+        bar = progress.add_task("verifying", total=None)
+        report = verify_dataset(path, progress=lambda done, total: progress.update(bar, completed=done, total=total))
+    for problem in report.problems[1:]:
+        typer.echo(problem, err=True)
+    if not report.ok:
+        raise FormatError(f"{path}: {report.problems[0]} ({len(report.problems)} problems)")
+    typer.echo(f"ok: {path} ({report.episodes} episodes, {report.frames} frames, {report.chunks} chunks)")
 
 
 @app.command("serve")
