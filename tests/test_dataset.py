@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import signal
 import subprocess
 import sys
@@ -15,6 +16,8 @@ from zarr.storage import LocalStore
 
 from _writer_proc import BIG_LENGTH, make_cameras, make_episode
 from kdil_studio.data.dataset import EpisodeDataset
+from kdil_studio.data.episode import Episode
+from kdil_studio.data.verify import verify_dataset
 from kdil_studio.errors import FormatError, InputError, NotFoundError
 from kdil_studio.geometry.camera import Camera
 
@@ -211,3 +214,98 @@ def test_first_episode_killed_leaves_an_empty_dataset(tmp_path: Path) -> None:
     assert repaired.keys == [] and len(repaired) == 0
     repaired.append(make_episode(cameras, 0, 5))
     assert_episode_equal(EpisodeDataset.open(path).episode(0), make_episode(cameras, 0, 5))
+
+
+V1 = Path(__file__).with_name("data") / "v1" / "sim_v1.zarr"
+
+
+def test_a_version_1_dataset_reads_unchanged_and_migrates_on_append(tmp_path: Path) -> None:
+    """tests/data/v1/sim_v1.zarr was written by the version-1 writer (main at e87c161)."""
+    cameras = make_cameras()
+    old = EpisodeDataset.open(V1)
+    assert old.version == 1 and len(old) == 2
+    for i, (seed, length) in enumerate([(0, 2), (1, 3)]):
+        assert_episode_equal(old.episode(i), make_episode(cameras, seed, length))
+        assert old.episode(i).meta["instance"] == f"mug_{seed:03d}"
+        assert [c.to_dict() for c in old.episode(i).cameras] == [c.to_dict() for c in cameras]
+    np.testing.assert_allclose(old.episode(1).timestamps(), [0.0, 0.1, 0.2])
+    copy = tmp_path / "v1.zarr"
+    shutil.copytree(V1, copy)
+    writer = EpisodeDataset.open(copy, mode="a")
+    writer.append(make_episode(cameras, 5, 4))
+    assert zarr.open_group(copy, mode="r").attrs["kdil_dataset"]["schema_version"] == 2
+    assert_episode_equal(EpisodeDataset.open(copy).episode(2), make_episode(cameras, 5, 4))
+    assert verify_dataset(copy).ok
+
+
+def test_per_episode_cameras_and_static_frames(tmp_path: Path) -> None:
+    cameras = make_cameras()
+    moved = [cameras[0], Camera.look_at("side", eye=(0.55, -0.80, 0.55), target=(0.52, 0.0, 0.02), width=40,
+                                        height=32, fx=41.0, fy=41.0)]
+    dataset = EpisodeDataset.create(tmp_path / "ds.zarr", cameras)
+    for cams, seed in ((cameras, 0), (moved, 1)):
+        ep = make_episode(cams, seed, 3)
+        frames = {k: v for k, v in ep.frames.items() if "/" in k}  # images only: static frames
+        frames["timestamp"] = 5.0 + 0.25 * np.arange(3)
+        dataset.append(Episode(cameras=cams, frames=frames, objects=["mug"]))
+    reader = EpisodeDataset.open(tmp_path / "ds.zarr")
+    assert "state" not in reader.keys and "cameras" not in reader.episode(0).meta
+    assert [c.to_dict() for c in reader.episode(1).cameras] == [c.to_dict() for c in moved]
+    assert reader.episode(1).cameras[1].fx == 41.0 and reader.cameras[1].fx == 40.0
+    np.testing.assert_allclose(reader.episode(1).timestamps(), [0.0, 0.25, 0.5])
+    bad = make_episode(cameras, 2, 3)
+    frames = {k: v for k, v in bad.frames.items() if "/" in k}
+    frames["timestamp"] = np.array([1.0, 1.0, 2.0])
+    with pytest.raises(InputError, match="strictly increasing"):
+        dataset.append(Episode(cameras=cameras, frames=frames))
+
+
+@pytest.mark.parametrize("damage", ["deleted", "garbage"])
+def test_a_damaged_chunk_is_an_error_not_zeros(damage: str, two_episodes, capsys, monkeypatch) -> None:
+    path, _ = two_episodes
+    assert verify_dataset(path).ok
+    for key in ("data/state/c/0/0", "data/front/rgb/c/6/0/0/0"):
+        if damage == "deleted":
+            (path / key).unlink()
+        else:
+            (path / key).write_bytes(b"\x00garbage" * 8)
+    view = EpisodeDataset.open(path).episode(1)
+    with pytest.raises(FormatError, match="data/state"):
+        view.array("state")
+    with pytest.raises(FormatError, match="data/front/rgb"):
+        view.frame(1)  # frame 6 of the store
+    assert EpisodeDataset.open(path).episode(0).array("front/rgb").shape == (5, 32, 40, 3)  # intact chunks read
+    report = verify_dataset(path)
+    word = "missing" if damage == "deleted" else "does not decode"
+    assert len(report.problems) == 2 and all(word in p for p in report.problems), report.problems
+    assert "frames 6-6" in " ".join(report.problems) or "data/front/rgb/c/6/0/0/0" in " ".join(report.problems)
+    quick = verify_dataset(path, images=False)  # training's check: decodes only the non-image arrays
+    assert len(quick.problems) == (2 if damage == "deleted" else 1)
+    result = subprocess.run([sys.executable, "-m", "kdil_studio.cli", "dataset", "verify", str(path)],
+                            capture_output=True, text=True)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert result.stderr.strip().splitlines()[-1].startswith("error: ") and "2 problems" in result.stderr
+
+
+def test_verify_finds_counts_that_disagree(two_episodes) -> None:
+    path, _ = two_episodes
+    root = zarr.open_group(path, mode="r+")
+    root["meta/episode_ends"][1] = 11
+    report = verify_dataset(path)
+    assert not report.ok and "episode_ends disagrees" in report.problems[0]
+
+
+def test_train_verifies_its_datasets_first(tmp_path: Path) -> None:
+    from kdil_studio.policy.train_session import train_session
+    from kdil_studio.session.store import open_or_create
+    from kdil_studio.session.task import Role, TaskSpec
+
+    open_or_create("s", tmp_path, task=TaskSpec("mug", (Role("coaster"), Role("mug"))))
+    cameras = make_cameras()
+    dataset = EpisodeDataset.create(tmp_path / "s" / "ds.zarr", cameras)
+    for seed in (0, 2):
+        dataset.append(make_episode(cameras, seed, 5))
+    (tmp_path / "s" / "ds.zarr" / "data" / "action" / "c" / "0" / "0").unlink()
+    with pytest.raises(FormatError, match="data/action: chunk missing .*dataset verify"):
+        train_session("s", obs="oracle", steps=1, root=tmp_path)
+    assert not (tmp_path / "s" / "runs").exists()

@@ -15,6 +15,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
+from kdil_studio.data.verify import require_intact
 from kdil_studio.errors import InputError, NotFoundError
 from kdil_studio.io import atomic_write_json
 from kdil_studio.matching.dataset import json_safe
@@ -110,6 +111,8 @@ def train_session(session: str, obs: str = "fine", steps: int = 1000, device: st
     resolve_device(device)
     sess = Session.open(session, root)
     plan = plan_training(sess, obs, max_demos, templates_dir)
+    for rel in sorted({e.ref.dataset for e in [*plan["train"], *plan["held_out"]]}):
+        require_intact(sess.folder / rel)  # a missing or undecodable chunk refuses the run (it would read as zeros)
     task, roles = plan["task"], plan["roles"]
     tdir = Path(templates_dir) if templates_dir is not None else sess.templates_dir
     backend = dict(sess.data["backend"])
