@@ -569,6 +569,22 @@ def sim_render(
     typer.echo(f"wrote {out}")
 
 
+@bench_app.command("import")
+def bench_import(
+    json_path: Path = JSON_OPTION,
+    frames: int = typer.Option(60, min=2, help="Frames of the made folder."),
+    repeats: int = typer.Option(3, min=1, help="Timed imports (median reported)."),
+    source: Path = typer.Option(None, help="Time this folder source instead of a made one."),
+    workers: int = typer.Option(2, min=1, help="Decoding threads."),
+) -> None:
+    """Frames per second of a folder import (640x480 PNG RGB-D, features excluded); goal >= 30 per camera."""
+    from kdil_studio.bench.import_speed import format_table, run
+
+    result = run(frames=frames, repeats=repeats, source=source, workers=workers)
+    typer.echo(format_table(result))
+    _write_json(json_path, result)
+
+
 @bench_app.command("features")
 def bench_features(
     json_path: Path = JSON_OPTION,

@@ -104,18 +104,20 @@ def depth_to_mm(raw: np.ndarray, scale: float | None, where: str) -> np.ndarray:
     if scale is None:
         raise InputError(f"{where}: depth in unknown units; give depth_scale (units per metre: 1000 for "
                          "millimetres, 5000 for TUM, 1 for metres) in the calibration")
-    metres = raw.astype(np.float64) / float(scale)
-    valid = np.isfinite(metres) & (metres > 0)
-    if not valid.any():
+    sample = raw[::4, ::4].astype(np.float64) / float(scale)  # every 16th pixel decides the unit
+    if not np.any(raw):
         raise InputError(f"{where}: depth is all zero (no valid pixel)")
-    median = float(np.median(metres[valid]))
+    valid = np.isfinite(sample) & (sample > 0)
+    median = float(np.median(sample[valid])) if valid.any() else float(np.nanmax(raw) / float(scale))
     lo, hi = DEPTH_PLAUSIBLE_M
     if not lo <= median <= hi:
         raise InputError(f"{where}: depth in unknown units: its median is {median:.4g} m with depth_scale "
                          f"{scale:g} units per metre (expected {lo}-{hi} m)")
-    mm = np.where(valid, np.rint(metres * 1000.0), 0.0)
-    mm[mm > 65535] = 0  # beyond the uint16 range: invalid, not wrapped
-    return mm.astype(np.uint16)
+    if raw.dtype == np.uint16 and float(scale) == 1000.0:  # already millimetres
+        return raw.copy()
+    mm = raw.astype(np.float32) * np.float32(1000.0 / float(scale))
+    mm[~np.isfinite(mm) | (mm <= 0) | (mm > 65535)] = 0  # beyond the uint16 range: invalid, not wrapped
+    return np.rint(mm).astype(np.uint16)
 
 
 def check_same_size(rgb: np.ndarray, depth: np.ndarray, rgb_where: str, depth_where: str) -> None:
