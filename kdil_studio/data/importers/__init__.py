@@ -63,7 +63,11 @@ def plan_import(fmt: str, source: str | Path, options: ImportOptions) -> list[Ep
     if not source.exists():
         raise InputError(f"{source} does not exist")
     module = importlib.import_module(f"kdil_studio.data.importers.{fmt}")
-    episodes = module.plan(source, options)
+    try:
+        episodes = module.plan(source, options)
+    except ModuleNotFoundError as exc:  # the [import] extra: av, pyarrow, rosbags
+        raise InputError(f"the {fmt} importer needs the Python package {exc.name!r}: "
+                         "pip install 'kdil-studio[import]'") from None
     if not episodes:
         raise InputError(f"{source}: no {fmt} episodes found")
     return episodes
