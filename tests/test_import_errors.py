@@ -190,6 +190,14 @@ def test_bag_without_the_named_topic(ros2, tmp_path, monkeypatch, capsys) -> Non
             needles=("no topic /camera/aligned_depth/image_raw", "/camera/depth/image_raw"))
 
 
+def test_a_real_ros1_bag_without_the_named_topic(tmp_path, monkeypatch, capsys) -> None:
+    """tests/data/inorbit/: a bag recorded by ROS 1's rosbag, holding only two sensor topics."""
+    bag = Path(__file__).with_name("data") / "inorbit" / "fake_sensors_sample.bag"
+    refused(monkeypatch, capsys, tmp_path / ROOT, "rosbag", str(bag), "--session", "s", "--mapping",
+            str(_bag_mapping(tmp_path)), needles=("no topic /camera/color/image_raw", "/my_magnetic_field, "
+                                                                                       "/my_temperature"))
+
+
 def test_a_bad_episode_takes_back_the_whole_run(folder, tmp_path, monkeypatch, capsys) -> None:
     """Two episode folders, the second bad in its last frame (found while loading, after the first
     was appended): the existing dataset is left exactly as it was."""

@@ -179,3 +179,18 @@ def test_camera_from_k_matches_the_calibration() -> None:
     assert (cam.width, cam.height, cam.fx, cam.cx, cam.cy) == (640, 480, 525.0, 319.5, 239.5)
     with pytest.raises(Exception, match="no skew"):
         Camera.from_K(np.array([[525, 1, 319.5], [0, 525, 239.5], [0, 0, 1]]), (640, 480), T_BASE_CAM)
+
+
+def test_the_documented_python_api_runs_on_a_real_frame() -> None:
+    """The ten lines of docs/importing.md, run on the first Redwood frame with the shipped mug template."""
+    text = (Path(__file__).parents[1] / "docs" / "importing.md").read_text()
+    code = text.split("## The one-call Python API")[1].split("```python\n")[1].split("```")[0]
+    assert len([line for line in code.splitlines() if line.strip()]) <= 10
+    rgb, depth_mm = redwood_frames()[0]
+    template = Path(__file__).parents[1] / "kdil_studio" / "templates" / "mug.json"
+    scope = {"K": K, "T_base_cam": T_BASE_CAM, "rgb": rgb, "depth_mm": depth_mm,
+             "lower": np.array([-1.5, -1.5, -1.0]), "upper": np.array([2.5, 1.5, 2.0])}
+    exec(code.replace('"templates/mug.json"', repr(str(template))), scope)
+    result, scene = scope["result"], scope["scene"]
+    assert len(scene.cloud) > 1000 and scene.cloud.features is not None
+    assert result.positions.shape == (len(scope["KnowledgeTemplate"].load(template).keypoints), 3)
