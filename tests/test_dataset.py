@@ -309,3 +309,27 @@ def test_train_verifies_its_datasets_first(tmp_path: Path) -> None:
     with pytest.raises(FormatError, match="data/action: chunk missing .*dataset verify"):
         train_session("s", obs="oracle", steps=1, root=tmp_path)
     assert not (tmp_path / "s" / "runs").exists()
+
+
+def test_append_in_batches_and_a_bad_batch_leaves_the_dataset_as_it_was(tmp_path: Path) -> None:
+    cameras = make_cameras()
+    whole = make_episode(cameras, 4, 9)
+    whole.frames["timestamp"] = 10.0 + 0.1 * np.arange(9)
+    parts = [{k: v[i:i + 3] for k, v in whole.frames.items()} for i in (0, 3, 6)]
+    dataset = EpisodeDataset.create(tmp_path / "ds.zarr", cameras)
+    head = make_episode(cameras, 4, 3)
+    head.frames = parts[0]
+    dataset.append(head, iter(parts[1:]))
+    assert_episode_equal(EpisodeDataset.open(tmp_path / "ds.zarr").episode(0), whole)
+    bad = [dict(p) for p in parts]
+    bad[2]["timestamp"] = bad[2]["timestamp"] - 1.0  # goes back in time in the last batch
+    with pytest.raises(InputError, match="strictly increasing"):
+        dataset.append(head, iter(bad[1:]))
+    wrong = [dict(p) for p in parts]
+    wrong[1]["state"] = wrong[1]["state"][:, :9].copy()
+    with pytest.raises(InputError, match="state has frame shape"):
+        dataset.append(head, iter(wrong[1:]))
+    reader = EpisodeDataset.open(tmp_path / "ds.zarr")
+    assert len(reader) == 1 and reader.num_frames == 9
+    assert zarr.open_group(tmp_path / "ds.zarr", mode="r")["data/front/rgb"].shape[0] == 9
+    assert verify_dataset(tmp_path / "ds.zarr").ok

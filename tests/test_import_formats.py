@@ -43,6 +43,10 @@ def test_folder_redwood_resumes_and_the_session_trains_on_it(tmp_path, monkeypat
     np.testing.assert_allclose(ep.cameras[0].K(), K)
     np.testing.assert_allclose(ep.cameras[0].T_base_cam, T_BASE_CAM, atol=1e-7)
     assert "state" not in ds.keys  # static frames
+    from kdil_studio.replay.demo import record_demo
+
+    rrd = record_demo(ds, 0, tmp_path / "redwood.rrd")  # a replay shows images and clouds, no robot
+    assert rrd.stat().st_size > 100_000
     sess = Session.open("real", root)
     assert sess.task.role_names == ["sofa"]
     assert [e.ref.episode for e in sess.training_episodes()] == [0]

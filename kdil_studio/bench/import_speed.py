@@ -3,7 +3,9 @@
 Each repeat imports the same folder into a fresh dataset (planning, decoding, checks, zarr
 compression and the commits; no features) and is timed end to end; the median frames per
 second over the repeats is reported against the goal of :data:`GOAL_FPS` per camera on this
-machine's cores. Without ``--source`` the folder is made once: camera-like frames (smooth
+machine's cores, beside the CPU time per frame (all threads; on a shared machine the wall
+time grows with the other jobs, the CPU time much less) and the frame rate that CPU time allows on
+the idle cores the decoding threads use. Without ``--source`` the folder is made once: camera-like frames (smooth
 shading, sensor noise of a few levels, depth of a tilted plane with 1 mm noise and 5% holes),
 so PNG and zstd see data that compresses like a real camera's, not noise or flat colour.
 """
@@ -12,6 +14,7 @@ from __future__ import annotations
 
 import os
 import platform
+import resource
 import statistics
 import tempfile
 import time
@@ -56,21 +59,30 @@ def run(frames: int = 60, repeats: int = 3, source: Path | None = None, workers:
         tmp_path = Path(tmp)
         src = Path(source) if source is not None else make_folder(tmp_path / "frames", frames)
         options = ImportOptions(workers=workers)
-        times, counts = [], []
+        times, cpu, counts = [], [], []
         with StealMeter() as steal:
             for r in range(repeats):
-                start = time.perf_counter()
+                start, start_cpu = time.perf_counter(), _cpu_seconds()
                 summary = write_episodes(plan_import("folder", src, options), tmp_path / f"out{r}.zarr")
                 times.append(time.perf_counter() - start)
+                cpu.append(_cpu_seconds() - start_cpu)
                 counts.append(summary.frames)
         size = sum(p.stat().st_size for p in (tmp_path / "out0.zarr").rglob("*") if p.is_file())
     fps = [n / t for n, t in zip(counts, times)]
+    cpu_ms = statistics.median(1000 * c / n for c, n in zip(cpu, counts))
     return {"frames": counts[0], "repeats": repeats, "workers": workers, "seconds": times,
+            "cpu_ms_per_frame_median": cpu_ms, "cpu_bound_fps": 1000 * min(workers, os.cpu_count() or 1) / cpu_ms,
             "fps_median": statistics.median(fps), "fps": fps, "goal_fps": GOAL_FPS,
             "met": statistics.median(fps) >= GOAL_FPS, "dataset_mb_per_frame": size / counts[0] / 1e6,
             "source": str(source) if source is not None else "made (camera-like)",
             "host": {"cpus": os.cpu_count(), "processor": _cpu_model(), "python": platform.python_version(),
                      "steal_percent": steal.percent}}
+
+
+def _cpu_seconds() -> float:
+    """CPU time (user + system) of this process and all its threads, seconds."""
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
 
 
 def _cpu_model() -> str:
@@ -91,6 +103,8 @@ def format_table(result: dict[str, Any]) -> str:
         f"{result['workers']} decoding threads",
         f"median {result['fps_median']:.1f} frames/s (runs: {', '.join(f'{f:.1f}' for f in result['fps'])}); goal "
         f">= {result['goal_fps']:.0f}: {'met' if result['met'] else 'NOT met'}",
+        f"CPU {result['cpu_ms_per_frame_median']:.1f} ms per frame (all threads): at most "
+        f"{result['cpu_bound_fps']:.1f} frames/s on {min(result['workers'], host['cpus'] or 1)} idle cores",
         f"dataset {result['dataset_mb_per_frame']:.2f} MB per frame; host {host['cpus']} CPUs, {host['processor']}; "
         f"{describe_steal(host['steal_percent'])}",
     ])

@@ -62,7 +62,7 @@ loss is not promised (zarr does not fsync).
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Literal
@@ -373,12 +373,19 @@ class EpisodeDataset:
                               f"({first_line(exc)}); `kdil-studio dataset verify {self.path}` lists every "
                               "problem") from None
 
-    def append(self, episode: Episode) -> None:
+    def append(self, episode: Episode, more: Iterable[Mapping[str, np.ndarray]] = ()) -> None:
         """Append ``episode`` atomically (see the commit protocol in the module docstring).
+
+        Args:
+            episode: the episode, with its first (or only) frames.
+            more: further batches of the same episode's frames (same keys, shapes and dtypes;
+                ``timestamp`` continuing to increase), written as they come and committed with
+                the rest: a long episode never has to be in memory at once.
 
         Raises:
             InputError: the dataset is read-only, or the episode's cameras, keys, shapes,
-                dtypes or metadata do not fit the dataset.
+                dtypes or metadata do not fit the dataset. An error in a later batch (or any
+                exception ``more`` raises) leaves the dataset as it was.
         """
         if self.mode != "a":
             raise InputError(f"dataset {self.path} is open read-only; open it with mode='a' to append")
@@ -388,27 +395,44 @@ class EpisodeDataset:
         own = [c.to_dict() for c in episode.cameras]
         if own != [c.to_dict() for c in self._cameras]:
             record["cameras"] = own
-        record["length"] = episode.length
         try:
             record = json.loads(json.dumps(record, allow_nan=False))
         except (TypeError, ValueError) as exc:
             raise InputError(f"episode metadata is not JSON-serialisable: {exc}") from exc
-        start, end = self.num_frames, self.num_frames + episode.length
+        start = end = self.num_frames
         data = self._root["data"]
         with self._store.lenient():
-            for key, value in frames.items():
-                if key not in self._arrays:
-                    chunks = (1, *value.shape[1:]) if image_kind(key) else (_TIME_CHUNK, *value.shape[1:])
-                    self._arrays[key] = data.create_array(
-                        key, shape=(0, *value.shape[1:]), chunks=chunks, dtype=value.dtype, compressors=_compressor(),
-                        config={"write_empty_chunks": True},
-                    )
-                array = self._arrays[key]
-                array.resize((end, *value.shape[1:]))
-                array[start:end] = value
-            ends = self._root["meta/episode_ends"]
-            ends.resize((len(self._episodes) + 1,))
-            ends[len(self._episodes)] = end
+            try:
+                batch: Mapping[str, np.ndarray] = frames
+                batches = iter(more)
+                while True:
+                    n = len(next(iter(batch.values())))
+                    for key, value in batch.items():
+                        if key not in self._arrays:
+                            chunks = (1, *value.shape[1:]) if image_kind(key) else (_TIME_CHUNK, *value.shape[1:])
+                            self._arrays[key] = data.create_array(
+                                key, shape=(0, *value.shape[1:]), chunks=chunks, dtype=value.dtype,
+                                compressors=_compressor(), config={"write_empty_chunks": True},
+                            )
+                        array = self._arrays[key]
+                        array.resize((end + n, *value.shape[1:]))
+                        array[end:end + n] = value
+                    end += n
+                    last = batch.get("timestamp")
+                    nxt = next(batches, None)
+                    if nxt is None:
+                        break
+                    batch = self._validate(Episode(cameras=episode.cameras, frames=dict(nxt)))
+                    if last is not None and batch["timestamp"][0] <= last[-1]:
+                        raise InputError(f"timestamp must be strictly increasing: frame {end - start} at "
+                                         f"{batch['timestamp'][0]!r} s follows {last[-1]!r} s")
+                ends = self._root["meta/episode_ends"]
+                ends.resize((len(self._episodes) + 1,))
+                ends[len(self._episodes)] = end
+            except BaseException:
+                self._truncate_to_record()
+                raise
+        record["length"] = end - start
         self._root["meta"].attrs["episodes"] = [*self._episodes, record]
         self._episodes = [*self._episodes, record]
         self._ends = np.append(self._ends, np.int64(end))

@@ -24,8 +24,8 @@ import numpy as np
 from kdil_studio.data.episode import Episode
 from kdil_studio.data.importers import ImportOptions
 from kdil_studio.data.importers.calibration import load_calibration
-from kdil_studio.data.importers.frames import (check_same_size, check_timestamps, depth_to_mm, load_all,
-                                               read_depth_raw, read_rgb)
+from kdil_studio.data.importers.frames import (BATCH_FRAMES, check_same_size, check_timestamps, depth_to_mm,
+                                               load_all, prefetched, read_depth_raw, read_rgb)
 from kdil_studio.data.importers.writer import EpisodeSource
 from kdil_studio.errors import InputError
 
@@ -68,17 +68,20 @@ def _plan_episode(folder: Path, options: ImportOptions) -> EpisodeSource:
     first_rgb, first_depth = _read_pair(pairs[0], calib.depth_scale)
     camera = calib.camera(size=(first_rgb.shape[1], first_rgb.shape[0]), where=str(calib_path))
 
-    def load(progress) -> Episode:
-        frames = load_all(pairs, lambda p: _read_pair(p, calib.depth_scale, camera.width, camera.height), progress,
-                          workers=options.workers)
-        return Episode(
-            cameras=[camera],
-            frames={f"{camera.name}/rgb": np.stack([f[0] for f in frames]),
-                    f"{camera.name}/depth": np.stack([f[1] for f in frames]),
-                    "timestamp": stamps},
-            objects=list(options.objects),
-            source={"format": "folder", "path": str(folder.resolve()), "id": f"folder:{folder.resolve()}"},
-        )
+    def load(progress) -> tuple[Episode, object]:
+        def batches():
+            for i in range(0, len(pairs), BATCH_FRAMES):
+                frames = load_all(pairs[i:i + BATCH_FRAMES],
+                                  lambda p: _read_pair(p, calib.depth_scale, camera.width, camera.height),
+                                  lambda n, i=i: progress(i + n), workers=options.workers)
+                yield {f"{camera.name}/rgb": np.stack([f[0] for f in frames]),
+                       f"{camera.name}/depth": np.stack([f[1] for f in frames]),
+                       "timestamp": stamps[i:i + BATCH_FRAMES]}
+
+        rest = prefetched(batches())
+        return Episode(cameras=[camera], frames=next(rest), objects=list(options.objects),
+                       source={"format": "folder", "path": str(folder.resolve()),
+                               "id": f"folder:{folder.resolve()}"}), rest
 
     return EpisodeSource(f"folder:{folder.resolve()}", len(pairs), load)
 

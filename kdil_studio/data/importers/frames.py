@@ -6,7 +6,7 @@ Depth is converted to uint16 millimetres (0 = invalid), the dataset's unit.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -23,6 +23,8 @@ QUAT_ORDERS = ("xyzw", "wxyz")
 """Quaternion component orders an importer accepts."""
 _QUAT_NORM_TOLERANCE = 0.05
 """Largest deviation of a quaternion's norm from 1 accepted (it is then normalised)."""
+BATCH_FRAMES = 32
+"""Frames an importer decodes and writes at a time (a long episode is never in memory whole)."""
 _PNG_END = b"IEND\xaeB`\x82"
 _JPEG_END = b"\xff\xd9"
 
@@ -187,3 +189,16 @@ def load_all(items: list, read: Callable[[Any], Any], progress: Callable[[int], 
             if progress is not None:
                 progress(n + 1)
         return out
+
+
+def prefetched(batches: Iterator[Any]) -> Iterator[Any]:
+    """``batches`` with each next batch computed in a background thread while the caller writes the
+    previous one (decoding overlaps compression); errors are raised where the batch is taken."""
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        future = pool.submit(next, batches, None)
+        while True:
+            item = future.result()
+            if item is None:
+                return
+            future = pool.submit(next, batches, None)
+            yield item

@@ -29,8 +29,9 @@ import numpy as np
 from kdil_studio.data.episode import Episode
 from kdil_studio.data.importers import ImportOptions
 from kdil_studio.data.importers.calibration import check_rigid, load_calibration
-from kdil_studio.data.importers.frames import (check_same_size, check_timestamps, depth_to_mm, load_all,
-                                               next_actions, pose_state, quat_rotations, read_depth_raw, read_rgb)
+from kdil_studio.data.importers.frames import (BATCH_FRAMES, check_same_size, check_timestamps, depth_to_mm,
+                                               load_all, next_actions, pose_state, prefetched, quat_rotations,
+                                               read_depth_raw, read_rgb)
 from kdil_studio.data.importers.writer import EpisodeSource
 from kdil_studio.errors import InputError
 from kdil_studio.geometry.camera import Camera
@@ -114,7 +115,12 @@ def _plan_demo(demo: Path, root: Path, extra: dict, options: ImportOptions) -> E
     cameras = [_camera(cam, calib_dir, size_of[cam], extra) for cam in names]
     sid = f"knowledgeil:{demo.resolve()}"
 
-    def load(progress) -> Episode:
+    def load(progress) -> tuple[Episode, object]:
+        tcp = np.stack([_vector(demo / "tcp" / f"{f}.npy", 7)[:7] for f in frames])
+        grip = np.array([_vector(demo / "gripper_command" / f"{f}.npy", 1)[0] for f in frames])
+        state = pose_state(tcp[:, :3], quat_rotations(tcp[:, 3:7], quat, f"{demo / 'tcp'}"), grip * scale)
+        action = next_actions(state)
+
         def read(f: str) -> list:
             out = []
             for cam in cameras:
@@ -126,19 +132,23 @@ def _plan_demo(demo: Path, root: Path, extra: dict, options: ImportOptions) -> E
                     raise InputError(f"{rgb_path}: frame is {rgb.shape[1]}x{rgb.shape[0]}, camera {cam.name} is "
                                      f"{cam.width}x{cam.height}")
                 out += [rgb, depth]
-            return out + [_vector(demo / "tcp" / f"{f}.npy", 7), _vector(demo / "gripper_command" / f"{f}.npy", 1)]
+            return out
 
-        rows = load_all(frames, read, progress, workers=options.workers)
-        tcp = np.stack([r[-2][:7] for r in rows])
-        state = pose_state(tcp[:, :3], quat_rotations(tcp[:, 3:7], quat, f"{demo / 'tcp'}"),
-                           np.array([r[-1][0] for r in rows]) * scale)
-        data = {"state": state, "action": next_actions(state), "timestamp": stamps}
-        for i, cam in enumerate(cameras):
-            data[f"{cam.name}/rgb"] = np.stack([r[2 * i] for r in rows])
-            data[f"{cam.name}/depth"] = np.stack([r[2 * i + 1] for r in rows])
-        return Episode(cameras=cameras, frames=data, objects=list(options.objects),
+        def batches():
+            for i in range(0, len(frames), BATCH_FRAMES):
+                rows = load_all(frames[i:i + BATCH_FRAMES], read, lambda n, i=i: progress(i + n),
+                                workers=options.workers)
+                part = slice(i, i + BATCH_FRAMES)
+                data = {"state": state[part], "action": action[part], "timestamp": stamps[part]}
+                for j, cam in enumerate(cameras):
+                    data[f"{cam.name}/rgb"] = np.stack([r[2 * j] for r in rows])
+                    data[f"{cam.name}/depth"] = np.stack([r[2 * j + 1] for r in rows])
+                yield data
+
+        rest = prefetched(batches())
+        return Episode(cameras=cameras, frames=next(rest), objects=list(options.objects),
                        source={"format": "knowledgeil", "path": str(demo.resolve()), "id": sid,
-                               "calibration": calib_id})
+                               "calibration": calib_id}), rest
 
     return EpisodeSource(sid, len(frames), load)
 

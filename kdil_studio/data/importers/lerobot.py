@@ -36,7 +36,7 @@ values in this project's layout)::
     action: {key: action, layout: pos_quat_gripper}   # optional: default the next frame's state
 
 LeRobot datasets carry no camera calibration: ``--calibration`` gives every camera's K and
-``T_base_cam``.
+``T_base_cam``. An episode is decoded whole before it is written (one batch).
 """
 
 from __future__ import annotations
@@ -107,8 +107,8 @@ def plan(source: Path, options: ImportOptions) -> list[EpisodeSource]:
             if not isinstance(row.get(key), int):
                 raise InputError(f"{source / 'meta/episodes'}: episode row lacks {key!r}")
         sid = f"lerobot:{source.resolve()}#{row['episode_index']}"
-        out.append(EpisodeSource(sid, int(row["length"]), lambda progress, row=row, sid=sid: _load(
-            source, info, float(fps), row, cameras, state, action, calibration, options, sid, progress)))
+        out.append(EpisodeSource(sid, int(row["length"]), lambda progress, row=row, sid=sid: (_load(
+            source, info, float(fps), row, cameras, state, action, calibration, options, sid, progress), ())))
     return out
 
 

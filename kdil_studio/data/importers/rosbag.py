@@ -21,7 +21,8 @@ Camera extrinsics: ``T_base_cam`` from ``--calibration`` when it has one, else t
 ``header.frame_id``. Association: the first camera's colour frames are the episode's frames
 (their header stamps its timestamps, which must increase strictly); every other stream
 contributes its message nearest in time, and a frame with a stream farther than
-``--tolerance`` is dropped. The action of a frame is the next frame's state.
+``--tolerance`` is dropped. The action of a frame is the next frame's state. A bag's episode is
+read in one pass and held in memory until it is written (association needs every stream's stamps).
 """
 
 from __future__ import annotations
@@ -133,7 +134,7 @@ def _plan_bag(bag: Path, mapping: _Mapping, calibration: dict[str, CameraCalibra
     finally:
         reader.close()
     sid = f"rosbag:{bag.resolve()}"
-    return EpisodeSource(sid, frames, lambda progress: _load(bag, sid, mapping, calibration, options, progress))
+    return EpisodeSource(sid, frames, lambda progress: (_load(bag, sid, mapping, calibration, options, progress), ()))
 
 
 def _stamp(msg: Any) -> float:

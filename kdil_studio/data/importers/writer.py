@@ -2,8 +2,8 @@
 
 An importer first *plans* (lists the episodes of a source and checks what is cheap to check:
 files present, sizes, calibration, timestamps), then :func:`write_episodes` loads each
-planned episode whole (decoding its frames, with every check on the pixels), and appends it
-with the dataset's commit protocol (:mod:`kdil_studio.data.dataset`). Resuming: an episode
+planned episode (decoding its frames in batches, with every check on the pixels) and appends it
+with the dataset's commit protocol, one commit when its last batch is written (:mod:`kdil_studio.data.dataset`). Resuming: an episode
 whose ``source.id`` the dataset already records is skipped, so a killed import run again
 continues where it stopped (also after Ctrl-C, which keeps the committed episodes). Bad input: the first :class:`~kdil_studio.errors.KdilError`
 takes back every episode this run appended (:meth:`EpisodeDataset.truncate`) and removes a
@@ -13,7 +13,7 @@ dataset the run created, so the dataset is as it was before the run, and the err
 from __future__ import annotations
 
 import shutil
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,8 +33,9 @@ class EpisodeSource:
     """Stable identity (format, path and episode), recorded as ``source.id``: what a resumed import skips."""
     frames: int
     """Frames it will have (for progress)."""
-    load: Callable[[Callable[[int], None]], Episode] = field(repr=False)
-    """Reads and checks the episode's frames, calling its argument with the frames read so far."""
+    load: Callable[[Callable[[int], None]], tuple[Episode, Iterable[dict]]] = field(repr=False)
+    """Reads and checks the episode: the episode with its first frames, and the further batches of
+    frames (read as they are taken); calls its argument with the frames read so far."""
 
 
 @dataclass(frozen=True)
@@ -76,12 +77,12 @@ def write_episodes(sources: Sequence[EpisodeSource], path: str | Path,
                 if progress is not None:
                     progress(finished + n, total, desc)
 
-            episode = source.load(on_frame)
+            episode, more = source.load(on_frame)
             if dataset is None:
                 dataset = EpisodeDataset.create(path, episode.cameras)
-            dataset.append(episode)
+            dataset.append(episode, more)
             finished += source.frames
-            frames += episode.length
+            frames += dataset.episode(-1).length
             if progress is not None:
                 progress(finished, total, source.id)
     except KdilError:
