@@ -319,19 +319,20 @@ def import_cmd(
     from kdil_studio.data.importers.writer import write_episodes
     from kdil_studio.errors import InputError
     from kdil_studio.session.format import FILE_NAME
-    from kdil_studio.session.store import SessionStore, open_or_create, session_folder
+    from kdil_studio.session.store import LOCK_NAME, SessionStore, open_or_create, session_folder
     from kdil_studio.session.task import Role, TaskSpec, check_name
 
     folder = session_folder(session, root)
-    existed = folder.exists()
-    task = SessionStore(folder).data["task"] if (folder / FILE_NAME).is_file() else None
+    existed, had_session = folder.exists(), (folder / FILE_NAME).is_file()
+    task = SessionStore(folder).data["task"] if had_session else None
     wanted = tuple(r.strip() for r in roles.split(",") if r.strip()) if roles else ()
     if task is not None and wanted and list(wanted) != [r["name"] for r in task["roles"]]:
         raise InputError(f"--roles {','.join(wanted)} differ from session {session}'s task roles "
                          f"{','.join(r['name'] for r in task['roles'])}")
     objects = wanted or (tuple(r["name"] for r in task["roles"]) if task is not None else ())
     spec = TaskSpec(objects[-1], tuple(Role(r) for r in objects)) if wanted and task is None else None
-    name = dataset or re.sub(r"[^A-Za-z0-9_.-]", "_", source.resolve().name.removesuffix(".zarr")).lstrip("_.-")
+    base = source.resolve()
+    name = dataset or re.sub(r"[^A-Za-z0-9_.-]", "_", base.stem if base.is_file() else base.name).lstrip("_.-")
     check_name(name or fmt, "--dataset")
     options = ImportOptions(calibration=calibration, objects=objects, quat=quat, mapping=mapping,
                             tolerance=tolerance, fps=fps, gripper_scale=gripper_scale,
@@ -344,9 +345,12 @@ def import_cmd(
             bar = progress.add_task(f"importing {fmt}", total=None)
             summary = write_episodes(sources, folder / f"{name or fmt}.zarr",
                                      lambda done, total, _desc: progress.update(bar, completed=done, total=total))
-    except KdilError:
+    except KdilError:  # the writer took its episodes back; the session it made goes too
         if not existed:
             shutil.rmtree(folder, ignore_errors=True)
+        elif not had_session:
+            for made in (FILE_NAME, LOCK_NAME):
+                (folder / made).unlink(missing_ok=True)
         raise
     typer.echo(f"imported {summary.imported} episodes ({summary.frames} frames) into {summary.dataset}"
                + (f"; {summary.skipped} already there" if summary.skipped else "")

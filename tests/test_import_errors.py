@@ -229,3 +229,24 @@ def _bag_mapping(tmp_path: Path, depth: str = "/camera/depth/image_raw", tcp: bo
         mapping.update({"tcp": {"frame": "tool0"}, "gripper": {"topic": "/joint_states"}})
     path.write_text(yaml.safe_dump(mapping))
     return path
+
+
+@pytest.mark.parametrize("args,needle", [
+    (("nope",), "unknown format 'nope'"),
+    (("folder", "--quat", "abcd"), "--quat must be xyzw or wxyz"),
+    (("folder", "--dataset", "../x"), "--dataset"),
+    (("rosbag",), "--mapping"),
+    (("lerobot",), "meta/info.json: missing"),
+])
+def test_bad_options(args, needle, folder, tmp_path, monkeypatch, capsys) -> None:
+    refused(monkeypatch, capsys, tmp_path / ROOT, args[0], str(folder), *args[1:], "--session", "s", needles=(needle,))
+
+
+def test_a_failed_import_into_a_folder_without_a_session_leaves_no_session(folder, tmp_path, monkeypatch,
+                                                                           capsys) -> None:
+    root = tmp_path / ROOT
+    (root / "s").mkdir(parents=True)
+    (root / "s" / "notes.txt").write_text("mine")
+    cv2.imwrite(str(folder / "depth" / "00002.png"), np.zeros((480, 640), np.uint16))  # found while loading
+    refused(monkeypatch, capsys, root, "folder", str(folder), "--session", "s", needles=("all zero",))
+    assert sorted(p.name for p in (root / "s").iterdir()) == ["notes.txt"]

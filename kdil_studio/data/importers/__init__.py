@@ -50,6 +50,16 @@ class ImportOptions:
     workers: int = 2
     """Decoding threads."""
 
+    def __post_init__(self) -> None:
+        if self.quat not in (None, "xyzw", "wxyz"):
+            raise InputError(f"--quat must be xyzw or wxyz, got {self.quat!r}")
+        for name, value, ok in (("--tolerance", self.tolerance, self.tolerance >= 0), ("--fps", self.fps, self.fps > 0),
+                                ("workers", self.workers, self.workers >= 1)):
+            if not ok or value != value:
+                raise InputError(f"{name} must be {'>= 0' if name == '--tolerance' else '> 0'}, got {value}")
+        if self.gripper_scale is not None and not abs(self.gripper_scale) < float("inf"):
+            raise InputError(f"--gripper-scale must be a finite number, got {self.gripper_scale}")
+
 
 def plan_import(fmt: str, source: str | Path, options: ImportOptions) -> list[EpisodeSource]:
     """The episodes ``source`` holds in format ``fmt`` (checked as far as is cheap; nothing is written).
