@@ -47,8 +47,10 @@ def quat_xyzw(rot: np.ndarray) -> np.ndarray:
     return Rotation.from_matrix(rot).as_quat()
 
 
-def write_bag(path: Path, ros2: bool, stamps: list[float] | None = None, with_tf: bool = True) -> Path:
-    """A bag of the three Redwood frames (module docstring); ``stamps`` overrides the colour stamps."""
+def write_bag(path: Path, ros2: bool, stamps: list[float] | None = None, with_tf: bool = True,
+              compressed: bool = False) -> Path:
+    """A bag of the three Redwood frames (module docstring); ``stamps`` overrides the colour stamps;
+    ``compressed``: CompressedImage topics instead (PNG colour, image_transport's compressedDepth PNG)."""
     from rosbags.typesys import Stores, get_typestore
 
     store = get_typestore(Stores.ROS2_HUMBLE if ros2 else Stores.ROS1_NOETIC)
@@ -76,13 +78,22 @@ def write_bag(path: Path, ros2: bool, stamps: list[float] | None = None, with_tf
     Image, Info = T["sensor_msgs/msg/Image"], T["sensor_msgs/msg/CameraInfo"]
     ROI = T["sensor_msgs/msg/RegionOfInterest"]
     messages = []  # (topic, msgtype, time, message)
+    Compressed = T["sensor_msgs/msg/CompressedImage"]
     for i, ((rgb, depth), t) in enumerate(zip(frames, stamps)):
-        messages.append(("/camera/color/image_raw", "sensor_msgs/msg/Image", t, Image(
-            header=header(t, "camera_optical"), height=480, width=640, encoding="rgb8", is_bigendian=0, step=640 * 3,
-            data=rgb.reshape(-1))))
-        messages.append(("/camera/depth/image_raw", "sensor_msgs/msg/Image", t + 0.005, Image(
-            header=header(t + 0.005, "camera_optical"), height=480, width=640, encoding="16UC1", is_bigendian=0,
-            step=640 * 2, data=depth.astype("<u2").view(np.uint8).reshape(-1))))
+        if compressed:
+            png = cv2.imencode(".png", rgb[..., ::-1])[1].reshape(-1)
+            messages.append(("/camera/color/image_raw", "sensor_msgs/msg/CompressedImage", t, Compressed(
+                header=header(t, "camera_optical"), format="rgb8; png compressed bgr8", data=png)))
+            dpng = np.concatenate([np.zeros(12, np.uint8), cv2.imencode(".png", depth)[1].reshape(-1)])
+            messages.append(("/camera/depth/image_raw", "sensor_msgs/msg/CompressedImage", t + 0.005, Compressed(
+                header=header(t + 0.005, "camera_optical"), format="16UC1; compressedDepth png", data=dpng)))
+        else:
+            messages.append(("/camera/color/image_raw", "sensor_msgs/msg/Image", t, Image(
+                header=header(t, "camera_optical"), height=480, width=640, encoding="rgb8", is_bigendian=0,
+                step=640 * 3, data=rgb.reshape(-1))))
+            messages.append(("/camera/depth/image_raw", "sensor_msgs/msg/Image", t + 0.005, Image(
+                header=header(t + 0.005, "camera_optical"), height=480, width=640, encoding="16UC1", is_bigendian=0,
+                step=640 * 2, data=depth.astype("<u2").view(np.uint8).reshape(-1))))
         if with_tf:
             messages.append(("/tf", "tf2_msgs/msg/TFMessage", t, T["tf2_msgs/msg/TFMessage"](
                 transforms=[transform("base_link", "tool0", tcp_poses(len(frames))[i], t)])))

@@ -94,9 +94,9 @@ def test_knowledgeil(quat, tmp_path, monkeypatch, capsys) -> None:
     np.testing.assert_allclose(ep.cameras[0].T_base_cam, T_BASE_CAM, atol=1e-7)
 
 
-@pytest.mark.parametrize("ros2", [True, False])
-def test_rosbag(ros2, tmp_path, monkeypatch, capsys) -> None:
-    bag = write_bag(tmp_path / ("bag2" if ros2 else "bag1.bag"), ros2)
+@pytest.mark.parametrize("ros2,compressed", [(True, False), (False, False), (True, True)])
+def test_rosbag(ros2, compressed, tmp_path, monkeypatch, capsys) -> None:
+    bag = write_bag(tmp_path / ("bag2" if ros2 else "bag1.bag"), ros2, compressed=compressed)
     mapping = tmp_path / "m.yaml"
     mapping.write_text(yaml.safe_dump({
         "cameras": {"front": {"rgb": "/camera/color/image_raw", "depth": "/camera/depth/image_raw",
