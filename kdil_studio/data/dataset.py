@@ -269,7 +269,8 @@ class EpisodeDataset:
             info = root.attrs.get("kdil_dataset")
             has_parts = "data" in root and "meta" in root
         except (zarr.errors.GroupNotFoundError, zarr.errors.NodeTypeValidationError, ValueError, TypeError) as exc:
-            raise FormatError(f"{path} is not a kdil-studio dataset (no zarr 3 group there: {first_line(exc)})") from None
+            raise FormatError(f"{path} is not a kdil-studio dataset, or its metadata is damaged "
+                              f"({first_line(exc)})") from None
         if not isinstance(info, dict) or not has_parts:
             raise FormatError(f"{path} is not a kdil-studio dataset (root attribute 'kdil_dataset' or data/meta missing)")
         version = info.get("schema_version")

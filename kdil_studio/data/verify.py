@@ -105,4 +105,5 @@ def require_intact(path: str | Path, images: bool = False) -> None:
     report = verify_dataset(path, images=images)
     if not report.ok:
         more = f" (and {len(report.problems) - 1} more problems)" if len(report.problems) > 1 else ""
-        raise FormatError(f"{path}: {report.problems[0]}{more}; run `kdil-studio dataset verify {path}`")
+        first = report.problems[0] if report.problems[0].startswith(str(path)) else f"{path}: {report.problems[0]}"
+        raise FormatError(f"{first}{more}; run `kdil-studio dataset verify {path}`")
