@@ -371,8 +371,7 @@ def dataset_verify(path: Path = typer.Argument(..., help="A dataset folder (<nam
     for problem in report.problems[1:]:
         typer.echo(problem, err=True)
     if not report.ok:
-        first = report.problems[0] if report.problems[0].startswith(str(path)) else f"{path}: {report.problems[0]}"
-        raise FormatError(f"{first} ({len(report.problems)} problems)")
+        raise FormatError(report.summary())
     typer.echo(f"ok: {path} ({report.episodes} episodes, {report.frames} frames, {report.chunks} chunks)")
 
 

@@ -45,6 +45,11 @@ class VerifyReport:
     def ok(self) -> bool:
         return not self.problems
 
+    def summary(self) -> str:
+        """One line: the first problem, naming the dataset, and how many there are."""
+        first = self.problems[0] if self.problems[0].startswith(self.path) else f"{self.path}: {self.problems[0]}"
+        return f"{first} ({len(self.problems)} problem{'s' if len(self.problems) > 1 else ''})"
+
 
 def verify_dataset(path: str | Path, images: bool = True,
                    progress: Callable[[int, int], None] | None = None) -> VerifyReport:
@@ -104,6 +109,4 @@ def require_intact(path: str | Path, images: bool = False) -> None:
     """Raise :class:`FormatError` with the first problem (and their count) unless the dataset verifies."""
     report = verify_dataset(path, images=images)
     if not report.ok:
-        more = f" (and {len(report.problems) - 1} more problems)" if len(report.problems) > 1 else ""
-        first = report.problems[0] if report.problems[0].startswith(str(path)) else f"{path}: {report.problems[0]}"
-        raise FormatError(f"{first}{more}; run `kdil-studio dataset verify {path}`")
+        raise FormatError(f"{report.summary()}; run `kdil-studio dataset verify {path}`")
