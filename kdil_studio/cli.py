@@ -233,7 +233,7 @@ def features_train(
         False, help="Targets on the query's own part only (TrainConfig.same_part_targets; not the shipped weights)."),
 ) -> None:
     """Train kdil-dense on renders of freshly randomised instances (reproduces the shipped weights)."""
-    from kdil_studio.features.train import TrainConfig, train
+    from kdil_studio.sim.feature_train import TrainConfig, train
 
     train(out, seed=seed, minutes=minutes, progress=typer.echo,  # its last line: "wrote OUT (hash)"
           config=TrainConfig(same_part_targets=same_part_targets))
@@ -272,7 +272,7 @@ def template_build_shipped(
     seed: int = typer.Option(0, help="Reset seed of the seen instances' scenes."),
 ) -> None:
     """Build the shipped templates <object>.json for every task object on the seen instances."""
-    from kdil_studio.template.shipped import build_shipped_templates
+    from kdil_studio.bench.shipped_templates import build_shipped_templates
 
     for info in build_shipped_templates(out, backend=features, weights=weights, seed=seed).values():
         typer.echo(f"{info['path']}: {info['kind']} ({len(info['keypoints'])} keypoints)")

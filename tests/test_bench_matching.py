@@ -15,7 +15,7 @@ from kdil_studio.matching.pipeline import match
 from kdil_studio.sim.objects.registry import list_instances
 from kdil_studio.sim.world import SimEnv
 from kdil_studio.template.model import FeatureBackend
-from kdil_studio.template.shipped import build_template
+from kdil_studio.bench.shipped_templates import build_template
 
 
 @pytest.fixture(scope="module")
@@ -164,7 +164,7 @@ def test_shipped_templates_build_and_validate(tmp_path):
     """build_shipped_templates writes one valid template per task object (random weights, a temp folder)."""
     from kdil_studio.features.dense import DenseConfig, DenseNet, save_weights
     from kdil_studio.template.model import KnowledgeTemplate
-    from kdil_studio.template.shipped import OBJECTS, build_shipped_templates
+    from kdil_studio.bench.shipped_templates import OBJECTS, build_shipped_templates
 
     weights = tmp_path / "random.pt"
     save_weights(DenseNet(DenseConfig()), weights, training={})

@@ -11,7 +11,7 @@ import torch.nn.functional as F
 
 from kdil_studio.errors import InputError
 from kdil_studio.features.dense import SHIPPED_WEIGHTS, DenseNet, load_weights
-from kdil_studio.features.train import (
+from kdil_studio.sim.feature_train import (
     TrainConfig,
     _augment,
     _pair_loss,
@@ -21,7 +21,7 @@ from kdil_studio.features.train import (
     render_training_data,
     train,
 )
-from kdil_studio.features.train_data import (
+from kdil_studio.sim.feature_data import (
     CATEGORIES,
     STRIDE,
     ViewSet,

@@ -1,9 +1,9 @@
 """``kdil-studio bench matching``: matching accuracy on unseen instances (paper, Table IV).
 
 Per category (mug, tool, drawer) two templates are built once on the *seen* instance in
-the layout of :data:`~kdil_studio.template.shipped.TEMPLATE_SEED` (the shipped templates'
+the layout of :data:`~kdil_studio.bench.shipped_templates.TEMPLATE_SEED` (the shipped templates'
 scene): a hand-named one (the instance's visible semantic keypoints) and an FPS one
-(K = 12), both with :func:`kdil_studio.template.shipped.build_template`. They are matched on
+(K = 12), both with :func:`kdil_studio.bench.shipped_templates.build_template`. They are matched on
 ``n_scenes`` scenes of the *unseen* instances (cycled), each a random reset layout (full yaw
 for mug and tool, the drawer facing the robot ±20° and opened 0-5 cm), both cameras fused,
 depth noise on, once with the table left in the cloud and once with it removed
@@ -39,7 +39,7 @@ from kdil_studio.matching.params import MatchParams
 from kdil_studio.matching.pipeline import match
 from kdil_studio.template.model import FeatureBackend, KnowledgeTemplate, Keypoint
 from kdil_studio.template.packaged import SHIPPED_DIR
-from kdil_studio.template.shipped import TEMPLATE_SEED, build_template
+from kdil_studio.bench.shipped_templates import TEMPLATE_SEED, build_template
 
 CATEGORIES = ("mug", "tool", "drawer")
 """Categories with unseen instances (coaster and holder have one instance each)."""
@@ -212,7 +212,7 @@ def run_category(
     """All scenes of one category; returns the tally and the templates' description."""
     from kdil_studio.sim.objects.registry import list_instances
     from kdil_studio.sim.world import SimEnv
-    from kdil_studio.template.shipped import template_scene
+    from kdil_studio.bench.shipped_templates import template_scene
 
     tally = tally or _Tally()
     backend = extractor.backend()

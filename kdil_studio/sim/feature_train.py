@@ -1,14 +1,14 @@
 """Train kdil-dense: pixelwise contrastive learning on cross-instance ground-truth correspondences.
 
 Dense Object Nets style, with the correspondences across *different* instances of a
-category given by the normalised part coordinates (:mod:`kdil_studio.features.train_data`).
+category given by the normalised part coordinates (:mod:`kdil_studio.sim.feature_data`).
 
 Per step, ``pairs_per_step`` pairs of views of one category each (different random
 instances, or with probability ``same_instance_prob`` two views of one instance) are
 sub-cropped, photometrically augmented, and run through :class:`DenseNet`. For each of
 ``queries`` object cells of view A, the target over all cells of view B is a Gaussian
 (``sigma_m``, in the roughly metric part coordinates of
-:func:`~kdil_studio.features.train_data.metric_coords`) over B's object cells, of any part
+:func:`~kdil_studio.sim.feature_data.metric_coords`) over B's object cells, of any part
 unless ``same_part_targets`` (see :func:`_targets`);
 the loss is the cross-entropy between that target and the softmax of feature
 similarities / ``temperature`` over *every* cell of B (other parts, far positions of the
@@ -43,7 +43,7 @@ import torch.nn.functional as F
 
 from kdil_studio.errors import InputError
 from kdil_studio.features.dense import DenseConfig, DenseNet, save_weights
-from kdil_studio.features.train_data import CATEGORIES, STRIDE, ViewSet, metric_coords, render_views
+from kdil_studio.sim.feature_data import CATEGORIES, STRIDE, ViewSet, metric_coords, render_views
 
 
 @dataclass(frozen=True)
@@ -394,7 +394,7 @@ def train(out: Path, seed: int | None = None, minutes: float | None = None, step
             "validation_cm": {c: {"trained": trained[c], "untrained": untrained[c]} for c in CATEGORIES},
             "torch": str(torch.__version__),
             "data": "freshly randomised instances of " + ", ".join(CATEGORIES)
-                    + " (kdil_studio.features.train_data); never the named seen/unseen instances or scans",
+                    + " (kdil_studio.sim.feature_data); never the named seen/unseen instances or scans",
         }
         digest = save_weights(net, Path(out), training=record)
         log(f"wrote {out} ({digest})")
