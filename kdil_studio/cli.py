@@ -110,7 +110,7 @@ def train_cmd(
     from kdil_studio.policy.fitcheck import describe_fit, latest_fit
     from kdil_studio.policy.train_session import train_session
     from kdil_studio.session.session import Session
-    from kdil_studio.studio.jobs import read_metrics
+    from kdil_studio.policy.run import read_metrics
 
     sess = Session.open(session, root)
     if sess.task is None:

@@ -19,7 +19,8 @@ import pytest
 
 from kdil_studio.errors import InputError, NotFoundError
 from kdil_studio.io import atomic_write_json
-from kdil_studio.studio.jobs import Job, JobManager, _process_start, read_metrics
+from kdil_studio.policy.run import read_metrics
+from kdil_studio.studio.jobs import Job, JobManager, _process_start
 from test_studio_state import make_session, studio_data  # noqa: F401  (shared fixtures)
 
 @pytest.fixture(autouse=True)

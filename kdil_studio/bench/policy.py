@@ -202,7 +202,7 @@ def train_or_reuse(session_dir: Path, task: str, obs: str, n_demos: int, cfg: Po
 def training_minutes(run_dir: Path) -> float:
     """Wall minutes the run's optimizer steps took, from ``metrics.jsonl`` (``elapsed_s``
     restarts at every resume, so the last value of each training call is summed)."""
-    from kdil_studio.studio.jobs import read_metrics
+    from kdil_studio.policy.run import read_metrics
 
     elapsed = [float(m["elapsed_s"]) for m in read_metrics(run_dir / "metrics.jsonl")]
     return sum(e for e, nxt in zip(elapsed, elapsed[1:] + [0.0]) if nxt < e) / 60

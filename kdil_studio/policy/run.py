@@ -19,6 +19,7 @@ matching version than this code's is refused unless asked for.
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 from typing import Any
@@ -119,3 +120,13 @@ def run_observer(run_dir: str | Path, device: str = "cpu", source: str | None = 
             raise FormatError(f"{run_dir}: the run's {role} template is missing or changed ({path}); train it again")
     extractor = make_extractor(info["backend"], device=device)
     return Observer.create(roles, source, tdir, CloudConfig.from_dict(info["cloud"]), extractor)
+
+
+def read_metrics(path: Path) -> list[dict[str, Any]]:
+    """The complete lines of a ``metrics.jsonl`` (a line still being written is left out); [] when missing."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        return []
+    lines = text.split("\n")[:-1]  # the part after the last newline is not a whole line yet
+    return [json.loads(line) for line in lines if line.strip()]

@@ -21,7 +21,6 @@ Only paths inside the session folder are read or written. Linux only (``/proc``)
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import secrets
 import signal
@@ -38,6 +37,7 @@ import numpy as np
 from kdil_studio.errors import FormatError, InputError, KdilError, NotFoundError
 from kdil_studio.io import atomic_write_json, read_json
 from kdil_studio.policy.fitcheck import latest_fit
+from kdil_studio.policy.run import read_metrics
 
 CLI: tuple[str, ...] = (sys.executable, "-m", "kdil_studio.cli")
 """The ``kdil-studio`` command line of this environment (the default :attr:`JobManager.cli`)."""
@@ -134,16 +134,6 @@ class RolloutProgress:
     @property
     def successes(self) -> int:
         return sum(bool(r.get("success")) for r in self.rows)
-
-
-def read_metrics(path: Path) -> list[dict[str, Any]]:
-    """The complete lines of a ``metrics.jsonl`` (a line still being written is left out); [] when missing."""
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        return []
-    lines = text.split("\n")[:-1]  # the part after the last newline is not a whole line yet
-    return [json.loads(line) for line in lines if line.strip()]
 
 
 def _process_start(pid: int) -> int | None:
