@@ -56,6 +56,9 @@ def _writable_file(path: Path | None) -> Path | None:
     return _writable_folder(path)
 
 
+RAY_OPTION = typer.Option(False, "--ray", help="One Ray task per item on a local Ray instance (the [ray] extra).")
+RAY_ADDRESS_OPTION = typer.Option(None, "--ray-address", help="Run the tasks on this Ray cluster (auto, or HOST:6379; "
+                                                              "implies --ray; docs/scale.md).")
 JSON_OPTION = typer.Option(None, "--json", callback=_writable_file, help="Write the results here as JSON.")
 """The ``--json PATH`` option of every benchmark (checked writable before the work)."""
 
@@ -164,25 +167,38 @@ def rollout_cmd(
     allow_changed_matching: bool = typer.Option(
         False, help="Execute a run trained on keypoints of other templates or another matching version."),
     runtime: str = typer.Option("torch", help="Action chunks in eager torch, or onnx (ONNX Runtime, the [onnx] extra)."),
+    ray: bool = RAY_OPTION,
+    ray_address: str = RAY_ADDRESS_OPTION,
+    compare_serial: bool = typer.Option(False, help="With --ray: run the episodes serially first (writing nothing) "
+                                                    "and print the speed-up."),
 ) -> None:
     """Execute a trained policy open loop (keypoints from the first frame) and print a summary table."""
     from rich.progress import Progress
 
-    from kdil_studio.sim.rollouts import rollout_result_path, rollout_run, summary_table
+    from kdil_studio.errors import InputError
+    from kdil_studio.fanout import ray_spec
+    from kdil_studio.sim.rollouts import describe_speed, rollout_result_path, rollout_run, summary_table
 
+    spec = ray_spec(ray, ray_address)
+    if compare_serial and spec is None:
+        raise InputError("--compare-serial compares a --ray run with a serial one; add --ray")
     with Progress() as progress:
-        bars: list[int] = []  # drawn from the first call, once the run has been checked and loaded
+        def bar(label: str):
+            bars: list[int] = []  # drawn from the first call, once the run has been checked and loaded
 
-        def on_progress(stage: str, done: int, total: int, row: dict) -> None:
-            if not bars:
-                bars.append(progress.add_task(f"rollouts ({instances})", total=total))
-            progress.update(bars[0], completed=done)
+            def on_progress(stage: str, done: int, total: int, row: dict) -> None:
+                if not bars:
+                    bars.append(progress.add_task(f"{label} ({instances})", total=total))
+                progress.update(bars[0], completed=done)
+            return on_progress
 
-        result = rollout_run(run, episodes=episodes, instances=instances, seed=seed, device=device,
-                             record=record, record_every=record_every, time_limit=time_limit,
-                             allow_changed_matching=allow_changed_matching, runtime=runtime,
-                             echo=progress.console.print, progress=on_progress)
+        kw = dict(episodes=episodes, instances=instances, seed=seed, device=device, record=record,
+                  record_every=record_every, time_limit=time_limit, allow_changed_matching=allow_changed_matching,
+                  runtime=runtime, echo=progress.console.print)
+        serial = rollout_run(run, write=False, progress=bar("serial rollouts"), **kw) if compare_serial else None
+        result = rollout_run(run, ray=spec, progress=bar("rollouts"), **kw)
     typer.echo(summary_table(result))
+    typer.echo(describe_speed(result, serial))
     typer.echo(f"wrote {rollout_result_path(run, instances, seed)}")
     if record:
         typer.echo(f"recordings: {Path(run).parent.parent / 'rollouts' / Path(run).name}/ "

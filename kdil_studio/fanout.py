@@ -71,7 +71,8 @@ def ordered_map(fn: Callable[[T], R], items: Sequence[T], ray: RaySpec | None = 
         fn: a picklable callable (a module-level function, or a frozen dataclass with
             ``__call__``) when ``ray`` is given: it is shipped to the workers once.
         items: the work, one task per item (each picklable with Ray).
-        ray: run on Ray (module docstring); None runs in this process, one item after another.
+        ray: run on Ray (module docstring); None runs in this process, one item after another
+            (so does an empty ``items``: Ray is not started for nothing).
         progress: ``progress(done, total)`` after each yielded result (and ``(0, total)`` first).
         on_retry: called, in order, for each item whose worker died before it succeeded.
 
@@ -83,7 +84,7 @@ def ordered_map(fn: Callable[[T], R], items: Sequence[T], ray: RaySpec | None = 
     total = len(items)
     if progress is not None:
         progress(0, total)
-    if ray is None:
+    if ray is None or not items:
         for n, item in enumerate(items):
             yield fn(item)
             if progress is not None:
@@ -106,6 +107,11 @@ def connect(spec: RaySpec) -> Any:
             where = spec.address or "a local instance"
             raise FanOutError(f"cannot start or join Ray at {where}: {first_line(exc)}") from None
     return ray
+
+
+def cluster_cpus(spec: RaySpec) -> float:
+    """The CPUs of the Ray cluster ``spec`` names (joined or started as :func:`connect` does)."""
+    return float(connect(spec).cluster_resources().get("CPU", 0.0))
 
 
 def _ray_map(fn: Callable[[T], R], items: Sequence[T], spec: RaySpec,

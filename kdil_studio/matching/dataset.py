@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from kdil_studio.errors import InputError, KdilError
+from kdil_studio.fanout import RaySpec, Retry, ordered_map
 from kdil_studio.geometry.camera import Camera
 from kdil_studio.geometry.scene import CloudConfig, FeatureCache, SceneCloud, frame_cloud
 from kdil_studio.io import atomic_write_json, read_json
@@ -163,39 +164,90 @@ class DatasetMatcher:
     def match_episode(self, dataset: Any, name: str, episode: int, frame: int = 0) -> FrameMatch:
         """Every role matched on frame ``frame`` of episode ``episode`` of an open dataset named
         ``name`` (its path relative to the session folder), from the cache where it holds them."""
+        identity, results = self._lookup(dataset, name, episode, frame)
+        missing = tuple(r for r in self.roles if r not in results)
+        if missing:
+            computed = self._compute(dataset, name, episode, frame, missing)
+            self._store(name, episode, frame, identity, dict(zip(missing, computed)), results)
+        return FrameMatch(name, episode, frame, self.roles, tuple(results[r] for r in self.roles))
+
+    def _lookup(self, dataset: Any, name: str, episode: int, frame: int) -> tuple[str, dict[str, MatchResult]]:
+        """The episode's identity and the roles' cached results on that frame (checks the frame exists)."""
         ep = dataset.episode(episode)
         if not 0 <= frame < ep.length:
             raise InputError(f"frame {frame} does not exist (episode {episode} of {name} has {ep.length} frames)")
-        meta = ep.meta
-        identity = episode_identity(meta)
-        results: dict[str, MatchResult] = {}
-        for role in self.roles:
-            hit = self.cached(role, name, episode, frame, identity)
-            if hit is not None:
-                results[role] = hit
-        missing = [r for r in self.roles if r not in results]
-        if missing:
-            scene = self.scene(ep.frame(frame), ep.cameras, meta.get("objects", ()), key=(name, episode, frame))
-            for role, result in zip(missing, self.match_scene(scene, missing)):
-                results[role] = result
-                if self.cache_dir is not None:
-                    entry = {"format": CACHE_FORMAT, "version": CACHE_VERSION,
-                             "key": {"role": role, "template": self.hashes[role], "matching_version": VERSION,
-                                     "cloud": self.cloud.to_dict(), "method": self.method, "seed": self.seed},
-                             "identity": identity, "result": json_safe(result.to_dict())}
-                    atomic_write_json(self._path(role, name, episode, frame), entry)
-        return FrameMatch(name, episode, frame, self.roles, tuple(results[r] for r in self.roles))
+        identity = episode_identity(ep.meta)
+        hits = {role: self.cached(role, name, episode, frame, identity) for role in self.roles}
+        return identity, {role: hit for role, hit in hits.items() if hit is not None}
+
+    def _compute(self, dataset: Any, name: str, episode: int, frame: int, roles: Sequence[str]) -> list[MatchResult]:
+        """``roles`` matched on that frame, uncached."""
+        ep = dataset.episode(episode)
+        scene = self.scene(ep.frame(frame), ep.cameras, ep.meta.get("objects", ()), key=(name, episode, frame))
+        return self.match_scene(scene, roles)
+
+    def _store(self, name: str, episode: int, frame: int, identity: str, computed: Mapping[str, MatchResult],
+               results: dict[str, MatchResult]) -> None:
+        """Add ``computed`` to ``results`` and to the cache (one atomic file per role)."""
+        for role, result in computed.items():
+            results[role] = result
+            if self.cache_dir is not None:
+                entry = {"format": CACHE_FORMAT, "version": CACHE_VERSION,
+                         "key": {"role": role, "template": self.hashes[role], "matching_version": VERSION,
+                                 "cloud": self.cloud.to_dict(), "method": self.method, "seed": self.seed},
+                         "identity": identity, "result": json_safe(result.to_dict())}
+                atomic_write_json(self._path(role, name, episode, frame), entry)
 
     def match_episodes(self, episodes: Sequence[tuple[Any, str, int]], frame: int = 0,
-                       progress: Callable[[int, int], None] | None = None) -> list[FrameMatch]:
+                       progress: Callable[[int, int], None] | None = None, ray: RaySpec | None = None,
+                       on_retry: Callable[[Retry], None] | None = None) -> list[FrameMatch]:
         """:meth:`match_episode` over ``(dataset, name, episode)`` triples, in order; frame
-        ``frame`` of each (clamped to its last); ``progress(done, total)`` after each."""
+        ``frame`` of each (clamped to its last); ``progress(done, total)`` after each.
+
+        With ``ray``, the episodes the cache lacks are matched one Ray task each
+        (:func:`kdil_studio.fanout.ordered_map`; the worker opens the dataset at its path,
+        which must be on storage the workers share); this process writes the cache entries as
+        the results come back in order, so the results and the cache equal a serial pass's.
+        ``on_retry`` hears of an episode retried because its worker died.
+        """
+        frames = [min(frame, ds.episode(e).length - 1) for ds, _, e in episodes]
+        looked = [self._lookup(ds, name, e, f) for (ds, name, e), f in zip(episodes, frames)]
+        missing = {n: tuple(r for r in self.roles if r not in hits) for n, (_, hits) in enumerate(looked)
+                   if len(hits) < len(self.roles)}
+        if ray is None:
+            computed = ordered_map(lambda n: self._compute(*episodes[n], frames[n], missing[n]), list(missing))
+        else:
+            job = _MatchJob(self.templates, self.hashes, self.cloud, self.features.extractor, self.method, self.seed)
+            computed = ordered_map(job, [(str(episodes[n][0].path), episodes[n][1], episodes[n][2], frames[n],
+                                          missing[n]) for n in missing], ray=ray, on_retry=on_retry)
         out = []
-        for n, (ds, name, e) in enumerate(episodes):
-            out.append(self.match_episode(ds, name, e, min(frame, ds.episode(e).length - 1)))
+        for n, ((ds, name, e), f, (identity, results)) in enumerate(zip(episodes, frames, looked)):
+            if len(results) < len(self.roles):
+                self._store(name, e, f, identity, dict(zip(missing[n], next(computed))), results)
+            out.append(FrameMatch(name, e, f, self.roles, tuple(results[r] for r in self.roles)))
             if progress is not None:
                 progress(n + 1, len(episodes))
         return out
+
+
+@dataclass(frozen=True)
+class _MatchJob:
+    """A :class:`DatasetMatcher`'s settings, picklable: called on ``(dataset path, name, episode,
+    frame, roles)`` in a Ray worker, it matches those roles there, uncached."""
+
+    templates: Mapping[str, KnowledgeTemplate]
+    hashes: Mapping[str, str]
+    cloud: CloudConfig
+    extractor: Any
+    method: str
+    seed: int
+
+    def __call__(self, item: tuple[str, str, int, int, tuple[str, ...]]) -> list[MatchResult]:
+        from kdil_studio.data.dataset import EpisodeDataset
+
+        path, name, episode, frame, roles = item
+        matcher = DatasetMatcher(self.templates, self.hashes, self.cloud, self.extractor, self.method, self.seed)
+        return matcher._compute(EpisodeDataset.open(path), name, episode, frame, roles)
 
 
 def json_safe(obj: Any) -> Any:

@@ -69,14 +69,22 @@ class KeypointDiffusionPolicy(nn.Module):
         return self.obs_normalizer.normalize(self.obs_vector(keypoints, state, progress))
 
     # ------------------------------------------------------------------ training
-    def compute_loss(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
+    def compute_loss(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None,
+                     rows: slice | None = None) -> torch.Tensor:
         """Noise-prediction MSE on a batch: keypoints (B, K, 3), state (B, 10), progress (B,),
-        actions (B, H, 10) (raw units). ``generator`` draws the noise and diffusion steps."""
-        cond = self.encode_obs(batch["keypoints"], batch["state"], batch["progress"])
+        actions (B, H, 10) (raw units). ``generator`` draws the noise and diffusion steps.
+
+        ``rows`` (data-parallel training, :mod:`kdil_studio.policy.distributed`): the loss of
+        those rows only, with the noise and steps drawn for the whole batch, so that equal
+        shares' losses average to the whole batch's."""
         x0 = self.action_normalizer.normalize(batch["actions"])
         B = x0.shape[0]
         noise = torch.randn(x0.shape, generator=generator, dtype=x0.dtype, device=x0.device)
         k = torch.randint(0, self.config.num_train_timesteps, (B,), generator=generator, device=x0.device)
+        if rows is not None:
+            batch = {key: v[rows] for key, v in batch.items()}
+            x0, noise, k = x0[rows], noise[rows], k[rows]
+        cond = self.encode_obs(batch["keypoints"], batch["state"], batch["progress"])
         xk = self.train_scheduler.add_noise(x0, noise, k)
         return F.mse_loss(self.net(xk, k, cond), noise)
 

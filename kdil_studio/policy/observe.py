@@ -14,13 +14,14 @@ keypoints made exactly like those it was trained on:
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from kdil_studio.errors import BackendMismatchError, InputError
+from kdil_studio.fanout import RaySpec, Retry, ordered_map
 from kdil_studio.geometry.camera import Camera
 from kdil_studio.geometry.scene import CloudConfig
 from kdil_studio.matching.dataset import DatasetMatcher, FrameMatch
@@ -114,6 +115,18 @@ class Observer:
             return _oracle(ep.array("keypoints_gt")[0]), None
         fm = self.matcher.match_episode(dataset, name, episode, 0)
         return _finite(fm.positions, self.source), fm
+
+
+    def episodes(self, items: Sequence[tuple[Any, str, int]], progress: Callable[[int, int], None] | None = None,
+                 ray: RaySpec | None = None, on_retry: Callable[[Retry], None] | None = None,
+                 ) -> list[tuple[np.ndarray, FrameMatch | None]]:
+        """:meth:`episode` of every ``(dataset, name, episode)``, in order; a matching source
+        matches them in one :meth:`~kdil_studio.matching.dataset.DatasetMatcher.match_episodes`
+        pass (on Ray with ``ray``); ``progress(done, total)`` after each."""
+        if self.matcher is None:
+            return list(ordered_map(lambda item: self.episode(*item), items, progress=progress))
+        matches = self.matcher.match_episodes(items, 0, progress=progress, ray=ray, on_retry=on_retry)
+        return [(_finite(fm.positions, self.source), fm) for fm in matches]
 
 
 def _oracle(keypoints: Any) -> np.ndarray:

@@ -20,6 +20,11 @@ machine and thread count.
 
 Batches are drawn uniformly with replacement from all (episode, t) windows rather than
 by epochs, so the position in the data is just the numpy generator's state.
+
+Under ``torchrun --nproc_per_node N`` the run is data-parallel
+(:mod:`kdil_studio.policy.distributed`): ``batch_size`` is the global batch, each process
+computes its share, the losses follow the single-process run of the same seed, and only
+rank 0 writes the files above.
 """
 
 from __future__ import annotations
@@ -42,6 +47,7 @@ from kdil_studio.policy.augment import augment_batch
 from kdil_studio.policy.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, read_checkpoint, write_checkpoint
 from kdil_studio.policy.config import PolicyConfig
 from kdil_studio.policy.dataset import PolicyEpisode, WindowSampler
+from kdil_studio.policy.distributed import start as start_data_parallel
 from kdil_studio.policy.diffusion import KeypointDiffusionPolicy
 from kdil_studio.policy.evaluate import heldout_error
 from kdil_studio.policy.fitcheck import first_chunk_error
@@ -141,14 +147,18 @@ def train(episodes: list[PolicyEpisode], config: PolicyConfig, steps: int, seed:
         device: "cpu" or "cuda". Batches are drawn and augmented on the CPU (numpy) and
             moved there; the diffusion noise comes from a generator on that device, so a
             run resumes exactly on the device it started on (CPU and CUDA runs of one
-            seed draw different noise).
+            seed draw different noise). Under torchrun each rank trains on ``cuda:LOCAL_RANK``.
         eval_episodes: held-out demonstrations; at every checkpoint their offline evaluation
             (:func:`kdil_studio.policy.evaluate.heldout_error`, of the EMA weights when EMA
             is on) joins the metrics row and is written to ``checkpoints/eval.json``.
     """
-    dev = resolve_device(device)
+    dp, dev = start_data_parallel(resolve_device(device))
+    main = dp is None or dp.main
     if steps < 1:
         raise InputError(f"steps must be >= 1, got {steps}")
+    if dp is not None and config.batch_size % dp.world:
+        raise InputError(f"batch size {config.batch_size} does not split over {dp.world} processes; "
+                         "give a multiple of --nproc_per_node")
     run_dir = Path(run_dir)
     sampler = WindowSampler(episodes, config.horizon)
     config = config.replace(n_keypoints=sampler.n_keypoints)
@@ -167,13 +177,17 @@ def train(episodes: list[PolicyEpisode], config: PolicyConfig, steps: int, seed:
     else:
         if ckpt_path.exists():
             raise InputError(f"{run_dir} already holds a run; pass resume=True or pick another run_dir")
-        atomic_write_json(cfg_path, run_info)
-        metrics_path.unlink(missing_ok=True)
+        if main:
+            atomic_write_json(cfg_path, run_info)
+            metrics_path.unlink(missing_ok=True)
 
     torch.manual_seed(seed)
     policy = KeypointDiffusionPolicy(config)
     fit_normalizers(policy, sampler, config, seed)
     policy.to(dev).train()
+    loss_fn = policy.compute_loss if dp is None else torch.nn.parallel.DistributedDataParallel(
+        _Loss(policy), device_ids=[dev.index] if dev.type == "cuda" else None)
+    rows = None if dp is None else dp.rows(config.batch_size)
     opt = torch.optim.AdamW(policy.net.parameters(), lr=config.lr, betas=config.betas,
                             weight_decay=config.weight_decay)
     sched = get_cosine_schedule_with_warmup(opt, config.warmup_steps, steps)
@@ -196,7 +210,8 @@ def train(episodes: list[PolicyEpisode], config: PolicyConfig, steps: int, seed:
         torch.set_rng_state(ckpt["rng"]["torch_global"])
         random.setstate(_to_tuple(ckpt["rng"]["python"]))
         step = int(ckpt["step"])
-        _truncate_metrics(metrics_path, step)
+        if main:
+            _truncate_metrics(metrics_path, step)
 
     def save() -> Path:
         ckpt = {
@@ -221,7 +236,7 @@ def train(episodes: list[PolicyEpisode], config: PolicyConfig, steps: int, seed:
             b["keypoints"], b["state"], b["actions"] = augment_batch(
                 rng, b["keypoints"], b["state"], b["actions"], config.aug_translation,
                 config.aug_rotation_deg, config.aug_pivot)
-        loss = policy.compute_loss(_to_torch(b, dev), generator=gen)
+        loss = loss_fn(_to_torch(b, dev), generator=gen, rows=rows)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         if config.grad_clip is not None:
@@ -232,10 +247,10 @@ def train(episodes: list[PolicyEpisode], config: PolicyConfig, steps: int, seed:
         if ema is not None:
             ema.update(policy)
         step += 1
-        value = float(loss.detach())
+        value = float(loss.detach()) if dp is None else dp.mean(loss)
         result.losses.append(value)
         checkpoint_due = step % config.checkpoint_every == 0 or step == end
-        if checkpoint_due or step % config.log_every == 0:
+        if main and (checkpoint_due or step % config.log_every == 0):
             row = {"step": step, "loss": value, "lr": lr, "elapsed_s": round(time.perf_counter() - t0, 3)}
             if checkpoint_due:
                 model = ema.model if ema is not None else policy
@@ -248,11 +263,24 @@ def train(episodes: list[PolicyEpisode], config: PolicyConfig, steps: int, seed:
             with metrics_path.open("a") as f:
                 f.write(json.dumps(row) + "\n")
         if checkpoint_due:
-            result.checkpoint = save()
+            result.checkpoint = save() if main else ckpt_path
         result.step = step
         if progress is not None:
             progress(step, value)
     return result
+
+
+class _Loss(torch.nn.Module):
+    """The policy's training loss as a module's forward, for DistributedDataParallel to wrap
+    (the policy itself stays unwrapped: its checkpoints keep their keys)."""
+
+    def __init__(self, policy: KeypointDiffusionPolicy) -> None:
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None,
+                rows: slice | None = None) -> torch.Tensor:
+        return self.policy.compute_loss(batch, generator=generator, rows=rows)
 
 
 def _to_tuple(x):

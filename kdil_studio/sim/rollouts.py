@@ -9,13 +9,19 @@ episode is recorded for Rerun replay in ``sessions/<name>/rollouts/<run>/``.
 
 from __future__ import annotations
 
+import functools
+import tempfile
+import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from kdil_studio.errors import InputError, KdilError
-from kdil_studio.io import atomic_write_json
+from kdil_studio.fanout import RaySpec, Retry, cluster_cpus, ordered_map
+from kdil_studio.io import atomic_write_bytes, atomic_write_json
 from kdil_studio.policy.observe import Observer
 from kdil_studio.policy.run import read_run_info, run_observer
 from kdil_studio.session.task import TaskSpec
@@ -67,7 +73,7 @@ def rollout_run(run_dir: str | Path, episodes: int = 20, instances: str = "seen"
                 progress: ProgressFn | None = None, device: str = "cpu", time_limit: int | None = None,
                 write: bool = True, record: bool = True, record_every: int | None = None,
                 allow_changed_matching: bool = False, runtime: str = "torch",
-                echo: Callable[[str], None] | None = None) -> dict:
+                echo: Callable[[str], None] | None = None, ray: RaySpec | None = None) -> dict:
     """Evaluate a run open loop in ``episodes`` fresh worlds.
 
     ``runtime`` executes the action chunks in eager PyTorch (``"torch"``) or as the
@@ -81,69 +87,158 @@ def rollout_run(run_dir: str | Path, episodes: int = 20, instances: str = "seen"
     success, ``env.failure()`` — e.g. the mug tipped over — or the time limit, 1.5 x the
     mean training length by default).
 
+    With ``ray``, each episode is one Ray task (:func:`kdil_studio.fanout.ordered_map`; a
+    worker loads the run once and keeps it for its next episodes); the rows come back in
+    episode order and equal the serial ones, since an episode depends only on its seed.
+    ``echo`` reports an episode retried because its worker died.
+
     With ``record``, episode i is recorded (:class:`kdil_studio.replay.rollout.RolloutRecorder`;
     images at every re-plan, or every ``record_every`` steps) to
     ``<session>/rollouts/<run>/<instances>_s<seed>_ep<i:03d>.rrd``, where ``<session>`` is
     ``run_dir.parent.parent``, and its row gets ``"rrd"``: that path relative to the session.
 
     Returns ``{"run", "task", "obs", "instances", "seed", "checkpoint_step", "runtime", "episodes": [rows],
-    "summary", "complete"}``; a row is ``{"episode", "instance", "seed", "success", "steps",
-    "reason", "replans"}`` (+ ``"rrd"``), the summary ``{"episodes", "successes",
-    "success_rate", "mean_steps", "reasons"}`` over the rows so far. When ``write``, written
-    to :func:`rollout_result_path` after every episode (``"complete"``
-    false) and at the end (true).
+    "summary", "complete", "wall_s", "ray"}``; a row is ``{"episode", "instance", "seed", "success",
+    "steps", "reason", "replans"}`` (+ ``"rrd"``), the summary ``{"episodes", "successes",
+    "success_rate", "mean_steps", "reasons"}`` over the rows so far; ``wall_s`` is the
+    episodes' wall time (loading the run excluded), ``ray`` None or ``{"address", "cpus" (the cluster's), "retries":
+    [{"episode", "attempts"}]}``. When ``write``, the result is written to
+    :func:`rollout_result_path` after every episode (``"complete"`` false) and at the end
+    (true), and the recordings beside it; only this process writes, atomically.
     """
-    from kdil_studio.policy.checkpoint import load_policy
-    from kdil_studio.policy.rollout import rollout
     from kdil_studio.sim.generate import episode_plan
-    from kdil_studio.sim.world import SimEnv
 
+    job = EpisodeJob(str(run_dir), instances, int(seed), device, time_limit, record, record_every,
+                     allow_changed_matching, runtime)
     run_dir = Path(run_dir)
-    info = read_run_info(run_dir)
-    task, obs = simulator_of(info, run_dir), info["obs"]
     if episodes < 1:
         raise InputError(f"--episodes must be >= 1, got {episodes}")
     if time_limit is not None and time_limit < 1:
         raise InputError(f"--time-limit must be >= 1, got {time_limit}")
-    observer = run_observer(run_dir, device=device, allow_changed_matching=allow_changed_matching)
-    plan = episode_plan(task, instances, episodes, seed)
-    policy, pinfo = load_policy(run_dir, runtime=runtime, echo=echo)
-    matcher = _recording_matcher(run_dir, observer, device) if record else None
-    head = {"run": str(run_dir), "task": task, "obs": obs, "instances": instances, "seed": int(seed),
-            "checkpoint_step": int(pinfo.get("step", -1)), "runtime": runtime}
+    ctx = load_context(job, echo)
+    plan = [(i, instance, int(ep_seed)) for i, (instance, ep_seed) in enumerate(episode_plan(ctx.task, instances,
+                                                                                            episodes, seed))]
+    head = {"run": str(run_dir), "task": ctx.task, "obs": ctx.obs, "instances": instances, "seed": int(seed),
+            "checkpoint_step": int(ctx.pinfo.get("step", -1)), "runtime": runtime}
+    retries: list[dict] = []
+
+    def on_retry(retry: Retry) -> None:
+        retries.append({"episode": retry.index, "attempts": retry.attempts})
+        if echo is not None:
+            echo(f"episode {retry.index}: its worker died; retried, done at attempt {retry.attempts}")
+
     rows = []
     if progress is not None:
         progress("rollout", 0, len(plan), {})
-    for i, (instance, ep_seed) in enumerate(plan):
-        env = SimEnv(task, instance, seed=ep_seed, render=record or obs != "oracle")
-        row = {"episode": i, "instance": instance, "seed": int(ep_seed)}
-        try:
-            if record:
-                from kdil_studio.replay.rollout import RolloutRecorder
-
-                rrd = Path("rollouts") / run_dir.name / f"{instances}_s{seed}_ep{i:03d}.rrd"
-                text = (f"# rollout {run_dir.name}, episode {i}\n\n- task {task}, instance {instance}, seed {ep_seed}\n"
-                        f"- observation {obs}, checkpoint step {head['checkpoint_step']}\n")
-                with RolloutRecorder(run_dir.parent.parent / rrd, env, observer, matcher, text, env_frame,
-                                     record_every) as recorder:
-                    res = rollout(env, policy, recorder.observe, pinfo["mean_length"], seed=ep_seed,
-                                  time_limit=time_limit, hooks=recorder)
-            else:
-                res = rollout(env, policy, lambda e: observe_env(e, observer), pinfo["mean_length"],
-                              seed=ep_seed, time_limit=time_limit)
-        finally:
-            env.close()
-        row.update(success=bool(res["success"]), steps=int(res["steps"]), reason=res["reason"],
-                   replans=int(res["replans"]))
-        if record:
-            row["rrd"] = rrd.as_posix()
+    fn = job if ray is not None else (lambda item: run_episode(ctx, job, *item))
+    cpus = None if ray is None else cluster_cpus(ray)
+    start = time.perf_counter()
+    for row, rrd in ordered_map(fn, plan, ray=ray, on_retry=on_retry):
+        if rrd is not None and write:
+            atomic_write_bytes(run_dir.parent.parent / row["rrd"], rrd)
         rows.append(row)
-        out = {**head, "episodes": rows, "summary": _summary(rows), "complete": i + 1 == len(plan)}
+        out = {**head, "episodes": rows, "summary": _summary(rows), "complete": len(rows) == len(plan),
+               "wall_s": round(time.perf_counter() - start, 3),
+               "ray": None if ray is None else {"address": ray.address, "cpus": cpus, "retries": retries}}
         if write:
             atomic_write_json(rollout_result_path(run_dir, instances, seed), out)
         if progress is not None:
-            progress("rollout", i + 1, len(plan), row)
+            progress("rollout", len(rows), len(plan), row)
     return out
+
+
+@dataclass(frozen=True)
+class EpisodeJob:
+    """The settings of one :func:`rollout_run`, picklable: called on ``(episode, instance, seed)``
+    in a Ray worker, it loads the run there (once per worker) and runs that episode."""
+
+    run_dir: str
+    instances: str
+    seed: int
+    device: str = "cpu"
+    time_limit: int | None = None
+    record: bool = True
+    record_every: int | None = None
+    allow_changed_matching: bool = False
+    runtime: str = "torch"
+
+    def __call__(self, item: tuple[int, str, int]) -> tuple[dict, bytes | None]:
+        from kdil_studio.policy.checkpoint import checkpoint_path
+
+        stamp = checkpoint_path(self.run_dir).stat().st_mtime_ns  # a retrained run is loaded afresh
+        return run_episode(_worker_context(self, stamp), self, *item)
+
+
+@dataclass(frozen=True)
+class RolloutContext:
+    """A loaded run: what every episode of a :func:`rollout_run` shares."""
+
+    task: str
+    """The simulated task."""
+    obs: str
+    """The run's observation source."""
+    observer: Observer
+    policy: Any
+    pinfo: dict
+    """:func:`kdil_studio.policy.checkpoint.load_policy`'s info (``step``, ``mean_length``)."""
+    matcher: Any
+    """The recording's :class:`~kdil_studio.replay.matches.FrameMatcher`, or None."""
+
+
+def load_context(job: EpisodeJob, echo: Callable[[str], None] | None = None) -> RolloutContext:
+    """The run of ``job`` checked and loaded (observer, policy, the recording's matcher)."""
+    from kdil_studio.policy.checkpoint import load_policy
+
+    run_dir = Path(job.run_dir)
+    info = read_run_info(run_dir)
+    task = simulator_of(info, run_dir)
+    observer = run_observer(run_dir, device=job.device, allow_changed_matching=job.allow_changed_matching)
+    policy, pinfo = load_policy(run_dir, runtime=job.runtime, echo=echo)
+    matcher = _recording_matcher(run_dir, observer, job.device) if job.record else None
+    return RolloutContext(task, info["obs"], observer, policy, pinfo, matcher)
+
+
+@functools.lru_cache(maxsize=2)
+def _worker_context(job: EpisodeJob, stamp: int) -> RolloutContext:
+    """:func:`load_context` kept per worker process, keyed by the job and its checkpoint's mtime."""
+    return load_context(job)
+
+
+def run_episode(ctx: RolloutContext, job: EpisodeJob, episode: int, instance: str,
+                ep_seed: int) -> tuple[dict, bytes | None]:
+    """Episode ``episode`` of a :func:`rollout_run`: its row, and its recording's bytes
+    (None without ``job.record``), recorded to a temporary file that is then removed."""
+    from kdil_studio.policy.rollout import rollout
+    from kdil_studio.sim.world import SimEnv
+
+    run_dir = Path(job.run_dir)
+    env = SimEnv(ctx.task, instance, seed=ep_seed, render=job.record or ctx.obs != "oracle")
+    row: dict = {"episode": episode, "instance": instance, "seed": int(ep_seed)}
+    rrd, data = None, None
+    try:
+        if job.record:
+            from kdil_studio.replay.rollout import RolloutRecorder
+
+            rrd = Path("rollouts") / run_dir.name / f"{job.instances}_s{job.seed}_ep{episode:03d}.rrd"
+            text = (f"# rollout {run_dir.name}, episode {episode}\n\n- task {ctx.task}, instance {instance}, "
+                    f"seed {ep_seed}\n- observation {ctx.obs}, checkpoint step {int(ctx.pinfo.get('step', -1))}\n")
+            with tempfile.TemporaryDirectory(prefix="kdil-rollout-") as tmp:
+                path = Path(tmp) / rrd.name  # the recording is named after its file
+                with RolloutRecorder(path, env, ctx.observer, ctx.matcher, text, env_frame,
+                                     job.record_every) as recorder:
+                    res = rollout(env, ctx.policy, recorder.observe, ctx.pinfo["mean_length"], seed=ep_seed,
+                                  time_limit=job.time_limit, hooks=recorder)
+                data = path.read_bytes()
+        else:
+            res = rollout(env, ctx.policy, lambda e: observe_env(e, ctx.observer), ctx.pinfo["mean_length"],
+                          seed=ep_seed, time_limit=job.time_limit)
+    finally:
+        env.close()
+    row.update(success=bool(res["success"]), steps=int(res["steps"]), reason=res["reason"],
+               replans=int(res["replans"]))
+    if rrd is not None:
+        row["rrd"] = rrd.as_posix()
+    return row, data
 
 
 def _recording_matcher(run_dir: Path, observer: Observer, device: str):
@@ -179,3 +274,20 @@ def summary_table(result: dict) -> str:
     lines.append(f"success {s['successes']}/{s['episodes']} ({100 * s['success_rate']:.0f} %), "
                  f"mean steps {s['mean_steps']:.1f}, reasons " + ", ".join(f"{k} {v}" for k, v in s["reasons"].items()))
     return "\n".join(lines)
+
+
+def describe_speed(result: dict, serial: dict | None = None) -> str:
+    """One line: the episodes' wall time of a :func:`rollout_run` result (on Ray or serial), and
+    with ``serial`` (the same episodes run serially, in the same command) the speed-up and
+    whether the episodes' rows are equal."""
+    where = "serial" if result["ray"] is None else \
+        f"on Ray ({result['ray']['address'] or 'local'}, {result['ray']['cpus']:g} CPUs)"
+    line = f"{result['summary']['episodes']} episodes in {result['wall_s']:.1f} s {where}"
+    retries = [] if result["ray"] is None else result["ray"]["retries"]
+    if retries:
+        line += f"; {len(retries)} retried after their worker died (episodes {', '.join(str(r['episode']) for r in retries)})"
+    if serial is not None:
+        same = "equal" if serial["episodes"] == result["episodes"] else "DIFFERENT"
+        line += (f"; serial {serial['wall_s']:.1f} s: speed-up {serial['wall_s'] / result['wall_s']:.2f}x; "
+                 f"episodes {same}")
+    return line
