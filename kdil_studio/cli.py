@@ -103,12 +103,18 @@ def train_cmd(
     run: str = typer.Option(None, help="Run name (default <task>_<obs>_s<seed>)."),
     templates: Path = typer.Option(None, help="Folder of <role>.json templates (default: the session's templates/)."),
     root: Path = ROOT_OPTION,
+    ray: bool = RAY_OPTION,
+    ray_address: str = RAY_ADDRESS_OPTION,
 ) -> None:
-    """Match the templates on every demonstration's first frame (cached), then train the policy."""
+    """Match the templates on every demonstration's first frame (cached), then train the policy.
+
+    Data-parallel over N GPUs (or N CPU processes): torchrun --nproc_per_node N -m kdil_studio.cli train ..."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     from kdil_studio.errors import InputError
+    from kdil_studio.fanout import ray_spec
     from kdil_studio.policy.config import tiny_config
+    from kdil_studio.policy.distributed import current as data_parallel
     from kdil_studio.policy.evaluate import describe_heldout
     from kdil_studio.policy.fitcheck import describe_fit, latest_fit
     from kdil_studio.policy.train_session import train_session
@@ -131,7 +137,8 @@ def train_cmd(
         check_name(run, "run name")
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                TextColumn("{task.fields[loss]}"), TimeRemainingColumn())
-    with Progress(*columns) as progress:
+    dp = data_parallel()
+    with Progress(*columns, disable=dp is not None and not dp.main) as progress:
         bars: dict[str, int] = {}
 
         def on_progress(stage: str, done: int, total: int, info: dict) -> None:
@@ -143,7 +150,10 @@ def train_cmd(
 
         run_dir = train_session(session, obs=obs, steps=steps, device=device, seed=seed, resume=resume,
                                 root=root, progress=on_progress, run=run, max_demos=demos,
-                                config=tiny_config() if tiny else None, templates_dir=templates)
+                                config=tiny_config() if tiny else None, templates_dir=templates,
+                                ray=ray_spec(ray, ray_address), echo=progress.console.print)
+    if dp is not None and not dp.main:
+        return
     typer.echo(f"run: {run_dir}")
     rows = read_metrics(run_dir / "metrics.jsonl")
     fit = latest_fit(rows)

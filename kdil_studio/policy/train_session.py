@@ -8,6 +8,10 @@ every episode's first frame through the session's matches cache
 (:func:`kdil_studio.policy.train.train`) with the offline evaluation on the held-out
 episodes. The run folder (:mod:`kdil_studio.policy.run`) gets the task, the templates
 (copied, with their sha256), the cloud, the backend, the episodes and their matches.
+
+The matching pass runs on Ray with ``ray`` (one task per episode the cache lacks). Under
+``torchrun`` (data-parallel training, :mod:`kdil_studio.policy.distributed`) rank 0 runs it
+and writes the run folder; the other ranks then read the matches from the cache.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from pathlib import Path
 
 from kdil_studio.data.verify import require_intact
 from kdil_studio.errors import InputError, NotFoundError
+from kdil_studio.fanout import RaySpec, Retry
 from kdil_studio.io import atomic_write_json
 from kdil_studio.matching.dataset import json_safe
 from kdil_studio.matching.pipeline import VERSION as MATCHING_VERSION
@@ -85,7 +90,8 @@ def _check_drafts(session: Session, roles: list[str]) -> None:
 def train_session(session: str, obs: str = "fine", steps: int = 1000, device: str = "cpu", seed: int = 0,
                   resume: bool = False, root: str | Path = Path("sessions"), progress: ProgressFn | None = None,
                   run: str | None = None, config: PolicyConfig | None = None,
-                  templates_dir: str | Path | None = None, max_demos: int | None = None) -> Path:
+                  templates_dir: str | Path | None = None, max_demos: int | None = None,
+                  ray: RaySpec | None = None, echo: Callable[[str], None] | None = None) -> Path:
     """Train a policy on a session's demonstrations; returns the run folder.
 
     Args:
@@ -102,13 +108,17 @@ def train_session(session: str, obs: str = "fine", steps: int = 1000, device: st
         templates_dir: where ``<role>.json`` live (default the session's ``templates/``).
         max_demos: train on the first ``max_demos`` training episodes (datasets in name
             order, episodes in order); default all of them.
+        ray: match on Ray (:func:`kdil_studio.fanout.ordered_map`); None matches here.
+        echo: reports an episode whose matching was retried because its Ray worker died.
     """
+    from kdil_studio.policy.distributed import start as start_data_parallel
     from kdil_studio.policy.symmetry import symmetric_groups
     from kdil_studio.policy.train import resolve_device, train
 
     if steps < 1:
         raise InputError(f"--steps must be >= 1, got {steps}")
-    resolve_device(device)
+    dp, _ = start_data_parallel(resolve_device(device))
+    main = dp is None or dp.main
     sess = Session.open(session, root)
     plan = plan_training(sess, obs, max_demos, templates_dir)
     for rel in sorted({e.ref.dataset for e in [*plan["train"], *plan["held_out"]]}):
@@ -125,7 +135,11 @@ def train_session(session: str, obs: str = "fine", steps: int = 1000, device: st
     run_dir = sess.folder / "runs" / (run or default_run_name(task.name, obs, seed))
 
     wanted = [*plan["train"], *plan["held_out"]]
-    episodes, matches = _observe(sess, observer, wanted, progress)
+    if not main:
+        dp.barrier()  # rank 0 matches first; the cache then holds every match
+    episodes, matches = _observe(sess, observer, wanted, progress, ray if main else None, echo)
+    if dp is not None and main:
+        dp.barrier()
     train_eps, held_eps = episodes[:len(plan["train"])], episodes[len(plan["train"]):]
     keypoint_names = _keypoint_names(observer, sess, plan["train"][0])
     keypoint_roles = [n.split("/", 1)[0] for n in keypoint_names] if obs == "oracle" else \
@@ -145,7 +159,7 @@ def train_session(session: str, obs: str = "fine", steps: int = 1000, device: st
         if any(saved.get(k) != run_info[k] for k in ("episodes", "templates", "matching_version", "cloud", "task")):
             raise InputError(f"cannot resume {run_dir}: the session's demonstrations, templates, cloud or task, or "
                              "the matching version changed since it started")
-    else:
+    elif main:
         if (run_dir / "checkpoints" / "latest.pt").exists():
             raise InputError(f"{run_dir} already holds a run; pass --resume or pick another --run")
         if plan["templates"]:
@@ -161,17 +175,26 @@ def train_session(session: str, obs: str = "fine", steps: int = 1000, device: st
 
     train(train_eps, config, steps, seed, run_dir, resume=resume, progress=on_step, keypoint_names=keypoint_names,
           device=device, eval_episodes=held_eps or None)
-    _write_normalizer(run_dir)
+    if main:
+        _write_normalizer(run_dir)
     return run_dir
 
 
-def _observe(sess: Session, observer: Observer, wanted: list[SessionEpisode],
-             progress: ProgressFn | None) -> tuple[list[PolicyEpisode], dict]:
+def _observe(sess: Session, observer: Observer, wanted: list[SessionEpisode], progress: ProgressFn | None,
+             ray: RaySpec | None = None, echo: Callable[[str], None] | None = None,
+             ) -> tuple[list[PolicyEpisode], dict]:
     """Policy episodes of ``wanted`` (first-frame keypoints + states + actions) and their matches."""
+    items = [(sess.dataset(e.ref.dataset), e.ref.dataset, e.ref.episode) for e in wanted]
+
+    def on_retry(retry: Retry) -> None:
+        if echo is not None:
+            ref = wanted[retry.index].ref
+            echo(f"{ref.dataset} episode {ref.episode}: its Ray worker died; matched at attempt {retry.attempts}")
+
+    observed = observer.episodes(items, ray=ray, on_retry=on_retry, progress=None if progress is None else
+                                 lambda done, total: progress("match", done, total, {}))
     episodes, rows = [], []
-    for n, e in enumerate(wanted):
-        ds = sess.dataset(e.ref.dataset)
-        kp, fm = observer.episode(ds, e.ref.dataset, e.ref.episode)
+    for (ds, _, _), e, (kp, fm) in zip(items, wanted, observed):
         ep = ds.episode(e.ref.episode)
         if "state" not in ds.keys or "action" not in ds.keys:
             raise InputError(f"{e.ref.dataset} episode {e.ref.episode} records no robot state and action; "
@@ -180,8 +203,6 @@ def _observe(sess: Session, observer: Observer, wanted: list[SessionEpisode],
         if fm is not None:
             rows.append({**e.ref.to_dict(), "frame": fm.frame,
                          "results": {r: res.to_dict() for r, res in zip(fm.roles, fm.results)}})
-        if progress is not None:
-            progress("match", n + 1, len(wanted), {})
     return episodes, {"source": observer.source, "episodes": rows}
 
 
