@@ -646,13 +646,18 @@ def bench_policy(
     seed: int = typer.Option(None, help="Training seed of every run (default 0); runs are named ..._s<seed>."),
     root: Path = typer.Option(Path("sessions"), help="Folder holding the bench session."),
     session: str = typer.Option(None, help="Bench session name (default bench-policy, or bench-policy-quick)."),
+    ray: bool = RAY_OPTION,
+    ray_address: str = RAY_ADDRESS_OPTION,
+    compare_serial: bool = typer.Option(False, help="Run fresh rollouts serially first too, for the speed-up."),
 ) -> None:
     """Success per task, observation source and split, shaped like the paper's Tables I and II."""
     from kdil_studio.bench.policy import format_tables, make_config, run
+    from kdil_studio.fanout import ray_spec
 
     cfg = make_config(quick, tasks, steps, down_dims, seen_trials, unseen_trials, efficiency, lr, obs, augment, ema,
                       seed)
-    result = run(cfg, root=root, session=session or ("bench-policy-quick" if quick else "bench-policy"), echo=typer.echo)
+    result = run(cfg, root=root, session=session or ("bench-policy-quick" if quick else "bench-policy"), echo=typer.echo,
+                 ray=ray_spec(ray, ray_address), compare_serial=compare_serial)
     typer.echo(format_tables(result))
     _write_json(json_path, result)
 

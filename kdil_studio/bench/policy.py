@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from kdil_studio.fanout import RaySpec
 from kdil_studio.io import read_json
 from kdil_studio.policy.config import OBS_SOURCES, STATE_DIM, PolicyConfig, tiny_config
 
@@ -208,9 +209,11 @@ def training_minutes(run_dir: Path) -> float:
     return sum(e for e, nxt in zip(elapsed, elapsed[1:] + [0.0]) if nxt < e) / 60
 
 
-def evaluate(run_dir: Path, split: str, trials: int, cfg: PolicyBenchConfig,
-             echo: Callable[[str], None]) -> dict:
-    """Rollouts of a run on ``split`` (reads back a complete result of the same checkpoint)."""
+def evaluate(run_dir: Path, split: str, trials: int, cfg: PolicyBenchConfig, echo: Callable[[str], None],
+             ray: RaySpec | None = None, timing: RolloutTiming | None = None) -> dict:
+    """Rollouts of a run on ``split`` (reads back a complete result of the same checkpoint); on Ray
+    with ``ray``. Fresh rollouts add their wall time to ``timing``, and with ``timing.compare_serial``
+    they are first run serially (writing nothing) for the speed-up."""
     from kdil_studio.sim.rollouts import rollout_result_path, rollout_run
 
     path = rollout_result_path(run_dir, split, ROLLOUT_SEED)
@@ -219,12 +222,60 @@ def evaluate(run_dir: Path, split: str, trials: int, cfg: PolicyBenchConfig,
         old = read_json(path, "rollout result")
         if old.get("complete") and old.get("checkpoint_step") == step and old["summary"]["episodes"] == trials:
             return old
-    res = rollout_run(run_dir, episodes=trials, instances=split, seed=ROLLOUT_SEED, time_limit=cfg.time_limit,
-                      record=False,
+    kw = dict(episodes=trials, instances=split, seed=ROLLOUT_SEED, time_limit=cfg.time_limit, record=False, echo=echo)
+    serial = rollout_run(run_dir, write=False, **kw) if timing is not None and timing.compare_serial else None
+    res = rollout_run(run_dir, ray=ray, **kw,
                       progress=lambda stage, k, n, row: row and echo(f"  {run_dir.name} {split} {k}/{n}: {row['reason']}"))
+    if timing is not None:
+        timing.add(res, serial)
     s = res["summary"]
     echo(f"{run_dir.name} {split}: {s['successes']}/{s['episodes']}")
     return res
+
+
+@dataclass
+class RolloutTiming:
+    """The wall time of a ``bench policy`` call's fresh rollouts (read-back ones excluded)."""
+
+    compare_serial: bool = False
+    """Run each fresh rollout set serially first, for the speed-up."""
+    wall_s: float = 0.0
+    serial_wall_s: float = 0.0
+    episodes: int = 0
+    equal: bool = True
+    """Every serial rollout's rows equal the other run's."""
+    ray: dict | None = None
+    retries: int = 0
+
+    def add(self, result: dict, serial: dict | None) -> None:
+        """Count one :func:`~kdil_studio.sim.rollouts.rollout_run` result (and its serial twin)."""
+        self.wall_s += result["wall_s"]
+        self.episodes += len(result["episodes"])
+        if result["ray"] is not None:
+            self.ray = {"address": result["ray"]["address"], "cpus": result["ray"]["cpus"]}
+            self.retries += len(result["ray"]["retries"])
+        if serial is not None:
+            self.serial_wall_s += serial["wall_s"]
+            self.equal = self.equal and serial["episodes"] == result["episodes"]
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["speedup"] = self.serial_wall_s / self.wall_s if self.compare_serial and self.wall_s > 0 else None
+        return d
+
+
+def describe_timing(t: dict) -> str:
+    """One line of a :meth:`RolloutTiming.to_dict`: wall time, where, speed-up over serial."""
+    if not t["episodes"]:
+        return "rollouts: all read back from earlier runs (no wall time measured)"
+    where = "serial" if t["ray"] is None else f"on Ray ({t['ray']['address'] or 'local'}, {t['ray']['cpus']:g} CPUs)"
+    line = f"rollouts: {t['episodes']} episodes in {t['wall_s']:.1f} s {where}"
+    if t["retries"]:
+        line += f", {t['retries']} retried after their worker died"
+    if t["speedup"] is not None:
+        line += (f"; serial {t['serial_wall_s']:.1f} s: speed-up {t['speedup']:.2f}x; "
+                 f"episodes {'equal' if t['equal'] else 'DIFFERENT'}")
+    return line
 
 
 def _random_observation(policy, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -346,22 +397,29 @@ def format_latency(result: dict) -> str:
 
 
 def run(cfg: PolicyBenchConfig, root: Path = Path("sessions"), session: str = "bench-policy",
-        echo: Callable[[str], None] = print) -> dict:
-    """Record, train, evaluate; returns ``{"rows", "efficiency", "train_minutes", "inference_ms", ...}``.
+        echo: Callable[[str], None] = print, ray: RaySpec | None = None, compare_serial: bool = False) -> dict:
+    """Record, train, evaluate; returns ``{"rows", "efficiency", "train_minutes", "inference_ms", "rollouts", ...}``.
 
     ``train_minutes`` is the training wall time of every run in the tables, reused ones
-    included (:func:`training_minutes`); ``total_minutes`` is this call's wall time.
+    included (:func:`training_minutes`); ``total_minutes`` is this call's wall time. The
+    rollouts run on Ray with ``ray`` (one task per episode); ``rollouts``
+    (:meth:`RolloutTiming.to_dict`) is their wall time, with ``compare_serial`` beside that of
+    the same rollouts run serially first.
 
     A row is ``{"task", "obs", "split", "successes", "trials", "demos", "run"}``.
     """
+    from kdil_studio.errors import InputError
     from kdil_studio.session.task import check_name
 
+    if compare_serial and ray is None:
+        raise InputError("--compare-serial compares rollouts on Ray with serial ones; add --ray")
     sessions = Path(root) / check_name(session, "bench session")
     start = time.perf_counter()
     need = {t: max([cfg.demos[t]] + ([max(cfg.efficiency_demos)] if t == "mug" and cfg.efficiency_demos else []))
             for t in cfg.tasks}
     folders = {task: ensure_demos(sessions, task, need[task], echo) for task in cfg.tasks}
     rows, efficiency, minutes, latency = [], [], {}, None
+    timing = RolloutTiming(compare_serial=compare_serial)
 
     def evaluate_run(task: str, obs: str, n: int) -> list[dict]:
         nonlocal latency
@@ -371,7 +429,7 @@ def run(cfg: PolicyBenchConfig, root: Path = Path("sessions"), session: str = "b
             latency = inference_ms(run_dir)
         out = []
         for split, trials in (("seen", cfg.seen_trials), ("unseen", cfg.unseen_trials)):
-            s = evaluate(run_dir, split, trials, cfg, echo)["summary"]
+            s = evaluate(run_dir, split, trials, cfg, echo, ray, timing)["summary"]
             out.append({"task": task, "obs": obs, "split": split, "successes": int(s["successes"]),
                         "trials": int(s["episodes"]), "demos": n, "run": run_dir.name,
                         "reasons": s["reasons"]})
@@ -386,7 +444,7 @@ def run(cfg: PolicyBenchConfig, root: Path = Path("sessions"), session: str = "b
     return {"rows": rows, "efficiency": efficiency, "train_minutes": round(sum(minutes.values()), 2),
             "train_minutes_per_run": minutes, "inference_ms": latency,
             "total_minutes": round((time.perf_counter() - start) / 60, 2),
-            "config": cfg.to_dict()}
+            "rollouts": timing.to_dict(), "config": cfg.to_dict()}
 
 
 def format_tables(result: dict) -> str:
@@ -417,4 +475,6 @@ def format_tables(result: dict) -> str:
         lines.append("")
     lines.append(f"training {result['train_minutes']:.1f} min (all runs in the tables), DDIM action chunk "
                  f"{result['inference_ms']:.0f} ms median, total {result['total_minutes']:.1f} min")
+    if "rollouts" in result:
+        lines.append(describe_timing(result["rollouts"]))
     return "\n".join(lines)
