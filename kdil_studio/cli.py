@@ -179,8 +179,8 @@ def rollout_cmd(
     runtime: str = typer.Option("torch", help="Action chunks in eager torch, or onnx (ONNX Runtime, the [onnx] extra)."),
     ray: bool = RAY_OPTION,
     ray_address: str = RAY_ADDRESS_OPTION,
-    compare_serial: bool = typer.Option(False, help="With --ray: run the episodes serially first (writing nothing) "
-                                                    "and print the speed-up."),
+    compare_serial: bool = typer.Option(False, help="With --ray: run the episodes serially first (its recordings are "
+                                                    "then replaced by the Ray run's) and print the speed-up."),
 ) -> None:
     """Execute a trained policy open loop (keypoints from the first frame) and print a summary table."""
     from rich.progress import Progress
@@ -281,11 +281,15 @@ def bench_matching(
     features: str = typer.Option("kdil-dense", "--features", help="Feature backend."),
     weights: Path = typer.Option(None, "--weights", help="Backend weights (default: shipped)."),
     scenes: int = typer.Option(None, min=1, help="Scenes per category (default 100, quick 6)."),
+    ray: bool = RAY_OPTION,
+    ray_address: str = RAY_ADDRESS_OPTION,
 ) -> None:
     """Matching accuracy on unseen instances and real scans (paper Table IV): error cm, <3 cm rate, ms."""
     from kdil_studio.bench.matching_accuracy import format_table, run
+    from kdil_studio.fanout import ray_spec
 
-    result = run(quick=quick, backend=features, weights=weights, n_scenes=scenes, echo=typer.echo)
+    result = run(quick=quick, backend=features, weights=weights, n_scenes=scenes, echo=typer.echo,
+                 ray=ray_spec(ray, ray_address))
     typer.echo(format_table(result))
     _write_json(json_path, result)
 

@@ -79,7 +79,7 @@ def test_rollouts_on_ray_equal_serial_and_survive_a_killed_worker(local_ray, ses
     assert len(on_ray["episodes"]) == 3 and on_ray["episodes"] == serial["episodes"]
     assert {r["steps"] for r in serial["episodes"]} != {0}
     assert on_ray["ray"] == {"address": None, "cpus": 2.0, "retries": []} and serial["ray"] is None
-    # the driver wrote the result and every recording (the serial run wrote nothing)
+    # the driver wrote the result (the serial run did not: write=False) and every recording
     assert json.loads(rollout_result_path(run, "seen", 7).read_text())["episodes"] == serial["episodes"]
     for row in on_ray["episodes"]:
         assert (session_root / "tiny" / row["rrd"]).stat().st_size > 10_000

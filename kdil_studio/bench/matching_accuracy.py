@@ -23,10 +23,13 @@ The real-scan protocol of :mod:`kdil_studio.bench.scans` adds rows ``scan:<folde
 
 from __future__ import annotations
 
+import functools
 import resource
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -35,11 +38,15 @@ from kdil_studio.bench.scenes import (
     DRAWER_MAX_OPEN_M, EvalScene, SurfaceAtlas, build_atlas, oracle_features, render_scene, reset_scene,
 )
 from kdil_studio.errors import InputError
+from kdil_studio.fanout import RaySpec, Retry, cluster_cpus, ordered_map
 from kdil_studio.matching.params import MatchParams
 from kdil_studio.matching.pipeline import match
 from kdil_studio.template.model import FeatureBackend, KnowledgeTemplate, Keypoint
 from kdil_studio.template.packaged import SHIPPED_DIR
 from kdil_studio.bench.shipped_templates import TEMPLATE_SEED, build_template
+
+if TYPE_CHECKING:
+    from kdil_studio.sim.world import SimEnv
 
 CATEGORIES = ("mug", "tool", "drawer")
 """Categories with unseen instances (coaster and holder have one instance each)."""
@@ -207,11 +214,12 @@ def match_all(tally: _Tally, category: str, backend_name: str, templates: dict[s
 def run_category(
     category: str, extractor, n_scenes: int, seed: int = 0, params: MatchParams = MatchParams(),
     tally: _Tally | None = None, echo: Callable[[str], None] = lambda s: None,
-    templates_dir: Path | None = None,
+    templates_dir: Path | None = None, ray: RaySpec | None = None,
 ) -> tuple[_Tally, dict]:
-    """All scenes of one category; returns the tally and the templates' description."""
+    """All scenes of one category; returns the tally and the templates' description. With
+    ``ray``, one Ray task per scene (:class:`SceneJob`); the tally is the serial one's but for
+    the timings (each match's ms is its worker's wall time)."""
     from kdil_studio.sim.objects.registry import list_instances
-    from kdil_studio.sim.world import SimEnv
     from kdil_studio.bench.shipped_templates import template_scene
 
     tally = tally or _Tally()
@@ -237,30 +245,100 @@ def run_category(
     env_seen.close()
     info = {k: {"name": t.name, "k": len(t.keypoints), "keypoints": t.names} for k, t in templates.items()}
 
-    unseen = list_instances(category)["unseen"]
+    job = SceneJob(category, extractor, templates, oracles, parts, params, seed,
+                   tuple(list_instances(category)["unseen"]))
     envs: dict[str, tuple[SimEnv, SurfaceAtlas]] = {}
-    for j in range(n_scenes):
-        inst = unseen[j % len(unseen)]
+
+    def here(j: int) -> tuple[_Calls, str]:
+        inst = job.instance(j)
         if inst not in envs:
-            env = SimEnv(category, inst, render=True)
-            envs[inst] = (env, build_atlas(env, env.roles.index(category)))
-        env, atlas = envs[inst]
+            envs[inst] = _world(category, inst)
+        return job.scene(*envs[inst], j), inst
+
+    def on_retry(retry: Retry) -> None:
+        echo(f"{category}: scene {retry.index + 1}: its Ray worker died; done at attempt {retry.attempts}")
+
+    try:
+        for j, (calls, inst) in enumerate(ordered_map(job if ray is not None else here, range(n_scenes), ray=ray,
+                                                      on_retry=on_retry)):
+            calls.replay(tally)
+            echo(f"{category}: scene {j + 1}/{n_scenes} ({inst})")
+    finally:
+        for env, _ in envs.values():
+            env.close()
+    return tally, info
+
+
+class _Calls:
+    """Stands in for a :class:`_Tally` where a scene is matched (a Ray worker): records its
+    :meth:`_Tally.add` calls for the driver to replay into the real tally, in scene order."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[tuple, dict]] = []
+
+    def add(self, *args, **kwargs) -> None:
+        self.calls.append((args, kwargs))
+
+    def replay(self, tally: _Tally) -> None:
+        for args, kwargs in self.calls:
+            tally.add(*args, **kwargs)
+
+
+def _world(category: str, instance: str) -> tuple[SimEnv, SurfaceAtlas]:
+    """A rendering world of ``instance`` and its surface atlas of the ``category`` body."""
+    from kdil_studio.sim.world import SimEnv
+
+    env = SimEnv(category, instance, render=True)
+    return env, build_atlas(env, env.roles.index(category))
+
+
+@functools.lru_cache(maxsize=4)
+def _worker_world(category: str, instance: str) -> tuple[SimEnv, SurfaceAtlas]:
+    """:func:`_world`, kept by a Ray worker for its next scenes of that instance."""
+    return _world(category, instance)
+
+
+@dataclass(frozen=True)
+class SceneJob:
+    """One category's evaluation settings, picklable: called on a scene index ``j`` (in a Ray
+    worker) it matches scene ``j`` there; returns its tally calls and its instance."""
+
+    category: str
+    extractor: Any
+    templates: dict[str, KnowledgeTemplate]
+    oracles: dict[str, KnowledgeTemplate]
+    parts: dict[str, np.ndarray]
+    """Template name -> (K, 3) part coordinates of its keypoints."""
+    params: MatchParams
+    seed: int
+    unseen: tuple[str, ...]
+
+    def instance(self, j: int) -> str:
+        """The unseen instance of scene ``j`` (cycled)."""
+        return self.unseen[j % len(self.unseen)]
+
+    def __call__(self, j: int) -> tuple[_Calls, str]:
+        inst = self.instance(j)
+        return self.scene(*_worker_world(self.category, inst), j), inst
+
+    def scene(self, env: SimEnv, atlas: SurfaceAtlas, j: int) -> _Calls:
+        """Reset ``env`` to scene ``j``, render it, match every template by every method (and the
+        oracles on oracle features); the tally calls of that scene."""
+        calls, category, backend = _Calls(), self.category, self.extractor.backend()
         scene_seed = SCENE_SEED0 + j
         reset_scene(env, scene_seed)
-        groups = {"instance": inst}
+        groups = {"instance": self.instance(j)}
         if category == "drawer":
             groups["opening_cm"] = opening_bin(env.drawer_opening())
-        scene = render_scene(env, extractor, np.random.default_rng([seed, scene_seed]), seed=scene_seed)
-        truths = {k: atlas.world(q, scene.body_poses) for k, q in parts.items()}
-        match_all(tally, category, backend.name, templates, truths, scene, params, seed=scene_seed, groups=groups)
+        scene = render_scene(env, self.extractor, np.random.default_rng([self.seed, scene_seed]), seed=scene_seed)
+        truths = {k: atlas.world(q, scene.body_poses) for k, q in self.parts.items()}
+        match_all(calls, category, backend.name, self.templates, truths, scene, self.params, seed=scene_seed,
+                  groups=groups)
         oscene = scene.with_features(oracle_features(env, scene, env.roles.index(category)))
         # oracle features put the table at distance √2 from every keypoint: removing it changes nothing
-        match_all(tally, category, ORACLE, oracles, truths, oscene, params, seed=scene_seed, tables=("in",),
-                  groups=groups)
-        echo(f"{category}: scene {j + 1}/{n_scenes} ({inst})")
-    for env, _ in envs.values():
-        env.close()
-    return tally, info
+        match_all(calls, category, ORACLE, self.oracles, truths, oscene, self.params, seed=scene_seed,
+                  tables=("in",), groups=groups)
+        return calls
 
 
 def run(
@@ -273,6 +351,7 @@ def run(
     scans: bool = True,
     templates_dir: Path | None = SHIPPED_DIR,
     echo: Callable[[str], None] = lambda s: None,
+    ray: RaySpec | None = None,
 ) -> dict:
     """The whole benchmark: ``{"rows": [...], "instance_rows": [...], "opening_rows": [...], "keypoint_rows": [...],
     "goal": {...}, "settings": {...}, "notes": [...]}``.
@@ -286,6 +365,10 @@ def run(
     mean_error_cm, matched_rate, hidden_rate, n_scenes``), so a miss can be traced to the
     instance and the keypoints that cause it; opening rows split the drawer's rows by how
     far its tray is open (``opening_cm``, :func:`opening_bin`; same fields as instance rows).
+
+    With ``ray`` the simulated scenes are matched one Ray task each (:func:`run_category`;
+    the scans stay here); ``wall_s`` and ``"ray"`` (the cluster's address and CPUs, or None) say
+    what the run took and where.
     """
     from kdil_studio.features.registry import get_extractor
 
@@ -296,7 +379,7 @@ def run(
     templates = {}
     for category in categories:
         _, templates[category] = run_category(category, extractor, n, seed=seed, tally=tally, echo=echo,
-                                              templates_dir=templates_dir)
+                                              templates_dir=templates_dir, ray=ray)
     rows = tally.rows(ROW_FIELDS)
     notes = []
     scan_info = None
@@ -331,6 +414,7 @@ def run(
                      "matched_cm": MATCHED_CM},
         "notes": notes,
         "wall_s": time.perf_counter() - start,
+        "ray": None if ray is None else {"address": ray.address, "cpus": cluster_cpus(ray)},
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "threads": torch.get_num_threads(),
     }
@@ -398,6 +482,8 @@ def format_table(result: dict) -> str:
         lines += [f"- {cat} | {backend} | {tname}: " + ", ".join(cells) for (cat, backend, tname), cells in by_kp.items()]
     for note in result.get("notes", []):
         lines.append(note)
-    lines.append(f"{result['settings']['n_scenes']} scenes per category; wall {result['wall_s']:.0f} s; "
+    where = "" if result.get("ray") is None else \
+        f" (scenes on Ray, {result['ray']['address'] or 'local'}, {result['ray']['cpus']:g} CPUs; ms per worker)"
+    lines.append(f"{result['settings']['n_scenes']} scenes per category; wall {result['wall_s']:.0f} s{where}; "
                  f"peak RSS {result['peak_rss_mb']:.0f} MB; torch threads {result['threads']}")
     return "\n".join(lines)

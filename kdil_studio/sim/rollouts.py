@@ -104,7 +104,7 @@ def rollout_run(run_dir: str | Path, episodes: int = 20, instances: str = "seen"
     episodes' wall time (loading the run excluded), ``ray`` None or ``{"address", "cpus" (the cluster's), "retries":
     [{"episode", "attempts"}]}``. When ``write``, the result is written to
     :func:`rollout_result_path` after every episode (``"complete"`` false) and at the end
-    (true), and the recordings beside it; only this process writes, atomically.
+    (true); the recordings are written either way. Only this process writes, atomically.
     """
     from kdil_studio.sim.generate import episode_plan
 
@@ -134,7 +134,7 @@ def rollout_run(run_dir: str | Path, episodes: int = 20, instances: str = "seen"
     cpus = None if ray is None else cluster_cpus(ray)
     start = time.perf_counter()
     for row, rrd in ordered_map(fn, plan, ray=ray, on_retry=on_retry):
-        if rrd is not None and write:
+        if rrd is not None:
             atomic_write_bytes(run_dir.parent.parent / row["rrd"], rrd)
         rows.append(row)
         out = {**head, "episodes": rows, "summary": _summary(rows), "complete": len(rows) == len(plan),
