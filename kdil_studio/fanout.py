@@ -131,7 +131,7 @@ def _ray_map(fn: Callable[[T], R], items: Sequence[T], spec: RaySpec,
                 raise (cause if isinstance(cause, BaseException) else FanOutError(first_line(exc))) from None
             except (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError,
                     ray.exceptions.ObjectLostError) as exc:
-                raise FanOutError(f"item {n}: its worker died {spec.max_retries + 1} times "
+                raise FanOutError(f"item {n}: its worker died, {spec.max_retries + 1} attempt(s) spent "
                                   f"({type(exc).__name__}); see the Ray logs under /tmp/ray") from None
             refs[n] = None  # the driver holds no finished result longer than needed
             if attempts > 1 and on_retry is not None:

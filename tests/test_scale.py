@@ -148,3 +148,29 @@ def test_data_parallel_losses_equal_single_process(tmp_path):
     assert np.ptp(one) > 1e-3  # the losses move: a real comparison
     assert np.abs(one - two).max() < 1e-5, (one, two)
     assert sorted(p.name for p in (tmp_path / "two").rglob("*")) == sorted(p.name for p in (tmp_path / "one").rglob("*"))
+
+
+@dataclass(frozen=True)
+class Refuse:
+    """Squares an int; refuses 2 as a user error would be refused."""
+
+    def __call__(self, x: int) -> int:
+        from kdil_studio.errors import InputError
+
+        if x == 2:
+            raise InputError("item 2 is refused")
+        return x * x
+
+
+def test_task_errors_reach_the_driver_as_themselves(local_ray, tmp_path):
+    from kdil_studio.errors import InputError
+    from kdil_studio.fanout import FanOutError
+
+    assert list(ordered_map(Refuse(), [0, 1, 3], local_ray)) == [0, 1, 9]
+    got = []
+    with pytest.raises(InputError, match="item 2 is refused"):  # not retried: it is deterministic
+        got.extend(ordered_map(Refuse(), [0, 1, 2, 3], local_ray))
+    assert got == [0, 1]
+    # a worker that dies on every attempt: a one-line FanOutError once the retries are spent
+    with pytest.raises(FanOutError, match=r"item 1: its worker died, 1 attempt\(s\) spent"):
+        list(ordered_map(DieOnce(Refuse(), 1, str(tmp_path / "never")), [0, 1], RaySpec(max_retries=0)))
