@@ -100,6 +100,7 @@ def connect(spec: RaySpec) -> Any:
     except ImportError:
         raise FanOutError("--ray needs Ray: pip install 'kdil-studio[ray]' (or pip install ray)") from None
     if not ray.is_initialized():
+        _check_reachable(spec.address)
         try:
             ray.init(address=spec.address, log_to_driver=False, include_dashboard=False,
                      configure_logging=False)
@@ -107,6 +108,22 @@ def connect(spec: RaySpec) -> Any:
             where = spec.address or "a local instance"
             raise FanOutError(f"cannot start or join Ray at {where}: {first_line(exc)}") from None
     return ray
+
+
+def _check_reachable(address: str | None, timeout_s: float = 5.0) -> None:
+    """Refuse a ``HOST:PORT`` nobody listens on at once (Ray itself keeps retrying for minutes)."""
+    import socket
+
+    if address is None or address == "auto" or "://" in address:
+        return
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit():
+        raise FanOutError(f"--ray-address must be auto or HOST:PORT (the head's GCS port, 6379 by default), got {address!r}")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as exc:
+        raise FanOutError(f"cannot reach Ray at {address}: {exc.strerror or exc}; start the head with "
+                          "`ray start --head` (docs/scale.md)") from None
 
 
 def cluster_cpus(spec: RaySpec) -> float:

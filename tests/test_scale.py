@@ -164,13 +164,15 @@ class Refuse:
 
 def test_task_errors_reach_the_driver_as_themselves(local_ray, tmp_path):
     from kdil_studio.errors import InputError
-    from kdil_studio.fanout import FanOutError
+    from kdil_studio.fanout import FanOutError, _check_reachable
 
     assert list(ordered_map(Refuse(), [0, 1, 3], local_ray)) == [0, 1, 9]
     got = []
     with pytest.raises(InputError, match="item 2 is refused"):  # not retried: it is deterministic
         got.extend(ordered_map(Refuse(), [0, 1, 2, 3], local_ray))
     assert got == [0, 1]
+    with pytest.raises(FanOutError, match="cannot reach Ray at 127.0.0.1:1"):  # not minutes of Ray's retries
+        _check_reachable("127.0.0.1:1")
     # a worker that dies on every attempt: a one-line FanOutError once the retries are spent
     with pytest.raises(FanOutError, match=r"item 1: its worker died, 1 attempt\(s\) spent"):
         list(ordered_map(DieOnce(Refuse(), 1, str(tmp_path / "never")), [0, 1], RaySpec(max_retries=0)))
