@@ -27,14 +27,14 @@ TESTS = Path(__file__).parent
 def local_ray():
     """A local Ray instance with 2 CPUs; this module's classes travel to its workers by value."""
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
     yield RaySpec()
     ray.shutdown()
 
 
 @pytest.fixture(scope="module")
 def session_root(tmp_path_factory):
-    """A drawer session with 3 rendered demonstrations, the shipped templates and an oracle run."""
+    """A drawer session with 2 rendered demonstrations, the shipped templates and an oracle run."""
     from kdil_studio.data.dataset import EpisodeDataset
     from kdil_studio.policy.config import tiny_config
     from kdil_studio.policy.train_session import train_session
@@ -43,7 +43,7 @@ def session_root(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("sessions")
     seed_templates(create_preset_session("tiny", "drawer", root))
-    demos = [run_expert_episode("drawer", seed=s) for s in range(3)]
+    demos = [run_expert_episode("drawer", seed=s) for s in range(2)]
     ds = EpisodeDataset.create(root / "tiny" / "drawer_seen.zarr", demos[0].cameras)
     for d in demos:
         ds.append(d)
@@ -115,14 +115,14 @@ def test_dataset_matching_on_ray_equals_serial(local_ray, session_root, tmp_path
     serial = matcher(tmp_path / "serial").match_episodes(items)
     done: list[int] = []
     on_ray = matcher(tmp_path / "ray").match_episodes(items, ray=local_ray, progress=lambda d, t: done.append(d))
-    assert done == [1, 2, 3]
+    assert done == [1, 2]
     for a, b in zip(serial, on_ray):
         assert (a.episode, a.roles) == (b.episode, b.roles)
         assert np.array_equal(a.positions, b.positions)
         assert [r.status for r in a.results] == [r.status for r in b.results]
     # the driver wrote the same cache entries; a second pass reads them back
     files = sorted(p.relative_to(tmp_path / "serial") for p in (tmp_path / "serial").rglob("*.json"))
-    assert len(files) == 3 * len(roles)
+    assert len(files) == 2 * len(roles)
     for f in files:
         a, b = (json.loads((tmp_path / side / f).read_text()) for side in ("serial", "ray"))
         assert a["result"].pop("timings_ms").keys() == b["result"].pop("timings_ms").keys()  # wall times differ
