@@ -108,7 +108,7 @@ def train_cmd(
 ) -> None:
     """Match the templates on every demonstration's first frame (cached), then train the policy.
 
-    Data-parallel over N GPUs (or N CPU processes): torchrun --nproc_per_node N -m kdil_studio.cli train ..."""
+    Data-parallel over N GPUs (or N CPU processes): torchrun --nproc_per_node N -m -- kdil_studio.cli train ..."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     from kdil_studio.errors import InputError

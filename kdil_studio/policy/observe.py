@@ -116,7 +116,6 @@ class Observer:
         fm = self.matcher.match_episode(dataset, name, episode, 0)
         return _finite(fm.positions, self.source), fm
 
-
     def episodes(self, items: Sequence[tuple[Any, str, int]], progress: Callable[[int, int], None] | None = None,
                  ray: RaySpec | None = None, on_retry: Callable[[Retry], None] | None = None,
                  ) -> list[tuple[np.ndarray, FrameMatch | None]]:
