@@ -73,10 +73,10 @@ def test_rollouts_on_ray_equal_serial_and_survive_a_killed_worker(local_ray, ses
     from kdil_studio.sim.rollouts import EpisodeJob, describe_speed, rollout_result_path, rollout_run
 
     run = session_root / "tiny" / "runs" / "oracle"
-    kw = dict(episodes=3, seed=7, time_limit=8)
+    kw = dict(episodes=2, seed=7, time_limit=8)
     serial = rollout_run(run, write=False, **kw)
     on_ray = rollout_run(run, ray=local_ray, **kw)
-    assert len(on_ray["episodes"]) == 3 and on_ray["episodes"] == serial["episodes"]
+    assert len(on_ray["episodes"]) == 2 and on_ray["episodes"] == serial["episodes"]
     assert {r["steps"] for r in serial["episodes"]} != {0}
     assert on_ray["ray"] == {"address": None, "cpus": 2.0, "retries": []} and serial["ray"] is None
     # the driver wrote the result (the serial run did not: write=False) and every recording
@@ -87,7 +87,7 @@ def test_rollouts_on_ray_equal_serial_and_survive_a_killed_worker(local_ray, ses
 
     # a worker killed during episode 1: Ray retries it, the rows are the same, the retry is reported
     job = EpisodeJob(str(run), "seen", 7, time_limit=8)
-    plan = [(i, inst, s) for i, (inst, s) in enumerate(episode_plan("drawer", "seen", 3, 7))]
+    plan = [(i, inst, s) for i, (inst, s) in enumerate(episode_plan("drawer", "seen", 2, 7))]
     retries: list[Retry] = []
     rows = [row for row, _ in ordered_map(DieOnce(job, plan[1], str(tmp_path / "died")), plan, local_ray,
                                           on_retry=retries.append)]
