@@ -56,6 +56,9 @@ def _writable_file(path: Path | None) -> Path | None:
     return _writable_folder(path)
 
 
+RAY_OPTION = typer.Option(False, "--ray", help="One Ray task per item on a local Ray instance (the [ray] extra).")
+RAY_ADDRESS_OPTION = typer.Option(None, "--ray-address", help="Run the tasks on this Ray cluster (auto, or HOST:6379; "
+                                                              "implies --ray; docs/scale.md).")
 JSON_OPTION = typer.Option(None, "--json", callback=_writable_file, help="Write the results here as JSON.")
 """The ``--json PATH`` option of every benchmark (checked writable before the work)."""
 
@@ -100,12 +103,18 @@ def train_cmd(
     run: str = typer.Option(None, help="Run name (default <task>_<obs>_s<seed>)."),
     templates: Path = typer.Option(None, help="Folder of <role>.json templates (default: the session's templates/)."),
     root: Path = ROOT_OPTION,
+    ray: bool = RAY_OPTION,
+    ray_address: str = RAY_ADDRESS_OPTION,
 ) -> None:
-    """Match the templates on every demonstration's first frame (cached), then train the policy."""
+    """Match the templates on every demonstration's first frame (cached), then train the policy.
+
+    Data-parallel over N GPUs (or N CPU processes): torchrun --nproc_per_node N -m -- kdil_studio.cli train ..."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     from kdil_studio.errors import InputError
+    from kdil_studio.fanout import ray_spec
     from kdil_studio.policy.config import tiny_config
+    from kdil_studio.policy.distributed import current as data_parallel
     from kdil_studio.policy.evaluate import describe_heldout
     from kdil_studio.policy.fitcheck import describe_fit, latest_fit
     from kdil_studio.policy.train_session import train_session
@@ -128,7 +137,8 @@ def train_cmd(
         check_name(run, "run name")
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                TextColumn("{task.fields[loss]}"), TimeRemainingColumn())
-    with Progress(*columns) as progress:
+    dp = data_parallel()
+    with Progress(*columns, disable=dp is not None and not dp.main) as progress:
         bars: dict[str, int] = {}
 
         def on_progress(stage: str, done: int, total: int, info: dict) -> None:
@@ -140,7 +150,10 @@ def train_cmd(
 
         run_dir = train_session(session, obs=obs, steps=steps, device=device, seed=seed, resume=resume,
                                 root=root, progress=on_progress, run=run, max_demos=demos,
-                                config=tiny_config() if tiny else None, templates_dir=templates)
+                                config=tiny_config() if tiny else None, templates_dir=templates,
+                                ray=ray_spec(ray, ray_address), echo=progress.console.print)
+    if dp is not None and not dp.main:
+        return
     typer.echo(f"run: {run_dir}")
     rows = read_metrics(run_dir / "metrics.jsonl")
     fit = latest_fit(rows)
@@ -164,25 +177,38 @@ def rollout_cmd(
     allow_changed_matching: bool = typer.Option(
         False, help="Execute a run trained on keypoints of other templates or another matching version."),
     runtime: str = typer.Option("torch", help="Action chunks in eager torch, or onnx (ONNX Runtime, the [onnx] extra)."),
+    ray: bool = RAY_OPTION,
+    ray_address: str = RAY_ADDRESS_OPTION,
+    compare_serial: bool = typer.Option(False, help="With --ray: run the episodes serially first (its recordings are "
+                                                    "then replaced by the Ray run's) and print the speed-up."),
 ) -> None:
     """Execute a trained policy open loop (keypoints from the first frame) and print a summary table."""
     from rich.progress import Progress
 
-    from kdil_studio.sim.rollouts import rollout_result_path, rollout_run, summary_table
+    from kdil_studio.errors import InputError
+    from kdil_studio.fanout import ray_spec
+    from kdil_studio.sim.rollouts import describe_speed, rollout_result_path, rollout_run, summary_table
 
+    spec = ray_spec(ray, ray_address)
+    if compare_serial and spec is None:
+        raise InputError("--compare-serial compares a --ray run with a serial one; add --ray")
     with Progress() as progress:
-        bars: list[int] = []  # drawn from the first call, once the run has been checked and loaded
+        def bar(label: str):
+            bars: list[int] = []  # drawn from the first call, once the run has been checked and loaded
 
-        def on_progress(stage: str, done: int, total: int, row: dict) -> None:
-            if not bars:
-                bars.append(progress.add_task(f"rollouts ({instances})", total=total))
-            progress.update(bars[0], completed=done)
+            def on_progress(stage: str, done: int, total: int, row: dict) -> None:
+                if not bars:
+                    bars.append(progress.add_task(f"{label} ({instances})", total=total))
+                progress.update(bars[0], completed=done)
+            return on_progress
 
-        result = rollout_run(run, episodes=episodes, instances=instances, seed=seed, device=device,
-                             record=record, record_every=record_every, time_limit=time_limit,
-                             allow_changed_matching=allow_changed_matching, runtime=runtime,
-                             echo=progress.console.print, progress=on_progress)
+        kw = dict(episodes=episodes, instances=instances, seed=seed, device=device, record=record,
+                  record_every=record_every, time_limit=time_limit, allow_changed_matching=allow_changed_matching,
+                  runtime=runtime, echo=progress.console.print)
+        serial = rollout_run(run, write=False, progress=bar("serial rollouts"), **kw) if compare_serial else None
+        result = rollout_run(run, ray=spec, progress=bar("rollouts"), **kw)
     typer.echo(summary_table(result))
+    typer.echo(describe_speed(result, serial))
     typer.echo(f"wrote {rollout_result_path(run, instances, seed)}")
     if record:
         typer.echo(f"recordings: {Path(run).parent.parent / 'rollouts' / Path(run).name}/ "
@@ -255,11 +281,15 @@ def bench_matching(
     features: str = typer.Option("kdil-dense", "--features", help="Feature backend."),
     weights: Path = typer.Option(None, "--weights", help="Backend weights (default: shipped)."),
     scenes: int = typer.Option(None, min=1, help="Scenes per category (default 100, quick 6)."),
+    ray: bool = RAY_OPTION,
+    ray_address: str = RAY_ADDRESS_OPTION,
 ) -> None:
     """Matching accuracy on unseen instances and real scans (paper Table IV): error cm, <3 cm rate, ms."""
     from kdil_studio.bench.matching_accuracy import format_table, run
+    from kdil_studio.fanout import ray_spec
 
-    result = run(quick=quick, backend=features, weights=weights, n_scenes=scenes, echo=typer.echo)
+    result = run(quick=quick, backend=features, weights=weights, n_scenes=scenes, echo=typer.echo,
+                 ray=ray_spec(ray, ray_address))
     typer.echo(format_table(result))
     _write_json(json_path, result)
 
@@ -620,13 +650,18 @@ def bench_policy(
     seed: int = typer.Option(None, help="Training seed of every run (default 0); runs are named ..._s<seed>."),
     root: Path = typer.Option(Path("sessions"), help="Folder holding the bench session."),
     session: str = typer.Option(None, help="Bench session name (default bench-policy, or bench-policy-quick)."),
+    ray: bool = RAY_OPTION,
+    ray_address: str = RAY_ADDRESS_OPTION,
+    compare_serial: bool = typer.Option(False, help="Run fresh rollouts serially first too, for the speed-up."),
 ) -> None:
     """Success per task, observation source and split, shaped like the paper's Tables I and II."""
     from kdil_studio.bench.policy import format_tables, make_config, run
+    from kdil_studio.fanout import ray_spec
 
     cfg = make_config(quick, tasks, steps, down_dims, seen_trials, unseen_trials, efficiency, lr, obs, augment, ema,
                       seed)
-    result = run(cfg, root=root, session=session or ("bench-policy-quick" if quick else "bench-policy"), echo=typer.echo)
+    result = run(cfg, root=root, session=session or ("bench-policy-quick" if quick else "bench-policy"), echo=typer.echo,
+                 ray=ray_spec(ray, ray_address), compare_serial=compare_serial)
     typer.echo(format_tables(result))
     _write_json(json_path, result)
 
