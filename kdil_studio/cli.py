@@ -164,13 +164,25 @@ def rollout_cmd(
     allow_changed_matching: bool = typer.Option(
         False, help="Execute a run trained on keypoints of other templates or another matching version."),
     runtime: str = typer.Option("torch", help="Action chunks in eager torch, or onnx (ONNX Runtime, the [onnx] extra)."),
+    rematch_every: int = typer.Option(None, help="Closed loop: re-match the keypoints every N control steps."),
+    remote: str = typer.Option(None, help="Drive the world through a policy server (ws://127.0.0.1:8765); "
+                                          "it observes and plans, nothing is recorded."),
+    token: str = typer.Option(None, help="The policy server's shared secret (--remote)."),
 ) -> None:
-    """Execute a trained policy open loop (keypoints from the first frame) and print a summary table."""
+    """Execute a trained policy (open loop, or closed loop with --rematch-every) and print a summary table."""
+    import contextlib
+
     from rich.progress import Progress
 
     from kdil_studio.sim.rollouts import rollout_result_path, rollout_run, summary_table
 
-    with Progress() as progress:
+    client = None
+    if remote is not None:
+        from kdil_studio.deploy.client import PolicyClient
+
+        client, record = PolicyClient(remote, token=token), False
+        rematch_every = client.hello["rematch_every"]
+    with Progress() as progress, (client or contextlib.nullcontext()):
         bars: list[int] = []  # drawn from the first call, once the run has been checked and loaded
 
         def on_progress(stage: str, done: int, total: int, row: dict) -> None:
@@ -181,12 +193,31 @@ def rollout_cmd(
         result = rollout_run(run, episodes=episodes, instances=instances, seed=seed, device=device,
                              record=record, record_every=record_every, time_limit=time_limit,
                              allow_changed_matching=allow_changed_matching, runtime=runtime,
-                             echo=progress.console.print, progress=on_progress)
+                             echo=progress.console.print, progress=on_progress,
+                             rematch_every=None if client else rematch_every, remote=client)
     typer.echo(summary_table(result))
-    typer.echo(f"wrote {rollout_result_path(run, instances, seed)}")
+    typer.echo(f"wrote {rollout_result_path(run, instances, seed, rematch_every)}")
     if record:
         typer.echo(f"recordings: {Path(run).parent.parent / 'rollouts' / Path(run).name}/ "
                    f"(kdil-studio replay {Path(run).parent.parent.name} --episode N)")
+
+
+@app.command("serve-policy")
+def serve_policy_cmd(
+    run: Path = typer.Argument(..., help="Run directory sessions/<name>/runs/<run>/."),
+    host: str = typer.Option("127.0.0.1", help="Address to bind; anything but localhost warns."),
+    port: int = typer.Option(8765, min=1, max=65535, help="Port."),
+    rematch_every: int = typer.Option(None, help="Closed loop: re-match from the frames infer carries every N steps."),
+    runtime: str = typer.Option("torch", help="Action chunks in eager torch, or onnx (ONNX Runtime)."),
+    token: str = typer.Option(None, help="Shared secret every client's hello must carry."),
+    device: str = typer.Option("cpu", help="cpu or cuda (feature extraction)."),
+    allow_changed_matching: bool = typer.Option(False, help="Serve a run trained with another matching version."),
+) -> None:
+    """Serve a trained run to a robot's control loop: WebSocket + msgpack (docs/deploy.md)."""
+    from kdil_studio.deploy.server import serve_policy
+
+    serve_policy(run, host=host, port=port, rematch_every=rematch_every, runtime=runtime, token=token, device=device,
+                 echo=typer.echo, allow_changed_matching=allow_changed_matching)
 
 
 @app.command("replay")

@@ -227,7 +227,7 @@ def test_sampler_batches_the_modulations_of_all_steps_exactly():
 
 # ---------------------------------------------------------------------- end to end
 def test_tiny_train_and_rollout_in_the_simulator(tmp_path):
-    from kdil_studio.policy.rollout import oracle_keypoints, rollout
+    from kdil_studio.policy.rollout import Outcome, oracle_keypoints, rollout
     from kdil_studio.sim.experts import run_expert_episode
     from kdil_studio.sim.world import SimEnv
 
@@ -251,15 +251,25 @@ def test_tiny_train_and_rollout_in_the_simulator(tmp_path):
     policy, info = load_policy(tmp_path / "run")
     assert info["keypoint_names"] == demos[0].keypoint_names
     env = SimEnv("drawer", seed=100)
-    result = rollout(env, policy, oracle_keypoints, info["mean_length"], seed=0, record=True)
-    env.close()
-    print(f"tiny end-to-end rollout: {result['success']=} {result['steps']=} {result['reason']=}")
-    # a 60-step tiny model is not expected to succeed; the run must reach a result
-    assert result["steps"] > 0 and result["replans"] >= 1
-    assert result["reason"] in {"success", "time_limit"} or isinstance(result["reason"], str)
-    assert result["steps"] <= int(np.ceil(1.5 * info["mean_length"]))
-    assert result["actions"].shape == (result["steps"], 10)
-    assert np.all(np.isfinite(result["actions"]))
+    try:
+        result = rollout(env, policy, oracle_keypoints, info["mean_length"], seed=0, record=True)
+        assert result.keypoints.shape == (len(demos[0].keypoint_names), 3)
+        print(f"tiny end-to-end rollout: {result.outcome=} {result.steps=} {result.reason=}")
+        # a 60-step tiny model is not expected to succeed; the run must reach a result
+        limit = int(np.ceil(1.5 * info["mean_length"]))
+        assert result.steps > 0 and result.replans == -(-result.steps // cfg.n_action_steps)
+        assert result.observations == 1  # open loop: the first frame only
+        if result.outcome is Outcome.SUCCESS:
+            assert result.reason == "success" and env.success() is True
+        elif result.outcome is Outcome.TIME_LIMIT:
+            assert result.reason == "time_limit" and result.steps == limit
+        else:
+            assert result.outcome is Outcome.FAILURE and result.reason == env.failure()
+        assert result.steps <= limit
+        assert result.actions.shape == (result.steps, 10)
+        assert np.all(np.isfinite(result.actions))
+    finally:
+        env.close()
 
 
 def test_checkpoints_of_the_old_normalizer_are_refused(tmp_path):

@@ -10,11 +10,16 @@ keypoints made exactly like those it was trained on:
   through the session's matches cache (:meth:`Observer.episode`), a live frame does not
   (:meth:`Observer.__call__`).
 - ``"oracle"``: the simulator's ground-truth keypoints (``keypoints_gt``); an upper bound.
+
+Closed loop re-observes a later frame with :meth:`Observer.observe`: the same matcher with
+the previous keypoints as a tracking prior (:mod:`kdil_studio.matching.track`).
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +29,7 @@ from kdil_studio.errors import BackendMismatchError, InputError
 from kdil_studio.geometry.camera import Camera
 from kdil_studio.geometry.scene import CloudConfig
 from kdil_studio.matching.dataset import DatasetMatcher, FrameMatch
+from kdil_studio.matching.track import TrackMode, TrackParams, track_scene
 from kdil_studio.policy.config import OBS_SOURCES
 from kdil_studio.session.templates import load_templates, template_hashes
 
@@ -41,6 +47,20 @@ def make_extractor(backend: Mapping[str, Any], device: str = "cpu", folder: str 
     if weights is not None and folder is not None and not Path(weights).is_absolute():
         weights = Path(folder) / weights
     return get_extractor(backend["name"], device=device, weights=None if weights is None else Path(weights))
+
+
+@dataclass(frozen=True)
+class Observation:
+    """The keypoints of one live frame, and how they were made."""
+
+    keypoints: np.ndarray
+    """(K, 3) float32, roles concatenated in order, base frame, metres."""
+    frame: FrameMatch | None
+    """Every role's match (None for ``"oracle"``)."""
+    modes: tuple[TrackMode, ...]
+    """Per role, tracked or full fit, when re-matched with a prior; () otherwise."""
+    timings_ms: dict[str, float]
+    """Wall milliseconds: ``features``, ``cloud``, ``labels`` (the scene cloud), ``match``, ``total``."""
 
 
 class Observer:
@@ -102,6 +122,30 @@ class Observer:
         if self.matcher is None:
             raise InputError("an 'oracle' observer matches nothing; use a top1, coarse or fine observer")
         return self.matcher.match_frame(frame, cameras, self.roles)
+
+    def observe(self, frame: Mapping[str, np.ndarray], cameras: Sequence[Camera], previous: np.ndarray | None = None,
+                params: TrackParams = TrackParams()) -> Observation:
+        """The keypoints of a live frame with the time of each stage: matched on the whole scene
+        (``previous`` None: the first frame), or re-matched near the (K, 3) ``previous`` keypoints
+        (:func:`~kdil_studio.matching.track.track_scene`; closed loop). ``"oracle"`` reads ``keypoints_gt``."""
+        start = time.perf_counter()
+        if self.matcher is None:
+            kp = _oracle(frame.get("keypoints_gt"))
+            return Observation(kp, None, (), {"total": 1000 * (time.perf_counter() - start)})
+        scene = self.matcher.scene(frame, cameras, self.roles)
+        clock = time.perf_counter()
+        if previous is None:
+            fm, modes = FrameMatch("", -1, -1, self.matcher.roles, tuple(self.matcher.match_scene(scene))), ()
+        else:
+            n = [len(t.keypoints) for t in self.templates]
+            previous = np.asarray(previous, dtype=np.float32)
+            if previous.shape != (sum(n), 3):
+                raise InputError(f"previous keypoints must be ({sum(n)}, 3), got {previous.shape}")
+            result = track_scene(self.matcher, scene, np.split(previous, np.cumsum(n)[:-1]), params)
+            fm, modes = result.frame, result.modes
+        now = time.perf_counter()
+        timings = {**scene.timings_ms, "match": 1000 * (now - clock), "total": 1000 * (now - start)}
+        return Observation(_finite(fm.positions, self.source), fm, modes, timings)
 
     def episode(self, dataset: Any, name: str, episode: int) -> tuple[np.ndarray, FrameMatch | None]:
         """(K, 3) keypoints of a recorded episode's first frame (through the matches cache) and

@@ -8,7 +8,8 @@ Entity tree (all geometry in the robot base frame, metres; ``world`` is z up)::
     world/cloud                   Points3D, fused cloud, decimated   (image steps)
     world/keypoints/<method>      Points3D, matched keypoints        (step 0)
     world/keypoints/<method>/links LineStrips3D, the template links  (step 0)
-    world/keypoints/gt            Points3D, ground truth             (step 0)
+    world/keypoints/gt            Points3D, ground truth             (step 0, and each re-match)
+    world/keypoints/tracked       Points3D, closed loop's re-matched keypoints (each re-match)
     world/ee                      Transform3D, end-effector pose     (every step)
     world/ee/gripper              LineStrips3D, the finger opening   (every step)
     world/plan                    LineStrips3D, a predicted chunk's positions (each re-plan)
@@ -54,7 +55,8 @@ CLOUD_VOXEL_M = 0.008
 """Voxel edge of the logged (decimated) cloud, metres."""
 JPEG_QUALITY = 85
 """Quality of the compressed RGB images (OpenCV's 0-100)."""
-METHOD_COLORS = {"top1": (255, 140, 0), "coarse": (40, 120, 255), "fine": (20, 200, 60), "gt": (230, 30, 200)}
+METHOD_COLORS = {"top1": (255, 140, 0), "coarse": (40, 120, 255), "fine": (20, 200, 60), "gt": (230, 30, 200),
+                 "tracked": (0, 210, 210)}
 """RGB color of each keypoint entity."""
 STATE_PARTS = {"position": (slice(0, 3), ["x", "y", "z"]),
                "rotation": (slice(3, 9), [f"r{i}" for i in range(6)]),
@@ -199,7 +201,7 @@ def log_keypoints(rec: Recording, name: str, positions: np.ndarray, labels: Sequ
     """``world/keypoints/<name>`` and, when given, ``world/keypoints/<name>/links``.
 
     Args:
-        name: "top1", "coarse", "fine" or "gt".
+        name: "top1", "coarse", "fine", "gt" or "tracked".
         positions: (K, 3) float32 base frame, metres.
         labels: K labels (``<role>/<keypoint>``), or None.
         links: (E, 2) int index pairs into ``positions``, one array per template.

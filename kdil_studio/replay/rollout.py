@@ -3,7 +3,8 @@
 The first frame — the one the policy's keypoints come from — is rendered once: the
 policy observes it (:meth:`RolloutRecorder.observe` is the rollout's ``obs_fn``), and it
 is logged with its cloud, the top-1 / coarse / fine matches and the ground-truth
-keypoints. Later images are rendered at every re-plan (every ``n_action_steps``), or
+keypoints. In closed loop every re-match logs the keypoints the policy then uses
+(``world/keypoints/tracked``) beside the ground truth at that step. Later images are rendered at every re-plan (every ``n_action_steps``), or
 every ``image_every`` steps when given; the end-effector, gripper, state and action are
 logged every step, each predicted chunk at the step it was planned, and the outcome at
 the stop step (layout in :mod:`kdil_studio.replay.record`).
@@ -66,6 +67,12 @@ class RolloutRecorder:
         log_keypoints(self.rec, "gt", frame["keypoints_gt"], env.keypoint_names)
         return keypoints
 
+    def on_observe(self, step: int, keypoints: np.ndarray, env) -> None:
+        if step > 0:  # the first frame's keypoints were logged by observe
+            self.rec.set_step(step)
+            log_keypoints(self.rec, "tracked", keypoints, env.keypoint_names)
+            log_keypoints(self.rec, "gt", env.keypoints_gt()[0], env.keypoint_names)
+
     def on_plan(self, step: int, chunk: np.ndarray, env) -> None:
         self.rec.set_step(step)
         log_plan(self.rec, chunk)
@@ -79,9 +86,9 @@ class RolloutRecorder:
         if self.image_every is not None and step > 0 and step % self.image_every == 0:
             log_frame(self.rec, self.frame_fn(env), env.cameras)
 
-    def on_end(self, result: dict, env) -> None:
-        self.rec.set_step(result["steps"])
-        log_outcome(self.rec, result["success"], result["reason"])
+    def on_end(self, result, env) -> None:
+        self.rec.set_step(result.steps)
+        log_outcome(self.rec, result.success, result.reason)
 
     def __enter__(self) -> RolloutRecorder:
         return self
