@@ -679,6 +679,42 @@ def bench_latency(
     _write_json(json_path, result)
 
 
+@bench_app.command("closed-loop")
+def bench_closed_loop(
+    json_path: Path = JSON_OPTION,
+    quick: bool = typer.Option(False, help="The CI configuration: the mug, a tiny policy, 2 episodes per row."),
+    tasks: str = typer.Option(None, help="Comma-separated tasks (default mug,tool)."),
+    trials: int = typer.Option(None, min=1, help="Episodes per row (default 20, quick 2)."),
+    runs: str = typer.Option(None, help="Runs to evaluate, task=PATH comma-separated (default: bench policy's fine runs)."),
+    rematch_every: int = typer.Option(8, min=1, help="Closed loop's re-match period, control steps."),
+    time_limit: int = typer.Option(None, min=1, help="Max control steps per episode (default 1.5 x the mean demo)."),
+    root: Path = typer.Option(Path("sessions"), help="Folder holding the bench policy sessions."),
+) -> None:
+    """Open vs closed loop, with and without a push of the object after the first chunk (goal: closed >= 17/20)."""
+    import dataclasses
+
+    from kdil_studio.bench.closed_loop import ClosedLoopConfig, format_table, quick_config, run
+    from kdil_studio.errors import InputError
+
+    cfg = quick_config() if quick else ClosedLoopConfig()
+    changes: dict = {"rematch_every": rematch_every}
+    if tasks is not None:
+        changes["tasks"] = tuple(t.strip() for t in tasks.split(",") if t.strip())
+        if not changes["tasks"] or any(t not in ("mug", "tool") for t in changes["tasks"]):
+            raise InputError(f"--tasks must name mug and/or tool, got {tasks!r}")
+    if runs is not None:
+        pairs = [p.split("=", 1) for p in runs.split(",") if p.strip()]
+        if any(len(p) != 2 for p in pairs):
+            raise InputError(f"--runs must be task=PATH pairs, comma-separated, got {runs!r}")
+        changes["runs"] = {t.strip(): v.strip() for t, v in pairs}
+    for name, value in (("trials", trials), ("time_limit", time_limit)):
+        if value is not None:
+            changes[name] = value
+    result = run(dataclasses.replace(cfg, **changes), root=root, echo=typer.echo)
+    typer.echo(format_table(result))
+    _write_json(json_path, result)
+
+
 @bench_app.command("sim")
 def bench_sim(
     json_path: Path = JSON_OPTION,

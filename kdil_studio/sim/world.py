@@ -269,6 +269,27 @@ class SimEnv:
         self.t += 1
         self.task.update(self)
 
+    def move_object(self, role: str, shift_xy: np.ndarray, turn: float, settle: int = 50) -> None:
+        """Teleport the free object ``role`` by ``shift_xy`` (2,) metres in the base frame and
+        ``turn`` radians about the vertical through its origin (a scripted push), at rest;
+        then ``settle`` physics substeps. The control step count is unchanged.
+
+        Raises:
+            InputError: ``role`` is not a free object of this task (the drawer's cabinet is fixed).
+        """
+        if role not in self._bid or not self.objects[self.roles.index(role)].free:
+            raise InputError(f"{role!r} is not a free object of the {self.task.name} task")
+        m, d = self.model, self.data
+        jid = m.body_jntadr[self._bid[role]]
+        adr, dof = m.jnt_qposadr[jid], m.jnt_dofadr[jid]
+        d.qpos[adr:adr + 2] += np.asarray(shift_xy, dtype=np.float64)
+        q = np.empty(4)
+        mujoco.mju_mulQuat(q, quat_about_z(turn), d.qpos[adr + 3:adr + 7].copy())
+        d.qpos[adr + 3:adr + 7] = q
+        d.qvel[dof:dof + 6] = 0.0
+        mujoco.mj_forward(m, d)
+        mujoco.mj_step(m, d, nstep=settle)
+
     # ------------------------------------------------------------------ readouts
     def tcp_pose(self) -> np.ndarray:
         """(4, 4) float64 pose of the gripper TCP in the base frame."""
