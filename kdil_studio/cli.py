@@ -669,13 +669,23 @@ def bench_latency(
     repeats: int = typer.Option(60, help="Timed chunks (the median is reported)."),
     threads: int = typer.Option(1, help="torch / ONNX Runtime threads for the measurement."),
     runtime: str = typer.Option("torch,onnx", help="Comma-separated runtimes to time in turns: torch, onnx."),
+    frames: int = typer.Option(10, min=0, help="Also frame in -> chunk out over N simulated frames, with and "
+                                               "without the tracking prior (0: the chunk alone)."),
 ) -> None:
-    """Median ms of one DDIM action chunk of a trained run, alone (goal <= 30 ms on CPU)."""
+    """Median ms of one DDIM action chunk of a trained run alone (goal <= 30 ms on CPU), and of
+    frame in -> chunk out with tracking (goal <= 100 ms), per stage."""
+    from kdil_studio.bench.host import torch_threads
     from kdil_studio.bench.policy import format_latency, latency
 
-    result = latency(run, repeats=repeats, threads=threads, runtimes=[r.strip() for r in runtime.split(",") if r.strip()],
-                     echo=typer.echo)
+    names = [r.strip() for r in runtime.split(",") if r.strip()]
+    result = latency(run, repeats=repeats, threads=threads, runtimes=names, echo=typer.echo)
     typer.echo(format_latency(result))
+    if frames:
+        from kdil_studio.bench.frame_latency import format_frame_latency, frame_latency
+
+        with torch_threads(threads):  # the fastest chunk runtime asked for: ONNX when listed
+            result["frame"] = frame_latency(run, repeats=frames, runtime="onnx" if "onnx" in names else names[0])
+        typer.echo(format_frame_latency(result["frame"]))
     _write_json(json_path, result)
 
 

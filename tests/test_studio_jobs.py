@@ -73,6 +73,13 @@ def test_train_job_finishes_then_rollouts_record_every_episode(tmp_path, studio_
 
     with pytest.raises(InputError, match="runtime must be one of torch, onnx"):
         jobs.start_rollout("mug_oracle_s0", episodes=1, runtime="tensorrt")
+    with pytest.raises(InputError, match="re-match every must be >= 1"):
+        jobs.start_rollout("mug_oracle_s0", episodes=1, rematch_every=0)
+    closed = jobs.start_rollout("mug_oracle_s0", episodes=1, seed=9, time_limit=12, rematch_every=8)
+    assert closed.argv[-2:] == ("--rematch-every", "8") and closed.output.endswith("seen_s9_rematch8.json")
+    closed = wait_job(jobs, closed.id)
+    assert (closed.status, closed.returncode) == ("finished", 0), jobs.log_tail(closed)
+    assert jobs.rollout_progress(closed).rows[0]["observations"] == 2  # steps 0 and 8 of 12
     roll = jobs.start_rollout("mug_oracle_s0", episodes=2, instances="seen", seed=5, time_limit=12)
     assert roll.argv[-4:] == ("--runtime", "torch", "--time-limit", "12")
     with pytest.raises(InputError, match="already running"):
@@ -85,7 +92,7 @@ def test_train_job_finishes_then_rollouts_record_every_episode(tmp_path, studio_
     assert result.successes == sum(r["success"] for r in result.rows)
     for r in result.rows:  # every episode was recorded, inside the session
         assert (folder / r["rrd"]).is_file() and (folder / r["rrd"]).stat().st_size > 0
-    assert [j.id for j in JobManager(folder).jobs()] == [job.id, roll.id]
+    assert [j.id for j in JobManager(folder).jobs()] == [job.id, closed.id, roll.id]
 
 
 def test_a_restarted_manager_finds_a_running_job_and_stops_it(tmp_path, studio_data):  # noqa: F811

@@ -282,12 +282,13 @@ class JobManager:
         return self._start("train", argv, run, params, checkpoint)
 
     def start_rollout(self, run: str, episodes: int, instances: str = "seen", seed: int = 0,
-                      device: str = "cpu", time_limit: int | None = None, runtime: str = "torch") -> Job:
+                      device: str = "cpu", time_limit: int | None = None, runtime: str = "torch",
+                      rematch_every: int | None = None) -> Job:
         """Start ``kdil-studio rollout <session>/runs/<run> --episodes --instances --seed --device
-        --runtime [--time-limit]``.
+        --runtime [--time-limit] [--rematch-every]`` (closed loop when ``rematch_every`` is given).
 
         Raises:
-            InputError: ``episodes`` < 1, an unknown ``runtime``, or a job is already running
+            InputError: ``episodes`` < 1, ``rematch_every`` < 1, an unknown ``runtime``, or a job is already running
                 these rollouts (same run, instances and seed: they write the same file).
             NotFoundError: the session has no run ``run`` with a checkpoint.
         """
@@ -295,6 +296,8 @@ class JobManager:
 
         if episodes < 1:
             raise InputError(f"episodes must be >= 1, got {episodes}")
+        if rematch_every is not None and rematch_every < 1:
+            raise InputError(f"re-match every must be >= 1 step, got {rematch_every}")
         check_runtime(runtime)
         if run not in self.runs():
             raise NotFoundError(f"run {run!r} has no checkpoint in {self.session_dir / RUNS_DIR}; train it first")
@@ -304,7 +307,7 @@ class JobManager:
         simulator_of(read_run_info(self.session_dir / RUNS_DIR / run), self.session_dir / RUNS_DIR / run)
         from kdil_studio.sim.rollouts import rollout_result_path
 
-        output = rollout_result_path(Path(RUNS_DIR) / run, instances, seed).as_posix()
+        output = rollout_result_path(Path(RUNS_DIR) / run, instances, seed, rematch_every).as_posix()
         busy = [j for j in self.jobs("rollout") if j.output == output and j.status == "running"]
         if busy:
             raise InputError(f"rollouts of {run} on {instances} instances with seed {seed} are already running "
@@ -313,8 +316,10 @@ class JobManager:
                 "--instances", instances, "--seed", str(int(seed)), "--device", device, "--runtime", runtime]
         if time_limit is not None:
             argv += ["--time-limit", str(int(time_limit))]
+        if rematch_every is not None:
+            argv += ["--rematch-every", str(int(rematch_every))]
         params = {"episodes": int(episodes), "instances": instances, "seed": int(seed), "device": device,
-                  "time_limit": time_limit, "runtime": runtime}
+                  "time_limit": time_limit, "runtime": runtime, "rematch_every": rematch_every}
         return self._start("rollout", argv, run, params, output)
 
     def stop(self, job_id: str, timeout: float = 10.0) -> Job:

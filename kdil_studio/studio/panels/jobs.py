@@ -249,6 +249,8 @@ class RolloutPanel(_JobPanel):
         self.seed = gui.add_number("Seed", 0, min=0, step=1)
         self.device = gui.add_dropdown("Device", _devices(), initial_value="cpu")
         self.runtime = gui.add_dropdown("Chunk runtime", RUNTIMES, initial_value="torch")
+        self.rematch = gui.add_number("Re-match every", 0, min=0, step=1,
+                                      hint="Closed loop: re-match the keypoints every N control steps; 0 = open loop")
         self.start_button = gui.add_button("Start rollouts")
         self.stop_button = gui.add_button("Stop rollouts")
         self.start_button.on_click(guard(lambda e: self.start()))
@@ -277,7 +279,7 @@ class RolloutPanel(_JobPanel):
             raise InputError("no run holds a checkpoint yet: train one in the Train tab first")
         job = self.manager.start_rollout(self.run.value, int(self.episodes.value), instances=self.instances.value,
                                          seed=int(self.seed.value), device=self.device.value,
-                                         runtime=self.runtime.value)
+                                         runtime=self.runtime.value, rematch_every=int(self.rematch.value) or None)
         self.show(job)
         return job
 
