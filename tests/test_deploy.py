@@ -276,3 +276,26 @@ def test_a_remote_rollout_equals_the_in_process_one(fine_run, rematch_every):
     keys = ("seed", "success", "outcome", "steps", "reason", "replans", "observations")
     assert [{k: r[k] for k in keys} for r in remote["episodes"]] == [{k: r[k] for k in keys} for r in local["episodes"]]
     assert all(r["observations"] == (1 if rematch_every is None else 3) for r in local["episodes"])
+
+
+def test_cli_refusals_are_one_line_errors(tmp_path, fine_run):
+    import subprocess
+    import sys
+
+    def kdil(*args):
+        return subprocess.run([sys.executable, "-m", "kdil_studio.cli", *args], capture_output=True, text=True,
+                              timeout=300)
+
+    def one_line(result, needle):
+        lines = result.stderr.strip().splitlines()
+        assert result.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: "), result.stderr
+        assert needle in lines[0] and "Traceback" not in result.stderr + result.stdout
+
+    one_line(kdil("serve-policy", str(tmp_path)), "not a training run")
+    one_line(kdil("serve-policy", str(fine_run), "--rematch-every", "0"), "--rematch-every must be >= 1")
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    one_line(kdil("rollout", str(fine_run), "--remote", f"ws://127.0.0.1:{port}", "--episodes", "1"),
+             "cannot reach the policy server")
+    one_line(kdil("rollout", str(fine_run), "--remote", "http://x"), "ws://")

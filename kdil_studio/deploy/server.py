@@ -24,7 +24,7 @@ import itertools
 import threading
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -67,8 +67,6 @@ class Connection:
     id: int
     authenticated: bool
     episode: Episode | None = None
-    requests: int = 0
-    timings: dict[str, float] = field(default_factory=dict)
 
 
 class PolicyService:
@@ -137,7 +135,6 @@ class PolicyService:
         """The reply to one message and whether to close the connection after it. Never raises
         for a client's input: a broken message gets an ``error`` reply."""
         start = time.perf_counter()
-        conn.requests += 1
         try:
             msg = decode(data, CLIENT_TYPES, self.max_bytes)
             decoded = 1000 * (time.perf_counter() - start)
