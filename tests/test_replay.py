@@ -184,6 +184,28 @@ def test_rollout_without_recording_and_with_record_every(session):
     assert _steps(session["dir"] / row["rrd"], "world/camera/front/rgb") == list(range(0, row["steps"], 2))
 
 
+def test_a_closed_loop_recording_shows_the_keypoints_over_time(session):
+    res = rollout_run(session["run"], episodes=1, instances="seen", seed=22, time_limit=20, rematch_every=8,
+                      write=False)
+    row = res["episodes"][0]
+    path = session["dir"] / row["rrd"]
+    rematches = [8, 16]  # the drawer has no failure, and a 20-step policy does not open it in 16 steps
+    assert row["steps"] == 20 and row["observations"] == 3
+    assert _steps(path, "world/keypoints/tracked") == rematches
+    assert _steps(path, "world/keypoints/gt") == [0, *rematches]
+    # an oracle run re-observes the ground truth: at each re-match both entities hold the same points
+    points = {}
+    for c in RrdReader(path).store().stream():
+        name = c.entity_path.lstrip("/")
+        if not c.is_static and name in ("world/keypoints/tracked", "world/keypoints/gt"):
+            batch = c.to_record_batch()
+            col = [n for n in batch.schema.names if n.endswith("Points3D:positions")][0]
+            points.setdefault(name, []).extend(np.asarray(p) for p in batch.column(col).to_pylist())
+    assert len(points["world/keypoints/tracked"]) == 2 and len(points["world/keypoints/gt"]) == 3
+    for tracked, gt in zip(points["world/keypoints/tracked"], points["world/keypoints/gt"][1:]):
+        assert tracked.shape == (9, 3) and np.allclose(tracked, gt, atol=1e-6)
+
+
 def test_frame_matcher_fine_equals_the_observer():
     """The recorded matches of a source are the keypoints that source's Observer gives the policy."""
     from kdil_studio.features.registry import get_extractor
