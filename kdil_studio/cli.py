@@ -179,7 +179,10 @@ def rollout_cmd(
     client = None
     if remote is not None:
         from kdil_studio.deploy.client import PolicyClient
+        from kdil_studio.errors import InputError
 
+        if rematch_every is not None or runtime != "torch":
+            raise InputError("with --remote, --rematch-every and --runtime are the server's (kdil-studio serve-policy)")
         client, record = PolicyClient(remote, token=token), False
         rematch_every = client.hello["rematch_every"]
     with Progress() as progress, (client or contextlib.nullcontext()):
