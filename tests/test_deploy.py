@@ -299,3 +299,16 @@ def test_cli_refusals_are_one_line_errors(tmp_path, fine_run):
     one_line(kdil("rollout", str(fine_run), "--remote", f"ws://127.0.0.1:{port}", "--episodes", "1"),
              "cannot reach the policy server")
     one_line(kdil("rollout", str(fine_run), "--remote", "http://x"), "ws://")
+
+
+def test_frame_in_chunk_out_latency_reports_every_stage(fine_run):
+    from kdil_studio.bench.frame_latency import STAGES, format_frame_latency, frame_latency
+
+    res = frame_latency(fine_run, repeats=1)
+    assert res["cameras"] == [("front", 640, 480), ("side", 640, 480)] and res["pushed"] is False  # a fixed cabinet
+    for path in ("tracked", "full"):
+        m = res[path]["median_ms"]
+        assert set(m) == set(STAGES) and all(m[s] > 0 for s in STAGES)
+        assert m["total"] >= m["features"] + m["match"] + m["chunk"]
+    assert res["met"] == (res["tracked"]["median_ms"]["total"] <= res["goal_ms"])
+    assert "frame in -> chunk out" in format_frame_latency(res)

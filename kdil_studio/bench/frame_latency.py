@@ -2,9 +2,9 @@
 
 One closed-loop step of a served policy: a new RGB-D frame of every camera (the run's
 simulator renders two 640 x 480 cameras) goes through the run's observer — features,
-lift into the scene cloud, labels, matching with the tracking prior (the object was
-pushed 8 cm and turned 30 degrees since the previous frame, whose keypoints are the
-prior) — then the action chunk. The same frames are also timed through the full fit (no
+lift into the scene cloud, labels, matching with the tracking prior (the task's main
+object was pushed 8 cm and turned 30 degrees since the previous frame, whose keypoints are
+the prior; the drawer's cabinet is fixed and stays) — then the action chunk. The same frames are also timed through the full fit (no
 prior: what the first frame, or a lost track, costs). Rendering is not timed; each
 repeat is a fresh world (seed ``i``). Medians in milliseconds per stage.
 """
@@ -28,7 +28,7 @@ def frame_latency(run_dir: str | Path, repeats: int = 10, runtime: str = "torch"
     """Median ms per stage of the tracked and the full path (module docstring) with ``runtime``
     chunks, over ``repeats`` worlds of the run's simulator, after one untimed repeat.
 
-    Returns ``{"runtime", "repeats", "cameras": [(name, width, height)], "tracked": {"median_ms":
+    Returns ``{"runtime", "repeats", "cameras": [(name, width, height)], "pushed", "tracked": {"median_ms":
     {stage: ms}}, "full": {...}, "goal_ms", "met"}`` (``met``: the tracked total within the goal).
 
     Raises:
@@ -55,7 +55,10 @@ def frame_latency(run_dir: str | Path, repeats: int = 10, runtime: str = "torch"
         env = SimEnv(task, seed=i, render=True)
         try:
             first = observer.observe(env_frame(env), env.cameras).keypoints
-            env.move_object(env.task.main_role, [0.08, 0.0], np.radians(30))
+            main = env.task.main_role
+            pushed = env.objects[env.roles.index(main)].free
+            if pushed:
+                env.move_object(main, [0.08, 0.0], np.radians(30))
             frame, state, cameras = env_frame(env), env.state(), env.cameras
         finally:
             env.close()
@@ -73,7 +76,7 @@ def frame_latency(run_dir: str | Path, repeats: int = 10, runtime: str = "torch"
             row["chunk"].append(1000 * (end - clock))
             row["total"].append(1000 * (end - start))
     out = {"runtime": runtime, "repeats": repeats, "cameras": [(c.name, c.width, c.height) for c in cameras],
-           "goal_ms": GOAL_MS}
+           "pushed": bool(pushed), "goal_ms": GOAL_MS}
     for path, row in times.items():
         out[path] = {"median_ms": {s: float(np.median(v)) for s, v in row.items()}}
     out["met"] = out["tracked"]["median_ms"]["total"] <= GOAL_MS
