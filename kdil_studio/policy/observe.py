@@ -113,15 +113,7 @@ class Observer:
     def __call__(self, frame: Mapping[str, np.ndarray], cameras: Sequence[Camera]) -> np.ndarray:
         """(K, 3) float32 keypoints of a live frame (``<cam>/rgb``, ``<cam>/depth`` uint16 mm,
         optional ``<cam>/segmentation`` indexing the roles; ``keypoints_gt`` for ``"oracle"``)."""
-        if self.matcher is None:
-            return _oracle(frame.get("keypoints_gt"))
-        return _finite(self.matches(frame, cameras).positions, self.source)
-
-    def matches(self, frame: Mapping[str, np.ndarray], cameras: Sequence[Camera]) -> FrameMatch:
-        """Every role's match on a live frame (a matching source only)."""
-        if self.matcher is None:
-            raise InputError("an 'oracle' observer matches nothing; use a top1, coarse or fine observer")
-        return self.matcher.match_frame(frame, cameras, self.roles)
+        return self.observe(frame, cameras).keypoints
 
     def observe(self, frame: Mapping[str, np.ndarray], cameras: Sequence[Camera], previous: np.ndarray | None = None,
                 params: TrackParams = TrackParams()) -> Observation:
