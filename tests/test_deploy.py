@@ -309,6 +309,7 @@ def test_frame_in_chunk_out_latency_reports_every_stage(fine_run):
     for path in ("tracked", "full"):
         m = res[path]["median_ms"]
         assert set(m) == set(STAGES) and all(m[s] > 0 for s in STAGES)
-        assert m["total"] >= m["features"] + m["match"] + m["chunk"]
+        assert m["total"] >= m["features"] + m["cloud"] + m["match"] + m["chunk"]
+        assert m["features"] > 5  # the extractor's two 640x480 images, not only the cache lookup
     assert res["met"] == (res["tracked"]["median_ms"]["total"] <= res["goal_ms"])
     assert "frame in -> chunk out" in format_frame_latency(res)

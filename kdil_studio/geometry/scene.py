@@ -271,7 +271,8 @@ def frame_cloud(frame: Mapping[str, np.ndarray], cameras: Sequence[Camera], conf
 
     Args:
         features: a cache to take the feature maps from, keyed ``(*key, <camera name>)``
-            (instead of ``extractor``).
+            (instead of ``extractor``); the result's ``timings_ms["features"]`` includes the
+            cache's extraction (near 0 on a hit).
     """
     fused = {i for i, c in enumerate(cameras) if not config.cameras or c.name in config.cameras}
     for i in sorted(fused):
@@ -285,10 +286,14 @@ def frame_cloud(frame: Mapping[str, np.ndarray], cameras: Sequence[Camera], conf
     depth = [frame[f"{c.name}/depth"] if i in fused else empty for i, c in enumerate(cameras)]
     seg = [frame.get(f"{c.name}/segmentation") for c in cameras]
     maps = None
+    clock = time.perf_counter()
     if features is not None:
         maps = [features.get((*key, c.name), rgb[i]) if i in fused else empty for i, c in enumerate(cameras)]
-    return scene_cloud(rgb, depth, cameras, config, extractor=None if maps is not None else extractor,
-                       segmentation=seg, roles=roles, feature_maps=maps)
+    extract_ms = 1000 * (time.perf_counter() - clock)
+    scene = scene_cloud(rgb, depth, cameras, config, extractor=None if maps is not None else extractor,
+                        segmentation=seg, roles=roles, feature_maps=maps)
+    scene.timings_ms["features"] = scene.timings_ms.get("features", 0.0) + extract_ms  # the cache's extraction too
+    return scene
 
 
 def cluster_labels(cloud: SemanticCloud, plane_distance: float = 0.006, eps: float = 0.012,
