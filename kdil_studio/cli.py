@@ -167,7 +167,8 @@ def rollout_cmd(
     rematch_every: int = typer.Option(None, help="Closed loop: re-match the keypoints every N control steps."),
     remote: str = typer.Option(None, help="Drive the world through a policy server (ws://127.0.0.1:8765); "
                                           "it observes and plans, nothing is recorded."),
-    token: str = typer.Option(None, help="The policy server's shared secret (--remote)."),
+    token: str = typer.Option(None, envvar="KDIL_POLICY_TOKEN",
+                              help="The policy server's shared secret (--remote; or $KDIL_POLICY_TOKEN)."),
 ) -> None:
     """Execute a trained policy (open loop, or closed loop with --rematch-every) and print a summary table."""
     import contextlib
@@ -212,7 +213,9 @@ def serve_policy_cmd(
     port: int = typer.Option(8765, min=1, max=65535, help="Port."),
     rematch_every: int = typer.Option(None, help="Closed loop: re-match from the frames infer carries every N steps."),
     runtime: str = typer.Option("torch", help="Action chunks in eager torch, or onnx (ONNX Runtime)."),
-    token: str = typer.Option(None, help="Shared secret every client's hello must carry."),
+    token: str = typer.Option(None, envvar="KDIL_POLICY_TOKEN",
+                              help="Shared secret every client's hello must carry (or $KDIL_POLICY_TOKEN, "
+                                   "which process lists do not show)."),
     device: str = typer.Option("cpu", help="cpu or cuda (feature extraction)."),
     allow_changed_matching: bool = typer.Option(False, help="Serve a run trained with another matching version."),
 ) -> None:
