@@ -313,3 +313,23 @@ def test_frame_in_chunk_out_latency_reports_every_stage(fine_run):
         assert m["features"] > 5  # the extractor's two 640x480 images, not only the cache lookup
     assert res["met"] == (res["tracked"]["median_ms"]["total"] <= res["goal_ms"])
     assert "frame in -> chunk out" in format_frame_latency(res)
+
+
+def test_a_run_copied_without_its_datasets_needs_the_cameras_in_reset(fine_run, tmp_path):
+    import shutil
+
+    from kdil_studio.deploy.server import PolicyService
+
+    alone = tmp_path / "robot" / "runs" / "fine"
+    shutil.copytree(fine_run, alone)
+    service = PolicyService(alone)
+    assert service.hello()["cameras"] == []
+    conn = service.open()
+    frame, state, cameras = _first_frame(14)
+    reply, close = service.respond(conn, encode("reset", frames=frame, state=state))
+    assert not close and "calibration" in decode(reply, ("error",))["message"]
+    reply, _ = service.respond(conn, encode("reset", frames=frame, state=state, cameras=[c.to_dict() for c in cameras]))
+    chunk = decode(reply, ("chunk",))
+    assert chunk["actions"].shape == (20, 10) and chunk["observed"] is True
+    service.close(conn)
+    assert service.connections == {}

@@ -45,11 +45,15 @@ first two columns of the rotation matrix), gripper width (m)."""
 
 def run_cameras(run_dir: Path, info: Mapping[str, Any]) -> list[Camera]:
     """The cameras (intrinsics, ``T_base_cam``) of the run's first training episode: what a
-    ``reset`` without calibration is lifted with."""
+    ``reset`` without calibration is lifted with; [] when that dataset is not beside the run
+    (a run folder copied to the robot alone: then every ``reset`` must carry its cameras)."""
     from kdil_studio.data.dataset import EpisodeDataset
 
     first = info["episodes"][0]
-    return EpisodeDataset.open(run_dir.parent.parent / first["dataset"]).episode(int(first["episode"])).cameras
+    try:
+        return EpisodeDataset.open(run_dir.parent.parent / first["dataset"]).episode(int(first["episode"])).cameras
+    except (KdilError, OSError):
+        return []
 
 
 @dataclass
@@ -167,6 +171,8 @@ class PolicyService:
                 cameras = [Camera.from_dict(c) for c in cams]
             except (KdilError, KeyError, TypeError, ValueError) as exc:
                 raise ProtocolError(f"reset: bad camera calibration ({first_line(exc)})") from None
+        if not cameras:
+            raise ProtocolError("reset: send the cameras' calibration (the run's training dataset is not on this server)")
         seed = msg.get("seed", 0)
         if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed < 2**31:
             raise ProtocolError("reset: seed must be an integer in [0, 2^31)")
