@@ -177,12 +177,19 @@ def rollout_cmd(
     allow_changed_matching: bool = typer.Option(
         False, help="Execute a run trained on keypoints of other templates or another matching version."),
     runtime: str = typer.Option("torch", help="Action chunks in eager torch, or onnx (ONNX Runtime, the [onnx] extra)."),
+    rematch_every: int = typer.Option(None, help="Closed loop: re-match the keypoints every N control steps."),
+    remote: str = typer.Option(None, help="Drive the world through a policy server (ws://127.0.0.1:8765); "
+                                          "it observes and plans, nothing is recorded."),
+    token: str = typer.Option(None, envvar="KDIL_POLICY_TOKEN",
+                              help="The policy server's shared secret (--remote; or $KDIL_POLICY_TOKEN)."),
     ray: bool = RAY_OPTION,
     ray_address: str = RAY_ADDRESS_OPTION,
     compare_serial: bool = typer.Option(False, help="With --ray: run the episodes serially first (its recordings are "
                                                     "then replaced by the Ray run's) and print the speed-up."),
 ) -> None:
-    """Execute a trained policy open loop (keypoints from the first frame) and print a summary table."""
+    """Execute a trained policy (open loop, or closed loop with --rematch-every) and print a summary table."""
+    import contextlib
+
     from rich.progress import Progress
 
     from kdil_studio.errors import InputError
@@ -192,7 +199,17 @@ def rollout_cmd(
     spec = ray_spec(ray, ray_address)
     if compare_serial and spec is None:
         raise InputError("--compare-serial compares a --ray run with a serial one; add --ray")
-    with Progress() as progress:
+    client = None
+    if remote is not None:
+        from kdil_studio.deploy.client import PolicyClient
+
+        if rematch_every is not None or runtime != "torch":
+            raise InputError("with --remote, --rematch-every and --runtime are the server's (kdil-studio serve-policy)")
+        if spec is not None:
+            raise InputError("--remote drives one policy server; it does not run on Ray")
+        client, record = PolicyClient(remote, token=token), False
+        rematch_every = client.hello["rematch_every"]
+    with Progress() as progress, (client or contextlib.nullcontext()):
         def bar(label: str):
             bars: list[int] = []  # drawn from the first call, once the run has been checked and loaded
 
@@ -204,15 +221,36 @@ def rollout_cmd(
 
         kw = dict(episodes=episodes, instances=instances, seed=seed, device=device, record=record,
                   record_every=record_every, time_limit=time_limit, allow_changed_matching=allow_changed_matching,
-                  runtime=runtime, echo=progress.console.print)
+                  runtime=runtime, echo=progress.console.print, rematch_every=None if client else rematch_every,
+                  remote=client)
         serial = rollout_run(run, write=False, progress=bar("serial rollouts"), **kw) if compare_serial else None
         result = rollout_run(run, ray=spec, progress=bar("rollouts"), **kw)
     typer.echo(summary_table(result))
     typer.echo(describe_speed(result, serial))
-    typer.echo(f"wrote {rollout_result_path(run, instances, seed)}")
+    typer.echo(f"wrote {rollout_result_path(run, instances, seed, rematch_every)}")
     if record:
         typer.echo(f"recordings: {Path(run).parent.parent / 'rollouts' / Path(run).name}/ "
                    f"(kdil-studio replay {Path(run).parent.parent.name} --episode N)")
+
+
+@app.command("serve-policy")
+def serve_policy_cmd(
+    run: Path = typer.Argument(..., help="Run directory sessions/<name>/runs/<run>/."),
+    host: str = typer.Option("127.0.0.1", help="Address to bind; anything but localhost warns."),
+    port: int = typer.Option(8765, min=1, max=65535, help="Port."),
+    rematch_every: int = typer.Option(None, help="Closed loop: re-match from the frames infer carries every N steps."),
+    runtime: str = typer.Option("torch", help="Action chunks in eager torch, or onnx (ONNX Runtime)."),
+    token: str = typer.Option(None, envvar="KDIL_POLICY_TOKEN",
+                              help="Shared secret every client's hello must carry (or $KDIL_POLICY_TOKEN, "
+                                   "which process lists do not show)."),
+    device: str = typer.Option("cpu", help="cpu or cuda (feature extraction)."),
+    allow_changed_matching: bool = typer.Option(False, help="Serve a run trained with another matching version."),
+) -> None:
+    """Serve a trained run to a robot's control loop: WebSocket + msgpack (docs/deploy.md)."""
+    from kdil_studio.deploy.server import serve_policy
+
+    serve_policy(run, host=host, port=port, rematch_every=rematch_every, runtime=runtime, token=token, device=device,
+                 echo=typer.echo, allow_changed_matching=allow_changed_matching)
 
 
 @app.command("replay")
@@ -673,13 +711,59 @@ def bench_latency(
     repeats: int = typer.Option(60, help="Timed chunks (the median is reported)."),
     threads: int = typer.Option(1, help="torch / ONNX Runtime threads for the measurement."),
     runtime: str = typer.Option("torch,onnx", help="Comma-separated runtimes to time in turns: torch, onnx."),
+    frames: int = typer.Option(10, min=0, help="Also frame in -> chunk out over N simulated frames, with and "
+                                               "without the tracking prior (0: the chunk alone)."),
 ) -> None:
-    """Median ms of one DDIM action chunk of a trained run, alone (goal <= 30 ms on CPU)."""
+    """Median ms of one DDIM action chunk of a trained run alone (goal <= 30 ms on CPU), and of
+    frame in -> chunk out with tracking (goal <= 100 ms), per stage."""
+    from kdil_studio.bench.host import torch_threads
     from kdil_studio.bench.policy import format_latency, latency
 
-    result = latency(run, repeats=repeats, threads=threads, runtimes=[r.strip() for r in runtime.split(",") if r.strip()],
-                     echo=typer.echo)
+    names = [r.strip() for r in runtime.split(",") if r.strip()]
+    result = latency(run, repeats=repeats, threads=threads, runtimes=names, echo=typer.echo)
     typer.echo(format_latency(result))
+    if frames:
+        from kdil_studio.bench.frame_latency import format_frame_latency, frame_latency
+
+        with torch_threads(threads):  # the fastest chunk runtime asked for: ONNX when listed
+            result["frame"] = frame_latency(run, repeats=frames, runtime="onnx" if "onnx" in names else names[0])
+        typer.echo(format_frame_latency(result["frame"]))
+    _write_json(json_path, result)
+
+
+@bench_app.command("closed-loop")
+def bench_closed_loop(
+    json_path: Path = JSON_OPTION,
+    quick: bool = typer.Option(False, help="The CI configuration: the mug, a tiny policy, 2 episodes per row."),
+    tasks: str = typer.Option(None, help="Comma-separated tasks (default mug,tool)."),
+    trials: int = typer.Option(None, min=1, help="Episodes per row (default 20, quick 2)."),
+    runs: str = typer.Option(None, help="Runs to evaluate, task=PATH comma-separated (default: bench policy's fine runs)."),
+    rematch_every: int = typer.Option(8, min=1, help="Closed loop's re-match period, control steps."),
+    time_limit: int = typer.Option(None, min=1, help="Max control steps per episode (default 1.5 x the mean demo)."),
+    root: Path = typer.Option(Path("sessions"), help="Folder holding the bench policy sessions."),
+) -> None:
+    """Open vs closed loop, with and without a push of the object after the first chunk (goal: closed >= 17/20)."""
+    import dataclasses
+
+    from kdil_studio.bench.closed_loop import ClosedLoopConfig, format_table, quick_config, run
+    from kdil_studio.errors import InputError
+
+    cfg = quick_config() if quick else ClosedLoopConfig()
+    changes: dict = {"rematch_every": rematch_every}
+    if tasks is not None:
+        changes["tasks"] = tuple(t.strip() for t in tasks.split(",") if t.strip())
+        if not changes["tasks"] or any(t not in ("mug", "tool") for t in changes["tasks"]):
+            raise InputError(f"--tasks must name mug and/or tool, got {tasks!r}")
+    if runs is not None:
+        pairs = [p.split("=", 1) for p in runs.split(",") if p.strip()]
+        if any(len(p) != 2 for p in pairs):
+            raise InputError(f"--runs must be task=PATH pairs, comma-separated, got {runs!r}")
+        changes["runs"] = {t.strip(): v.strip() for t, v in pairs}
+    for name, value in (("trials", trials), ("time_limit", time_limit)):
+        if value is not None:
+            changes[name] = value
+    result = run(dataclasses.replace(cfg, **changes), root=root, echo=typer.echo)
+    typer.echo(format_table(result))
     _write_json(json_path, result)
 
 
