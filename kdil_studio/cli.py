@@ -379,13 +379,15 @@ def dataset_verify(path: Path = typer.Argument(..., help="A dataset folder (<nam
 def serve_cmd(
     session: str = typer.Argument("demo", help="Session name: sessions/<name>/ (created when missing)."),
     host: str = typer.Option("127.0.0.1", help="Address to bind; anything but localhost warns (no authentication)."),
-    port: int = typer.Option(8080, min=1, max=65535, help="Port."),
+    port: int = typer.Option(8080, min=0, max=65535, help="Port (refused when busy; 0: any free port)."),
     root: Path = typer.Option(Path("sessions"), help="Folder holding the sessions."),
+    allow_origin: list[str] = typer.Option([], help="An origin (http://host:port) whose pages may also connect; "
+                                                    "repeatable (default: only the studio's own address)."),
 ) -> None:
     """Serve the studio (viser) on a session; every change is saved to session.json."""
     from kdil_studio.studio.app import serve
 
-    serve(session, host=host, port=port, root=root, block=True)
+    serve(session, host=host, port=port, root=root, block=True, allow_origins=tuple(allow_origin))
 
 
 @app.command("export-template")

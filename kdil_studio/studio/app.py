@@ -51,12 +51,12 @@ class StudioServer:
     Use :func:`serve`. ``studio`` is the state (tests assert on it); ``url`` where to browse.
     """
 
-    def __init__(self, studio: Studio, host: str = "127.0.0.1", port: int = 8080) -> None:
-        import viser
+    def __init__(self, studio: Studio, host: str = "127.0.0.1", port: int = 8080,
+                 allow_origins: tuple[str, ...] = ()) -> None:
+        from kdil_studio.studio.guard import guarded_server
 
         self.studio = studio
-        self.server = viser.ViserServer(host=host, port=port, label=f"kdil-studio: {studio.data['name']}",
-                                        verbose=False)
+        self.server = guarded_server(host, port, allow_origins, label=f"kdil-studio: {studio.data['name']}", verbose=False)
         self.host, self.port = host, self.server.get_port()
         self.timings_ms: dict[str, float] = {}
         """Wall time of the last click, heatmap repaint and frame switch, milliseconds."""
@@ -622,7 +622,8 @@ class StudioServer:
 
 
 def serve(session: str, host: str = "127.0.0.1", port: int = 8080, root: Path = Path("sessions"),
-          block: bool = True, extractor: Any = None, backend: dict[str, Any] | None = None) -> StudioServer:
+          block: bool = True, extractor: Any = None, backend: dict[str, Any] | None = None,
+          allow_origins: tuple[str, ...] = ()) -> StudioServer:
     """Open or create ``root/<session>/session.json`` and serve the studio on ``host:port``.
 
     Binds 127.0.0.1 unless ``host`` says otherwise (then a warning: the studio has no
@@ -632,13 +633,15 @@ def serve(session: str, host: str = "127.0.0.1", port: int = 8080, root: Path = 
     Args:
         extractor: use this feature extractor instead of the session's backend (tests).
         backend: the backend a *new* session records (``{"name", "weights", "device"}``).
+        allow_origins: origins besides the server's own whose pages may connect
+            (:mod:`kdil_studio.studio.guard`).
     """
     if host not in ("127.0.0.1", "localhost", "::1"):
         warnings.warn(f"kdil-studio serves on {host}: anyone who can reach this address can edit the session",
                       stacklevel=2)
     store = open_or_create(session, Path(root), backend=backend)
     studio = Studio(store, extractor=extractor)
-    app = StudioServer(studio, host=host, port=port)
+    app = StudioServer(studio, host=host, port=port, allow_origins=allow_origins)
     if block:
         print(f"kdil-studio: session {store.folder} at {app.url}", flush=True)
         try:
