@@ -8,11 +8,12 @@ from __future__ import annotations
 import functools
 import json
 import os
+import stat
 import tempfile
 from pathlib import Path
 from typing import Any
 
-from kdil_studio.errors import FormatError, NotFoundError
+from kdil_studio.errors import FormatError, NotFoundError, first_line
 
 
 @functools.cache
@@ -58,23 +59,47 @@ def atomic_write_json(path: str | Path, obj: object) -> None:
     atomic_write_text(path, json.dumps(obj, indent=2) + "\n")
 
 
-def read_json(path: str | Path, what: str) -> Any:
+MAX_JSON_BYTES = 512 * 1024 * 1024
+"""Largest JSON file read (a session of 64 templates x 64 keypoints x 4096 features is ~200 MB)."""
+
+
+def read_json(path: str | Path, what: str, max_bytes: int = MAX_JSON_BYTES) -> Any:
     """The parsed JSON file at ``path``; ``what`` names it in errors ("template file").
+
+    Only a regular file is read (a FIFO, a device such as ``/dev/zero`` or a socket is refused
+    before it is opened), at most ``max_bytes`` of it.
 
     Raises:
         NotFoundError: the file does not exist.
-        FormatError: it is not UTF-8 text or not valid JSON (with line and column).
+        FormatError: it is not a regular file, too big, unreadable, not UTF-8 text, not valid
+            JSON (with line and column), nested too deeply or holding a number too long to read.
     """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        info = path.stat()
+        if stat.S_ISDIR(info.st_mode):
+            raise FormatError(f"{path} is a folder; a {what} is a JSON file")
+        if not stat.S_ISREG(info.st_mode):
+            raise FormatError(f"{path} is not a regular file; a {what} is a JSON file")
+        if info.st_size > max_bytes:
+            raise FormatError(f"{path}: {info.st_size} bytes; a {what} has at most {max_bytes}")
+        with open(path, "rb") as f:
+            raw = f.read(max_bytes + 1)
     except FileNotFoundError:
         raise NotFoundError(f"{what} {path} does not exist") from None
-    except IsADirectoryError:
-        raise FormatError(f"{path} is a folder; a {what} is a JSON file") from None
+    except OSError as exc:
+        raise FormatError(f"cannot read {what} {path}: {exc.strerror or exc}") from None
+    if len(raw) > max_bytes:
+        raise FormatError(f"{path}: more than {max_bytes} bytes; a {what} has at most that")
+    try:
+        text = raw.decode("utf-8")
     except UnicodeDecodeError:
         raise FormatError(f"{path}: not a UTF-8 text file; a {what} is a JSON file") from None
     try:
         return json.loads(text)
     except json.JSONDecodeError as e:
         raise FormatError(f"{path}: not valid JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
+    except RecursionError:
+        raise FormatError(f"{path}: not a {what}: lists or objects nested too deeply") from None
+    except ValueError as e:  # an integer of more than sys.get_int_max_str_digits() digits
+        raise FormatError(f"{path}: not a {what}: {first_line(e)}") from None

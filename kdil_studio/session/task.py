@@ -9,15 +9,12 @@ write a :class:`TaskSpec` (:mod:`kdil_studio.sim.presets`).
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass, field
 from typing import Any
 
 from kdil_studio.errors import FormatError, InputError
+from kdil_studio.names import NAME_RE, check_name  # noqa: F401  (re-exported: the session's names)
 
-NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
-"""A role or task name: 1-64 letters, digits, ``_``, ``.``, ``-``, not starting with a
-symbol (a role names its template file ``templates/<role>.json``)."""
 STATE_LAYOUTS = {"tcp_pos_rot6d_gripper": 10}
 """Robot state / action layouts the policy reads, with their length: TCP position (3, m,
 base frame) + 6D rotation (the first two columns of the rotation matrix) + gripper width (m)."""
@@ -26,15 +23,6 @@ MAX_ROLES = 8
 """Most object roles of a task."""
 MAX_HELD_OUT = 100_000
 """Most entries in a held-out list."""
-
-
-def check_name(value: Any, what: str) -> str:
-    """``value`` if it is a valid :data:`NAME_RE` name; else InputError naming ``what``."""
-    if not isinstance(value, str) or NAME_RE.fullmatch(value) is None:
-        shown = repr(value) if not isinstance(value, str) or len(value) <= 40 else repr(value[:40] + "…")
-        raise InputError(f"{what} {shown} must be 1-64 letters, digits, '_', '.' or '-', starting with a "
-                         "letter or digit")
-    return value
 
 
 @dataclass(frozen=True)

@@ -30,6 +30,7 @@ import numpy as np
 from kdil_studio.errors import BackendMismatchError, FormatError, InputError
 from kdil_studio.geometry.cloud import SemanticCloud
 from kdil_studio.io import atomic_write_json, read_json
+from kdil_studio.names import NAME_RE
 
 SCHEMA_VERSION = 1
 """The template file version this code writes and reads."""
@@ -37,6 +38,13 @@ MIN_KEYPOINTS = 3
 """Fewest keypoints: coarse matching fits a similarity transform, which needs 3."""
 MAX_KEYPOINTS = 64
 """Most keypoints; the paper uses 3-20, the policy input grows as 3 K."""
+MAX_TEXT = 64
+"""Longest name, category, backend name or session name in a template file, characters."""
+MAX_DIM = 4096
+"""Largest feature dimension D."""
+MAX_INT = 10**9
+"""Largest integer field (episode, frame, pixel, camera) a template file may hold."""
+FLOAT32_MAX = 3.4028234e38
 
 
 @dataclass(frozen=True)
@@ -227,13 +235,16 @@ class KnowledgeTemplate:
             )
         backend_obj = root.object("backend")
         dim = backend_obj.integer("dim", minimum=1)
-        backend = FeatureBackend(
-            name=backend_obj.text("name"), dim=dim, weights_hash=backend_obj.text("weights_hash", allow_empty=True)
-        )
+        if dim > MAX_DIM:
+            raise FormatError(f"backend.dim: must be <= {MAX_DIM}, got {dim}")
+        backend = FeatureBackend(name=backend_obj.text("name"), dim=dim,
+                                 weights_hash=backend_obj.text("weights_hash", allow_empty=True, max_len=200))
         backend_obj.no_extra({"name", "dim", "weights_hash"})
         raw_keypoints = root.get("keypoints")
         if not isinstance(raw_keypoints, list):
             raise FormatError(f"keypoints: expected a list, got {_kind(raw_keypoints)}")
+        if len(raw_keypoints) > MAX_KEYPOINTS:
+            raise FormatError(f"keypoints: expected {MIN_KEYPOINTS} to {MAX_KEYPOINTS} keypoints, got {len(raw_keypoints)}")
         keypoints = tuple(_parse_keypoint(raw, f"keypoints[{i}]", dim) for i, raw in enumerate(raw_keypoints))
         prov_obj = root.object("provenance")
         provenance = Provenance(
@@ -365,8 +376,8 @@ def _invariant_problem(
     name: str, category: str, backend: FeatureBackend, keypoints: tuple[Keypoint, ...]
 ) -> str | None:
     """The first broken template invariant as ``"<path>: <message>"``, or None."""
-    if not isinstance(name, str) or not name:
-        return "name: must be a non-empty string"
+    if not isinstance(name, str) or NAME_RE.fullmatch(name) is None:
+        return f"name: {str(name)[:40]!r} must be 1-64 letters, digits, '_', '.' or '-', starting with a letter or digit"
     if not isinstance(category, str) or not category:
         return "category: must be a non-empty string"
     if not MIN_KEYPOINTS <= len(keypoints) <= MAX_KEYPOINTS:
@@ -389,11 +400,13 @@ def _parse_keypoint(raw: object, path: str, dim: int) -> Keypoint:
     name = obj.text("name")
     position = obj.numbers("position", 3)
     feature = obj.numbers("feature", dim)
+    if not feature.any():
+        raise FormatError(f"{path}.feature: all zeros (a keypoint needs a feature to be matched by)")
     pixel_raw = obj.get("pixel")
     if pixel_raw is not None and not (
         isinstance(pixel_raw, list)
         and len(pixel_raw) == 2
-        and all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in pixel_raw)
+        and all(isinstance(c, int) and not isinstance(c, bool) and 0 <= c <= MAX_INT for c in pixel_raw)
     ):
         raise FormatError(f"{path}.pixel: expected [u, v] with non-negative integers or null, got {pixel_raw!r}")
     camera = obj.integer("camera", minimum=0, nullable=True)
@@ -452,7 +465,7 @@ class _Object:
     def object(self, key: str) -> _Object:
         return _Object(self.get(key), self.path(key))
 
-    def text(self, key: str, *, nullable: bool = False, allow_empty: bool = False) -> Any:
+    def text(self, key: str, *, nullable: bool = False, allow_empty: bool = False, max_len: int = MAX_TEXT) -> Any:
         value = self.get(key)
         if value is None and nullable:
             return None
@@ -460,6 +473,9 @@ class _Object:
             raise FormatError(f"{self.path(key)}: expected a string, got {_kind(value)}")
         if not value and not allow_empty:
             raise FormatError(f"{self.path(key)}: must not be empty")
+        if len(value) > max_len or not value.isprintable():
+            raise FormatError(f"{self.path(key)}: expected at most {max_len} printable characters, got "
+                              f"{len(value)}{'' if value.isprintable() else ' with control characters'}")
         return value
 
     def integer(self, key: str, *, minimum: int | None = None, nullable: bool = False) -> Any:
@@ -468,6 +484,8 @@ class _Object:
             return None
         if isinstance(value, bool) or not isinstance(value, int):
             raise FormatError(f"{self.path(key)}: expected an integer, got {_kind(value)}")
+        if abs(value) > MAX_INT:
+            raise FormatError(f"{self.path(key)}: expected an integer of at most {MAX_INT:.0e} in size")
         if minimum is not None and value < minimum:
             raise FormatError(f"{self.path(key)}: must be >= {minimum}, got {value}")
         return value
@@ -486,7 +504,7 @@ class _Object:
         if len(value) != count:
             raise FormatError(f"{self.path(key)}: expected {count} numbers, got {len(value)}")
         for i, v in enumerate(value):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or abs(v) > FLOAT32_MAX or not math.isfinite(v):
                 raise FormatError(f"{self.path(key)}[{i}]: expected a finite number, got {v!r}")
         array = np.array(value, dtype=np.float32)
         if not np.isfinite(array).all():
