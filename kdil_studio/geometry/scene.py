@@ -60,11 +60,11 @@ class CloudConfig:
             raise InputError("cloud workspace: every lower coordinate must be below its upper one")
         object.__setattr__(self, "workspace", Box(lo, hi))
         if isinstance(self.voxel, bool) or not isinstance(self.voxel, (int, float)) \
-                or not 0 < float(self.voxel) <= MAX_VOXEL_M:
-            raise InputError(f"cloud voxel: expected a number in (0, {MAX_VOXEL_M}] metres, got {self.voxel!r}")
+                or not 0 < self.voxel <= MAX_VOXEL_M:
+            raise InputError(f"cloud voxel: expected a number in (0, {MAX_VOXEL_M}] metres, got {str(self.voxel)[:20]}")
         object.__setattr__(self, "voxel", float(self.voxel))
-        if not all(isinstance(c, str) and c for c in self.cameras):
-            raise InputError("cloud cameras: expected a list of camera names")
+        if len(self.cameras) > 64 or not all(isinstance(c, str) and 0 < len(c) <= 64 for c in self.cameras):
+            raise InputError("cloud cameras: expected a list of at most 64 camera names of 1-64 characters")
         object.__setattr__(self, "cameras", tuple(self.cameras))
         if self.table not in TABLE_MODES:
             raise InputError(f"cloud table: expected one of {', '.join(TABLE_MODES)}, got {self.table!r}")
@@ -106,7 +106,8 @@ class CloudConfig:
 
 
 def _is_number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and bool(np.isfinite(v))
+    """A JSON number of plausible size for metres (|v| <= 1e6; 10**400 is no number here)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and abs(v) <= 1e6 and bool(np.isfinite(v))
 
 
 class Extractor(Protocol):

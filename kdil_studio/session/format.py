@@ -154,6 +154,10 @@ def validate(data: Any) -> dict[str, Any]:
     _validate_backend(out["backend"])
     CloudConfig.from_dict(out["cloud"])
     _validate_current(out["current"], ds)
+    roles = [r["name"] for r in out["task"]["roles"]] if out["task"] is not None else None
+    if roles is not None and out["current"]["object"] not in (None, *roles):
+        raise FormatError(f"current.object: {_short(out['current']['object'])} is not one of the task's roles "
+                          f"{', '.join(roles)}")
     tpls = out["templates"]
     if not isinstance(tpls, dict) or len(tpls) > 64:
         raise FormatError("templates: expected an object (object role -> template draft)")
@@ -226,7 +230,10 @@ def _validate_view(view: Any) -> dict[str, Any]:
 def _validate_template(tpl: Any, path: str) -> None:
     if not isinstance(tpl, dict) or set(tpl) - {"name", "source", "backend", "keypoints"}:
         raise FormatError(f"{path}: expected an object with name, source, backend, keypoints")
-    _text(tpl, "name", f"{path}.name")
+    try:
+        check_name(tpl.get("name"), f"{path}.name:")
+    except InputError as exc:
+        raise FormatError(str(exc)) from None
     kps = tpl.get("keypoints")
     if not isinstance(kps, list) or len(kps) > LIMITS["keypoints"]:
         raise FormatError(f"{path}.keypoints: expected a list of at most {LIMITS['keypoints']} keypoints")

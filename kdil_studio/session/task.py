@@ -143,9 +143,9 @@ class Split:
         for i, e in enumerate(eps):
             if not (isinstance(e, dict) and set(e) == {"dataset", "episode"} and isinstance(e["dataset"], str)
                     and e["dataset"] and isinstance(e["episode"], int) and not isinstance(e["episode"], bool)
-                    and e["episode"] >= 0):
+                    and 0 <= e["episode"] <= 10**9 and len(e["dataset"]) <= 1024):
                 raise FormatError(f"{where}.held_out_episodes[{i}]: expected {{dataset: text, episode: integer >= 0}}")
             refs.append(EpisodeRef(e["dataset"], e["episode"]))
-        if not isinstance(inst, list) or len(inst) > MAX_HELD_OUT or not all(isinstance(x, str) and x for x in inst):
+        if not isinstance(inst, list) or len(inst) > MAX_HELD_OUT or not all(isinstance(x, str) and 0 < len(x) <= 64 for x in inst):
             raise FormatError(f"{where}.held_out_instances: expected a list of instance names")
         return Split(tuple(refs), tuple(inst))

@@ -25,6 +25,7 @@ from kdil_studio.studio.jobs import JobManager
 from kdil_studio.studio.panels.jobs import JobPanels
 from kdil_studio.session.store import open_or_create
 from kdil_studio.studio.model import Studio
+from kdil_studio.studio.preflight import check_servable
 from kdil_studio.studio.scene import FrameKey
 
 KEYPOINT_COLOR = (255, 215, 0)
@@ -641,6 +642,7 @@ def serve(session: str, host: str = "127.0.0.1", port: int = 8080, root: Path = 
                       stacklevel=2)
     store = open_or_create(session, Path(root), backend=backend)
     studio = Studio(store, extractor=extractor)
+    check_servable(studio)
     app = StudioServer(studio, host=host, port=port, allow_origins=allow_origins)
     if block:
         print(f"kdil-studio: session {store.folder} at {app.url}", flush=True)
