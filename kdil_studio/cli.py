@@ -30,22 +30,26 @@ session_app = typer.Typer(no_args_is_help=True, help="Sessions: a task, its data
 app.add_typer(session_app, name="session")
 dataset_app = typer.Typer(no_args_is_help=True, help="Episode datasets (zarr stores).")
 app.add_typer(dataset_app, name="dataset")
+SEED_MAX = 2**31 - 1
+"""Largest seed any command takes (numpy and torch seeds; episode i of a run uses seed + i)."""
 ROOT_OPTION = typer.Option(Path("sessions"), "--root", help="Folder holding the sessions.")
 
 
 def _writable_folder(path: Path | None) -> Path | None:
-    """Option callback for an output path: refuse it before the work when its folder cannot
-    be written (creates the missing parent folders and a throw-away file in them)."""
+    """Option callback for an output path: refuse it before the work when its folder cannot be
+    made or written (the nearest existing folder above it must be a writable folder; nothing is
+    created here, so a refusal later leaves no folders behind)."""
     if path is None:
         return None
-    import tempfile
+    import os
 
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=path.parent):
-            pass
-    except OSError as exc:
-        raise typer.BadParameter(f"cannot write {path}: {exc.strerror or exc}") from None
+    parent = path.absolute().parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise typer.BadParameter(f"cannot write {path}: {parent} is not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise typer.BadParameter(f"cannot write {path}: {parent} is not writable")
     return path
 
 
@@ -91,10 +95,10 @@ def train_cmd(
     task: str = typer.Option(None, help="The session's task; a session that declares none (made by an older "
                                         "kdil-studio) gets this simulator preset: mug, tool or drawer."),
     obs: str = typer.Option("fine", help="Keypoint source: fine, coarse, top1 or oracle."),
-    steps: int = typer.Option(1000, help="Total optimizer steps."),
+    steps: int = typer.Option(1000, min=1, max=10**7, help="Total optimizer steps."),
     device: str = typer.Option("cpu", help="cpu or cuda: where matching's feature extractor and training run."),
-    seed: int = typer.Option(0, min=0, max=2**31 - 1, help="Training seed."),
-    demos: int = typer.Option(None, help="Train on the first N training demonstrations only (default: all)."),
+    seed: int = typer.Option(0, min=0, max=SEED_MAX, help="Training seed."),
+    demos: int = typer.Option(None, min=1, max=10**6, help="Train on the first N training demonstrations only (default: all)."),
     tiny: bool = typer.Option(False, help="The small smoke-test network (down dims 32,64; seconds per run)."),
     resume: bool = typer.Option(False, help="Continue the run from its last checkpoint."),
     run: str = typer.Option(None, help="Run name (default <task>_<obs>_s<seed>)."),
@@ -154,13 +158,13 @@ def train_cmd(
 @app.command("rollout")
 def rollout_cmd(
     run: Path = typer.Argument(..., help="Run directory sessions/<name>/runs/<run>/."),
-    episodes: int = typer.Option(20, help="Number of evaluation episodes."),
+    episodes: int = typer.Option(20, min=1, max=10**5, help="Number of evaluation episodes."),
     instances: str = typer.Option("seen", help="seen, unseen (cycled) or one instance name."),
-    seed: int = typer.Option(0, help="Seed of the first episode (episode i uses seed + i)."),
+    seed: int = typer.Option(0, min=0, max=SEED_MAX, help="Seed of the first episode (episode i uses seed + i)."),
     device: str = typer.Option("cpu", help="cpu or cuda (feature extraction)."),
     record: bool = typer.Option(True, help="Record every episode to sessions/<name>/rollouts/<run>/*.rrd."),
-    record_every: int = typer.Option(None, help="Recorded images every N steps (default: at every re-plan)."),
-    time_limit: int = typer.Option(None, help="Max control steps per episode (default 1.5 x the mean demo length)."),
+    record_every: int = typer.Option(None, min=1, max=10**6, help="Recorded images every N steps (default: at every re-plan)."),
+    time_limit: int = typer.Option(None, min=1, max=10**7, help="Max control steps per episode (default 1.5 x the mean demo length)."),
     allow_changed_matching: bool = typer.Option(
         False, help="Execute a run trained on keypoints of other templates or another matching version."),
     runtime: str = typer.Option("torch", help="Action chunks in eager torch, or onnx (ONNX Runtime, the [onnx] extra)."),
@@ -192,13 +196,13 @@ def rollout_cmd(
 @app.command("replay")
 def replay_cmd(
     target: str = typer.Argument(..., help="A .rrd file, or a session name (its rollout recordings)."),
-    episode: int = typer.Option(None, help="Episode of the session's rollouts (or dataset with --demo); default 0."),
+    episode: int = typer.Option(None, min=0, max=10**9, help="Episode of the session's rollouts (or dataset with --demo); default 0."),
     demo: bool = typer.Option(False, help="Record a dataset episode of the session on the fly."),
     web: bool = typer.Option(False, help="Serve the web viewer on 127.0.0.1 (also used without a display)."),
     save: Path = typer.Option(None, help="Write the recording to this .rrd and open no viewer."),
     run: str = typer.Option(None, help="Rollout run of the session (default: the one recorded last)."),
     dataset: str = typer.Option(None, help="Dataset of the session for --demo (default: its first)."),
-    image_every: int = typer.Option(1, help="--demo: images every N steps."),
+    image_every: int = typer.Option(1, min=1, max=10**6, help="--demo: images every N steps."),
     port: int = typer.Option(9090, min=1, max=65535, help="Web viewer port."),
     root: Path = typer.Option(Path("sessions"), help="Folder holding the sessions."),
     device: str = typer.Option("cpu", help="cpu or cuda (--demo's first-frame matching)."),
@@ -211,7 +215,7 @@ def replay_cmd(
 
 
 @app.command("demo")
-def demo(seed: int = typer.Option(0, help="Seed of the generated scenes.")) -> None:
+def demo(seed: int = typer.Option(0, min=0, max=SEED_MAX, help="Seed of the generated scenes.")) -> None:
     """Build the demo session (when missing), then match a template on generated scenes."""
     from kdil_studio.demo import ensure_demo_session, run_demo
 
@@ -226,9 +230,9 @@ def features_train(
     out: Path = typer.Option(..., callback=_writable_file,
                            help="Weights file to write (a .sha256 file is written beside it)."),
     seed: int = typer.Option(
-        None, help="Seed of the rendered data and the training (default: the shipped weights' seed, TrainConfig.seed)."),
+        None, min=0, max=SEED_MAX, help="Seed of the rendered data and the training (default: the shipped weights' seed, TrainConfig.seed)."),
     minutes: float = typer.Option(
-        None, help="Optional wall-clock cap; a capped run stops early, and its weights then differ from the seed's."),
+        None, min=0.01, max=10**5, help="Optional wall-clock cap; a capped run stops early, and its weights then differ from the seed's."),
     same_part_targets: bool = typer.Option(
         False, help="Targets on the query's own part only (TrainConfig.same_part_targets; not the shipped weights)."),
 ) -> None:
@@ -269,7 +273,7 @@ def template_build_shipped(
     out: Path = typer.Option(None, help="Folder of the template files (default: the package's kdil_studio/templates/)."),
     features: str = typer.Option("kdil-dense", "--features", help="Feature backend."),
     weights: Path = typer.Option(None, "--weights", help="Backend weights (default: shipped)."),
-    seed: int = typer.Option(0, help="Reset seed of the seen instances' scenes."),
+    seed: int = typer.Option(0, min=0, max=SEED_MAX, help="Reset seed of the seen instances' scenes."),
 ) -> None:
     """Build the shipped templates <object>.json for every task object on the seen instances."""
     from kdil_studio.bench.shipped_templates import build_shipped_templates
@@ -412,7 +416,7 @@ def session_new(
     yaw_symmetric: str = typer.Option("", help="Comma-separated roles that look the same turned about the vertical."),
     task: str = typer.Option(None, help="Task name (default: the last role)."),
     workspace: str = typer.Option(None, help="Crop box x0,y0,z0,x1,y1,z1 in metres, robot base frame."),
-    voxel: float = typer.Option(None, help="Voxel edge of the cloud, metres (default 0.004)."),
+    voxel: float = typer.Option(None, min=1e-4, max=0.1, help="Voxel edge of the cloud, metres (default 0.004)."),
     cameras: str = typer.Option(None, help="Comma-separated cameras fused into the cloud (default: all)."),
     root: Path = ROOT_OPTION,
 ) -> None:
@@ -520,9 +524,9 @@ def sim_list() -> None:
 @sim_app.command("generate")
 def sim_generate(
     task: str = typer.Option(..., help="mug, tool or drawer."),
-    episodes: int = typer.Option(..., help="Number of demonstrations."),
+    episodes: int = typer.Option(..., min=1, max=10**5, help="Number of demonstrations."),
     instances: str = typer.Option("seen", help="seen, unseen (cycled) or one instance name."),
-    seed: int = typer.Option(0, min=0, max=2**31 - 1, help="Seed of the first episode (episode i uses seed + i)."),
+    seed: int = typer.Option(0, min=0, max=SEED_MAX, help="Seed of the first episode (episode i uses seed + i)."),
     out: Path = typer.Option(None, callback=_writable_folder, help="Dataset path (a .zarr folder)."),
     session: str = typer.Option(None, help="Write <task>_<instances>.zarr into this session instead (created with "
                                            "the task's preset when missing; appends)."),
@@ -558,7 +562,7 @@ def sim_generate(
 def sim_render(
     task: str = typer.Option(..., help="mug, tool or drawer."),
     instance: str = typer.Option(None, help="Instance name (default: the seen one)."),
-    seed: int = typer.Option(0, help="Seed of the initial state."),
+    seed: int = typer.Option(0, min=0, max=SEED_MAX, help="Seed of the initial state."),
     out: Path = typer.Option(Path("frame.png"), callback=_writable_file, help="PNG to write (front | side)."),
 ) -> None:
     """Render the front and side cameras of a freshly reset world to one PNG."""
@@ -611,15 +615,15 @@ def bench_policy(
     quick: bool = typer.Option(False, help="The small CI configuration (mug, 3 demos, tiny network)."),
     tasks: str = typer.Option(None, help="Comma-separated tasks (default mug,tool,drawer)."),
     obs: str = typer.Option(None, help="Comma-separated observation sources (default oracle,top1,fine)."),
-    steps: int = typer.Option(None, help="Optimizer steps per policy (default 3000)."),
+    steps: int = typer.Option(None, min=1, max=10**7, help="Optimizer steps per policy (default 3000)."),
     down_dims: str = typer.Option(None, help="U-Net widths, e.g. 64,128 (default the paper's 256,512)."),
     lr: float = typer.Option(None, help="Peak learning rate (default Diffusion Policy's 1e-4)."),
-    seen_trials: int = typer.Option(None, help="Rollouts on the seen instance (default 20)."),
-    unseen_trials: int = typer.Option(None, help="Rollouts on unseen instances (default 10)."),
+    seen_trials: int = typer.Option(None, min=1, max=10**5, help="Rollouts on the seen instance (default 20)."),
+    unseen_trials: int = typer.Option(None, min=1, max=10**5, help="Rollouts on unseen instances (default 10)."),
     efficiency: bool = typer.Option(True, help="Also the mug data-efficiency runs (12, 24, 45 demos)."),
     augment: bool = typer.Option(True, help="The paper's spatial augmentation (+-0.2 m, +-30 deg) in training."),
     ema: bool = typer.Option(False, help="Roll out an exponential moving average of the weights (decay 0.999)."),
-    seed: int = typer.Option(None, help="Training seed of every run (default 0); runs are named ..._s<seed>."),
+    seed: int = typer.Option(None, min=0, max=SEED_MAX, help="Training seed of every run (default 0); runs are named ..._s<seed>."),
     root: Path = typer.Option(Path("sessions"), help="Folder holding the bench session."),
     session: str = typer.Option(None, help="Bench session name (default bench-policy, or bench-policy-quick)."),
 ) -> None:
@@ -637,8 +641,8 @@ def bench_policy(
 def bench_latency(
     run: Path = typer.Argument(..., help="A run folder (sessions/<name>/runs/<run>/) or its checkpoint."),
     json_path: Path = JSON_OPTION,
-    repeats: int = typer.Option(60, help="Timed chunks (the median is reported)."),
-    threads: int = typer.Option(1, help="torch / ONNX Runtime threads for the measurement."),
+    repeats: int = typer.Option(60, min=1, max=10**5, help="Timed chunks (the median is reported)."),
+    threads: int = typer.Option(1, min=1, max=1024, help="torch / ONNX Runtime threads for the measurement."),
     runtime: str = typer.Option("torch,onnx", help="Comma-separated runtimes to time in turns: torch, onnx."),
 ) -> None:
     """Median ms of one DDIM action chunk of a trained run, alone (goal <= 30 ms on CPU)."""
@@ -670,6 +674,11 @@ def main() -> None:
         app(standalone_mode=False)
     except KdilError as exc:
         typer.echo(f"error: {exc}", err=True)
+        sys.exit(2)
+    except OSError as exc:  # the machine's, not the input's: a full disk, no permission, a file size limit
+        from kdil_studio.errors import os_error_message
+
+        typer.echo(f"error: {os_error_message(exc)}", err=True)
         sys.exit(2)
     except typer.Abort:
         typer.echo("aborted", err=True)

@@ -25,6 +25,7 @@ from kdil_studio.studio.jobs import JobManager
 from kdil_studio.studio.panels.jobs import JobPanels
 from kdil_studio.session.store import open_or_create
 from kdil_studio.studio.model import Studio
+from kdil_studio.studio.guard import check_options, guarded_server
 from kdil_studio.studio.preflight import check_servable
 from kdil_studio.studio.scene import FrameKey
 
@@ -54,8 +55,6 @@ class StudioServer:
 
     def __init__(self, studio: Studio, host: str = "127.0.0.1", port: int = 8080,
                  allow_origins: tuple[str, ...] = ()) -> None:
-        from kdil_studio.studio.guard import guarded_server
-
         self.studio = studio
         self.server = guarded_server(host, port, allow_origins, label=f"kdil-studio: {studio.data['name']}", verbose=False)
         self.host, self.port = host, self.server.get_port()
@@ -640,6 +639,7 @@ def serve(session: str, host: str = "127.0.0.1", port: int = 8080, root: Path = 
     if host not in ("127.0.0.1", "localhost", "::1"):
         warnings.warn(f"kdil-studio serves on {host}: anyone who can reach this address can edit the session",
                       stacklevel=2)
+    check_options(host, port, allow_origins)  # before the session is opened or created
     store = open_or_create(session, Path(root), backend=backend)
     studio = Studio(store, extractor=extractor)
     check_servable(studio)

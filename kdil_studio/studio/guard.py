@@ -118,6 +118,29 @@ class _ModuleView:
         return getattr(self._module, name)
 
 
+def check_options(host: str, port: int, allow_origins: tuple[str, ...] = ()) -> OriginPolicy:
+    """The policy of ``serve --host --port --allow-origin``, checked before anything is opened:
+    every origin is ``scheme://host[:port]`` and ``port`` (unless 0) is free on ``host`` now.
+
+    Raises:
+        InputError: an origin is not one, or the port is in use.
+    """
+    import socket
+
+    for origin in allow_origins:
+        if not (origin.startswith(("http://", "https://")) and "/" not in origin.split("://", 1)[1].rstrip("/")
+                and len(origin) <= 200 and origin.isprintable()):
+            raise InputError(f"--allow-origin {origin[:80]!r} must be an origin like http://host:port (no path)")
+    if port != 0:
+        try:
+            with socket.create_server((host, port), reuse_port=False):
+                pass
+        except OSError as exc:
+            raise InputError(f"port {port} on {host} is in use ({exc.strerror}); stop what holds it, choose "
+                             "another --port, or --port 0 for any free one") from None
+    return OriginPolicy(host, tuple(o.rstrip("/") for o in allow_origins))
+
+
 def guarded_server(host: str, port: int, allow_origins: tuple[str, ...] = (), **kwargs: Any) -> Any:
     """A started ``viser.ViserServer(host, port, **kwargs)`` with the module docstring's defences.
 
@@ -129,11 +152,7 @@ def guarded_server(host: str, port: int, allow_origins: tuple[str, ...] = (), **
     import websockets.asyncio.server as ws_server
     from viser.infra import _infra
 
-    for origin in allow_origins:
-        if not (origin.startswith(("http://", "https://")) and "/" not in origin.split("://", 1)[1]
-                and len(origin) <= 200):
-            raise InputError(f"--allow-origin {origin[:80]!r} must be an origin like http://host:port (no path)")
-    policy = OriginPolicy(host, tuple(o.rstrip("/") for o in allow_origins))
+    policy = check_options(host, port, allow_origins)
 
     def serve(*args: Any, process_request: Callable[..., Any] | None = None, **kw: Any) -> Any:
         return ws_server.serve(*args, process_request=_guard_request(policy, process_request), **kw)

@@ -681,6 +681,7 @@ class Studio:
             target = self.templates_dir / EXPORTS if out is None else Path(out)
             if target.suffix != ".json":
                 target = target / file_name
+            _check_export_target(target)
         template.save(target)
         KnowledgeTemplate.load(target)  # the file on disk validates
         return target
@@ -799,6 +800,25 @@ class Studio:
                 for r in data["episodes"]]
         templates = dict(zip(info["roles"], load_templates(run_dir / TEMPLATES, info["roles"])))
         return {"run": run, "source": data["source"], "roles": info["roles"], "templates": templates, "rows": rows}
+
+
+def _check_export_target(target: Path) -> None:
+    """Refuse an export path that would overwrite what is not a template: a session file, anything
+    inside a dataset (``*.zarr``), or an existing file that does not read as a knowledge template."""
+    from kdil_studio.template.model import KnowledgeTemplate
+
+    resolved = target.resolve()
+    if any(p.suffix == ".zarr" for p in (resolved, *resolved.parents)):
+        raise InputError(f"{target} is inside a dataset (a .zarr folder); export somewhere else")
+    if resolved.name in (fmt.FILE_NAME, ".session.lock"):
+        raise InputError(f"{target} is a session file; export somewhere else")
+    if resolved.exists():
+        if not resolved.is_file():
+            raise InputError(f"{target} exists and is not a file")
+        try:
+            KnowledgeTemplate.load(resolved)
+        except KdilError:
+            raise InputError(f"{target} exists and is not a knowledge template; refusing to overwrite it") from None
 
 
 def _identity(ds: Any, episode: int) -> str:
