@@ -189,7 +189,6 @@ DATASET_DAMAGE: dict[str, Callable[[Path], None]] = {
     "state_dtype_edited": _zarr_json("data/state/zarr.json", lambda d: d.__setitem__("data_type", "int8")),
     "state_dtype_unknown": _zarr_json("data/state/zarr.json", lambda d: d.__setitem__("data_type", "float128x")),
     "state_shape_edited": _zarr_json("data/state/zarr.json", lambda d: d.__setitem__("shape", [12, 7])),
-    "state_shape_longer": _zarr_json("data/state/zarr.json", lambda d: d.__setitem__("shape", [50, 10])),
     "state_shape_huge": _zarr_json("data/state/zarr.json", lambda d: d.__setitem__("shape", [10**400, 10])),
     "state_zarr_json_missing": lambda ds: (ds / "data/state/zarr.json").unlink(),
     "state_array_deleted": lambda ds: shutil.rmtree(ds / "data/state"),

@@ -101,6 +101,10 @@ def _compressor() -> BloscCodec:
     return BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle")
 
 
+MAX_FRAMES = 10**9
+"""Most frames of one episode a record may claim."""
+
+
 def key_dtype(key: str) -> np.dtype:
     """The dtype the layout prescribes for frame key ``key``."""
     kind = image_kind(key)
@@ -206,13 +210,17 @@ class EpisodeDataset:
             for name, member in root["data"].members(max_depth=None)
             if isinstance(member, zarr.Array)
         }
+        for name, array in self._arrays.items():
+            if any(n > MAX_FRAMES for n in array.shape):
+                raise FormatError(f"{path}: data/{name} claims the shape {str(array.shape)[:60]}; its metadata is damaged")
 
     def _read_record(self) -> list[dict[str, Any]]:
         episodes = self._root["meta"].attrs.get("episodes")
         if not isinstance(episodes, list) or not all(
-            isinstance(e, dict) and isinstance(e.get("length"), int) and e["length"] > 0 for e in episodes
+            isinstance(e, dict) and isinstance(e.get("length"), int) and 0 < e["length"] <= MAX_FRAMES for e in episodes
         ):
-            raise FormatError(f"{self.path}: meta attribute 'episodes' must be a list of records with a length > 0")
+            raise FormatError(f"{self.path}: meta attribute 'episodes' must be a list of records with a length in "
+                              f"[1, {MAX_FRAMES}]")
         for i, e in enumerate(episodes):
             if "objects" in e and not (isinstance(e["objects"], list) and all(isinstance(o, str) for o in e["objects"])):
                 raise FormatError(f"{self.path}: episode {i} field 'objects' must be a list of names")
@@ -268,7 +276,8 @@ class EpisodeDataset:
             root = zarr.open_group(store, mode="r" if mode == "r" else "r+", zarr_format=3)
             info = root.attrs.get("kdil_dataset")
             has_parts = "data" in root and "meta" in root
-        except (zarr.errors.GroupNotFoundError, zarr.errors.NodeTypeValidationError, ValueError, TypeError) as exc:
+        except (zarr.errors.GroupNotFoundError, zarr.errors.NodeTypeValidationError, ValueError, TypeError,
+                RecursionError, OverflowError, KeyError) as exc:
             raise FormatError(f"{path} is not a kdil-studio dataset, or its metadata is damaged "
                               f"({first_line(exc)})") from None
         if not isinstance(info, dict) or not has_parts:
@@ -279,7 +288,8 @@ class EpisodeDataset:
                               f"(this kdil-studio reads {', '.join(map(str, READABLE_VERSIONS))})")
         try:
             dataset = EpisodeDataset(root, store, path, mode)
-        except (zarr.errors.NodeTypeValidationError, ValueError, TypeError, KeyError) as exc:
+        except (zarr.errors.NodeTypeValidationError, ValueError, TypeError, KeyError, RecursionError,
+                OverflowError) as exc:
             raise FormatError(f"{path}: the store's metadata is damaged ({first_line(exc)})") from None
         dataset.version = version
         dataset._check_ends()

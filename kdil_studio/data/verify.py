@@ -8,7 +8,8 @@ What :func:`verify_dataset` checks, and reports as one line each (the first few 
   (a missing chunk would read as zeros in zarr; :class:`~kdil_studio.data.dataset.StrictStore`
   refuses it) and decodes (all keys, or the non-image keys only with ``images=False``: training's
   quick check, which still requires every image chunk to exist);
-- ``timestamp``, where recorded, increases strictly within each episode.
+- ``timestamp``, where recorded, increases strictly within each episode;
+- the arrays the layout requires are there with their shapes (:func:`_layout_problems`).
 """
 
 from __future__ import annotations
@@ -59,7 +60,7 @@ def verify_dataset(path: str | Path, images: bool = True,
         dataset = EpisodeDataset.open(path)
     except KdilError as exc:
         return VerifyReport(str(path), 0, 0, 0, (str(exc),))
-    problems: list[str] = []
+    problems: list[str] = _layout_problems(dataset)
     chunks = 0
     keys = dataset.keys
     for n, key in enumerate(keys):
@@ -95,6 +96,25 @@ def verify_dataset(path: str | Path, images: bool = True,
         if progress is not None:
             progress(n + 1, len(keys))
     return VerifyReport(str(path), len(dataset), dataset.num_frames, chunks, tuple(problems))
+
+
+def _layout_problems(dataset: EpisodeDataset) -> list[str]:
+    """Arrays the layout requires that are missing or have the wrong shape: ``state`` and
+    ``action`` (one width for both), and per rig camera ``<cam>/rgb`` (N, H, W, 3) and
+    ``<cam>/depth`` (N, H, W)."""
+    arrays = {key: dataset._array(key).shape for key in dataset.keys}
+    out = [f"data/{key}: missing (every dataset records the robot's {key})" for key in ("state", "action")
+           if key not in arrays]
+    if "state" in arrays and "action" in arrays and arrays["state"][1:] != arrays["action"][1:]:
+        out.append(f"data/state and data/action differ in width ({arrays['state'][1:]} vs {arrays['action'][1:]})")
+    for cam in dataset.cameras:
+        for kind, shape in (("rgb", (cam.height, cam.width, 3)), ("depth", (cam.height, cam.width))):
+            key = f"{cam.name}/{kind}"
+            if key not in arrays:
+                out.append(f"data/{key}: missing (camera {cam.name} of the rig records {kind})")
+            elif arrays[key][1:] != shape:
+                out.append(f"data/{key}: frames of shape {arrays[key][1:]}, the camera's are {shape}")
+    return out
 
 
 def _summarise(what: str, items: list[str]) -> list[str]:
