@@ -676,9 +676,17 @@ def main() -> None:
         typer.echo(f"error: {exc}", err=True)
         sys.exit(2)
     except OSError as exc:  # the machine's, not the input's: a full disk, no permission, a file size limit
+        import logging
+        import warnings
+
         from kdil_studio.errors import os_error_message
 
         typer.echo(f"error: {os_error_message(exc)}", err=True)
+        # The aborted work's pending writes (zarr's asyncio tasks) fail again as the interpreter
+        # exits; the error above is the report, their echoes are not.
+        sys.unraisablehook = lambda _unraisable: None
+        logging.getLogger("asyncio").setLevel(logging.CRITICAL)
+        warnings.simplefilter("ignore")  # "coroutine ... was never awaited"
         sys.exit(2)
     except typer.Abort:
         typer.echo("aborted", err=True)

@@ -28,10 +28,25 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically (parent folders are created).
 
     The file gets the mode of the file it replaces, or that of a newly created file
-    (not the 0o600 of the temp file it is written as).
+    (not the 0o600 of the temp file it is written as). A write that fails (a full disk, no
+    permission, the file size limit) leaves neither its temp file nor the folders it made.
     """
     path = Path(path)
+    made = [p for p in (path.parent, *path.parent.parents) if not p.exists()]
     path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        _write_replace(path, data)
+    except BaseException:
+        for folder in made:  # deepest first: a failed write leaves no folders behind either
+            try:
+                folder.rmdir()
+            except OSError:
+                break
+        raise
+
+
+def _write_replace(path: Path, data: bytes) -> None:
+    """The temp file + fsync + rename of :func:`atomic_write_bytes` (the temp file goes on failure)."""
     try:
         mode = path.stat().st_mode & 0o777
     except FileNotFoundError:

@@ -10,6 +10,7 @@ version 2 by the first change.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import fcntl
 import os
@@ -36,18 +37,38 @@ class SessionStore:
         self.lock_path = self.folder / LOCK_NAME
         self._thread_lock = threading.RLock()
         self.data: dict[str, Any] = fmt.load_session(self.path)
+        self._remove_stale_temps()
+
+    def _remove_stale_temps(self) -> None:
+        """Delete the temp files of writes that were killed before their rename
+        (``.session.json.*.tmp``); under the lock, so no live writer's temp file goes."""
+        if not any(self.folder.glob(f".{fmt.FILE_NAME}.*.tmp")):
+            return
+        with file_lock(self.lock_path):
+            for tmp in self.folder.glob(f".{fmt.FILE_NAME}.*.tmp"):
+                tmp.unlink(missing_ok=True)
 
     @staticmethod
     def create(folder: Path, data: dict[str, Any]) -> SessionStore:
         """Write a new session (refuses to overwrite one) and open it."""
         folder = Path(folder)
+        made = not folder.exists()
+        had_lock = (folder / LOCK_NAME).exists()
         try:
             folder.mkdir(parents=True, exist_ok=True)
         except OSError as exc:  # e.g. --root names a file
             raise InputError(f"cannot create the session folder {folder}: {exc.strerror or exc}") from None
-        with file_lock(folder / LOCK_NAME):
-            if not (folder / fmt.FILE_NAME).exists():
-                atomic_write_json(folder / fmt.FILE_NAME, fmt.validate(data))
+        try:
+            with file_lock(folder / LOCK_NAME):
+                if not (folder / fmt.FILE_NAME).exists():
+                    atomic_write_json(folder / fmt.FILE_NAME, fmt.validate(data))
+        except BaseException:  # a full disk, a refused write: leave no half-made session
+            if not had_lock:
+                (folder / LOCK_NAME).unlink(missing_ok=True)
+            if made:
+                with contextlib.suppress(OSError):
+                    folder.rmdir()
+            raise
         return SessionStore(folder)
 
     def update(self, change: Callable[[dict[str, Any]], Any]) -> Any:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 
@@ -66,6 +67,7 @@ def generate(
         Per episode: ``{"instance", "seed", "success", "steps"}``.
     """
     plan = episode_plan(task, instances, episodes, seed)
+    made = [p for p in (Path(out), *Path(out).parents) if not p.exists()]  # what a failed first episode removes
     if append and Path(out).exists():
         dataset = EpisodeDataset.open(out, mode="a")
     else:
@@ -73,12 +75,23 @@ def generate(
 
         dataset = EpisodeDataset.create(out, default_cameras())
     summary = []
-    for i, (name, episode_seed) in enumerate(plan):
-        episode = run_expert_episode(task, name, seed=episode_seed, render=True, depth_noise=depth_noise)
-        dataset.append(episode)
-        summary.append({"instance": name, "seed": episode_seed, "success": episode.success, "steps": episode.length})
-        if on_episode is not None:
-            on_episode(i, episode)
+    try:
+        for i, (name, episode_seed) in enumerate(plan):
+            episode = run_expert_episode(task, name, seed=episode_seed, render=True, depth_noise=depth_noise)
+            dataset.append(episode)
+            summary.append({"instance": name, "seed": episode_seed, "success": episode.success,
+                            "steps": episode.length})
+            if on_episode is not None:
+                on_episode(i, episode)
+    except BaseException:
+        if made and not summary:  # nothing was committed to the dataset this call made: take it back
+            shutil.rmtree(made[0], ignore_errors=True)
+            for folder in made[1:]:
+                try:
+                    folder.rmdir()
+                except OSError:
+                    break
+        raise
     return summary
 
 

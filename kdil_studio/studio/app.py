@@ -9,6 +9,7 @@ one session sees one state; only the browser camera is per client.
 from __future__ import annotations
 
 import functools
+import signal
 import sys
 import threading
 import time
@@ -646,12 +647,19 @@ def serve(session: str, host: str = "127.0.0.1", port: int = 8080, root: Path = 
     app = StudioServer(studio, host=host, port=port, allow_origins=allow_origins)
     if block:
         print(f"kdil-studio: session {store.folder} at {app.url}", flush=True)
+        previous = signal.signal(signal.SIGTERM, _interrupt)  # `kill` stops it (and the viewer it started) as Ctrl-C
         try:
             while True:
                 time.sleep(3600)
         except KeyboardInterrupt:
             app.stop()
+        finally:
+            signal.signal(signal.SIGTERM, previous)
     return app
+
+
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
 
 
 def export_template(session: str, name: str, out: Path | None = None, root: Path = Path("sessions"),

@@ -1,0 +1,85 @@
+"""Bad-input corpus, the machine says no: a full disk (ENOSPC), no permission (EPERM) and the
+file size limit (EFBIG, ``ulimit -f`` in a real process) give one ``error:`` line, exit 2, and leave
+nothing behind: no temp file, no half file, no folder made for it (tests/_hostile.py).
+
+As root (this CI) ``chmod`` does not stop a write, so ENOSPC and EPERM are raised where the bytes
+go to disk (``os.fsync`` and ``tempfile.mkstemp`` of every atomic write); EFBIG is real:
+``RLIMIT_FSIZE`` in a child process with ``SIGXFSZ`` ignored.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import resource
+import signal
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import pytest
+
+from _hostile import Outcome, assert_refused, build_world, fresh, kdil, tree_digest
+
+S = ("--root", "sessions")
+COMMANDS: dict[str, tuple[str, ...]] = {
+    "export_default": ("export-template", "s", "--name", "mug", *S),
+    "export_out_folder": ("export-template", "s", "--name", "mug", "--out", "new/deeper", *S),
+    "export_out_file": ("export-template", "s", "--name", "mug", "--out", "x/mug.json", *S),
+    "render": ("sim", "render", "--task", "mug", "--out", "pics/f.png"),
+    "session_new": ("session", "new", "n", "--roles", "a,b", *S),
+    "session_new_preset": ("session", "new", "n", "--preset", "tool", *S),
+    "bench_json": ("bench", "sim", "--seeds", "1", "--repeats", "1", "--json", "out/b.json"),
+}
+"""Commands that write (through the atomic writer) and the files they would make."""
+EFBIG_COMMANDS: dict[str, tuple[tuple[str, ...], int]] = {
+    "export_default": (COMMANDS["export_default"], 512),
+    "export_out_file": (COMMANDS["export_out_file"], 512),
+    "render": (COMMANDS["render"], 64 * 1024),
+    "session_new": (COMMANDS["session_new"], 256),
+    "generate": (("sim", "generate", "--task", "mug", "--episodes", "1", "--out", "d/x.zarr"), 64 * 1024),
+}
+"""Command and file size limit (bytes): below what the command writes."""
+
+
+@pytest.fixture(scope="module")
+def pristine(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return build_world(tmp_path_factory.mktemp("pristine"))
+
+
+def _fail(code: int):
+    def refuse(*args, **kwargs):
+        raise OSError(code, os.strerror(code))
+    return refuse
+
+
+@pytest.mark.parametrize("code", ["ENOSPC", "EPERM", "EDQUOT"])
+@pytest.mark.parametrize("command", sorted(COMMANDS))
+def test_a_write_the_system_refuses(command: str, code: str, pristine: Path, tmp_path: Path, monkeypatch) -> None:
+    world = fresh(pristine, tmp_path)
+    before = tree_digest(world)
+    number = getattr(errno, code)
+    if code == "EPERM":
+        monkeypatch.setattr(tempfile, "mkstemp", _fail(number))
+    else:
+        monkeypatch.setattr(os, "fsync", _fail(number))
+    assert_refused(kdil(*COMMANDS[command], cwd=world), before, world, os.strerror(number))
+
+
+def _limit(size: int):
+    def apply() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails with EFBIG
+        resource.setrlimit(resource.RLIMIT_FSIZE, (size, size))
+    return apply
+
+
+@pytest.mark.parametrize("command", sorted(EFBIG_COMMANDS))
+def test_the_file_size_limit(command: str, pristine: Path, tmp_path: Path) -> None:
+    world = fresh(pristine, tmp_path)
+    before = tree_digest(world)
+    args, size = EFBIG_COMMANDS[command]
+    env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1"}
+    done = subprocess.run([sys.executable, "-m", "kdil_studio.cli", *args], cwd=world, capture_output=True,
+                          text=True, timeout=300, preexec_fn=_limit(size), env=env)
+    assert_refused(Outcome(done.returncode, done.stdout, done.stderr), before, world, "File too large")
