@@ -105,6 +105,26 @@ MAX_FRAMES = 10**9
 """Most frames of one episode a record may claim."""
 
 
+def _drain_writes(timeout: float = 60.0) -> None:
+    """Wait for the chunk writes still in flight in zarr's event loop: when one write of an array
+    assignment fails (a full disk), zarr raises at once and its sibling writes run on; taking the
+    episode back before they end would let them put chunks back afterwards."""
+    import asyncio
+
+    from zarr.core.sync import loop
+
+    if loop[0] is None or not loop[0].is_running():
+        return
+
+    async def others() -> None:
+        me = asyncio.current_task()
+        await asyncio.gather(*(t for t in asyncio.all_tasks() if t is not me), return_exceptions=True)
+    try:
+        asyncio.run_coroutine_threadsafe(others(), loop[0]).result(timeout)
+    except Exception:  # a loop that is shutting down: nothing left to wait for
+        pass
+
+
 def key_dtype(key: str) -> np.dtype:
     """The dtype the layout prescribes for frame key ``key``."""
     kind = image_kind(key)
@@ -441,6 +461,7 @@ class EpisodeDataset:
                 ends.resize((len(self._episodes) + 1,))
                 ends[len(self._episodes)] = end
             except BaseException:
+                _drain_writes()
                 self._truncate_to_record()
                 raise
         record["length"] = end - start
