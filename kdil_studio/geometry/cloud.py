@@ -10,7 +10,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from kdil_studio.errors import InputError
 from kdil_studio.geometry.camera import Camera
@@ -244,6 +243,8 @@ def voxel_downsample(cloud: SemanticCloud, voxel_size: float) -> SemanticCloud:
     groups = _voxel_groups(cloud.points, voxel_size)
     features = None
     if cloud.features is not None:
+        import torch  # here, not at the top: reading a template file needs no torch (CLI start-up)
+
         sums = torch.zeros((len(groups[0]), cloud.features.shape[1]), dtype=torch.float32)
         sums.index_add_(0, torch.from_numpy(groups[1]), torch.from_numpy(np.ascontiguousarray(cloud.features, np.float32)))
         features = unit_rows(sums.numpy())
@@ -343,6 +344,8 @@ def lift_views(views: Sequence[View], workspace: Box | None, voxel_size: float |
                   for v in views])
     if len(cloud) == 0:
         return empty_cloud(views[0].features.shape[-1])
+    import torch
+
     groups = _voxel_groups(cloud.points, voxel_size)
     sums = torch.zeros((len(groups[0]), views[0].features.shape[-1]), dtype=torch.float32)
     for v in views:
