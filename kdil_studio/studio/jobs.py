@@ -136,6 +136,12 @@ class RolloutProgress:
         return sum(bool(r.get("success")) for r in self.rows)
 
 
+def _check_seed(seed: Any) -> None:
+    """InputError unless ``seed`` is an integer in [0, 2**31 - 1] (the command line's bound)."""
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= 2**31 - 1:
+        raise InputError(f"seed must be an integer in [0, 2147483647], got {seed!r}")
+
+
 def read_metrics(path: Path) -> list[dict[str, Any]]:
     """The complete lines of a ``metrics.jsonl`` (a line still being written is left out); [] when missing."""
     try:
@@ -260,6 +266,7 @@ class JobManager:
 
         if isinstance(steps, bool) or not isinstance(steps, int) or not 1 <= steps <= 10**7:
             raise InputError(f"steps must be an integer in [1, 10000000], got {steps!r}")
+        _check_seed(seed)
         task = Session(self.session_dir).require_task().name
         run = default_run_name(task, obs, seed)
         busy = [j for j in self.jobs("train") if j.run == run and j.status == "running"]
@@ -293,8 +300,9 @@ class JobManager:
         """
         from kdil_studio.policy.onnx_chunk import check_runtime
 
-        if episodes < 1:
-            raise InputError(f"episodes must be >= 1, got {episodes}")
+        if isinstance(episodes, bool) or not isinstance(episodes, int) or not 1 <= episodes <= 10**5:
+            raise InputError(f"episodes must be an integer in [1, 100000], got {episodes!r}")
+        _check_seed(seed)
         check_runtime(runtime)
         if run not in self.runs():
             raise NotFoundError(f"run {run!r} has no checkpoint in {self.session_dir / RUNS_DIR}; train it first")
