@@ -524,7 +524,7 @@ def sim_list() -> None:
 @sim_app.command("generate")
 def sim_generate(
     task: str = typer.Option(..., help="mug, tool or drawer."),
-    episodes: int = typer.Option(..., min=1, max=10**5, help="Number of demonstrations."),
+    episodes: int = typer.Option(..., help="Number of demonstrations (1-100000)."),
     instances: str = typer.Option("seen", help="seen, unseen (cycled) or one instance name."),
     seed: int = typer.Option(0, min=0, max=SEED_MAX, help="Seed of the first episode (episode i uses seed + i)."),
     out: Path = typer.Option(None, callback=_writable_folder, help="Dataset path (a .zarr folder)."),

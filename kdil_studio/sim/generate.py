@@ -29,10 +29,14 @@ def resolve_instances(task: str, instances: str) -> list[str]:
     return [instances]
 
 
+MAX_EPISODES = 100_000
+"""Most demonstrations one ``sim generate`` records."""
+
+
 def episode_plan(task: str, instances: str, episodes: int, seed: int) -> list[tuple[str, int]]:
     """(instance, seed) of each episode: instances cycle, seeds count up from ``seed``."""
-    if episodes < 1:
-        raise InputError(f"--episodes must be at least 1, got {episodes}")
+    if not 1 <= episodes <= MAX_EPISODES:
+        raise InputError(f"--episodes must be in [1, {MAX_EPISODES}], got {str(episodes)[:20]}")
     names = resolve_instances(task, instances)
     return [(names[i % len(names)], seed + i) for i in range(episodes)]
 
