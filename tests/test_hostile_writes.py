@@ -31,6 +31,7 @@ COMMANDS: dict[str, tuple[str, ...]] = {
     "session_new": ("session", "new", "n", "--roles", "a,b", *S),
     "session_new_preset": ("session", "new", "n", "--preset", "tool", *S),
     "bench_json": ("bench", "sim", "--seeds", "1", "--repeats", "1", "--json", "out/b.json"),
+    "replay_save": ("replay", "x.rrd", "--save", "out/y.rrd"),
 }
 """Commands that write (through the atomic writer) and the files they would make."""
 EFBIG_COMMANDS: dict[str, tuple[tuple[str, ...], int]] = {
@@ -39,13 +40,22 @@ EFBIG_COMMANDS: dict[str, tuple[tuple[str, ...], int]] = {
     "render": (COMMANDS["render"], 64 * 1024),
     "session_new": (COMMANDS["session_new"], 256),
     "generate": (("sim", "generate", "--task", "mug", "--episodes", "1", "--out", "d/x.zarr"), 64 * 1024),
+    "replay_save": (COMMANDS["replay_save"], 2048),
 }
 """Command and file size limit (bytes): below what the command writes."""
 
 
 @pytest.fixture(scope="module")
 def pristine(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return build_world(tmp_path_factory.mktemp("pristine"))
+    import rerun as rr
+
+    world = build_world(tmp_path_factory.mktemp("pristine"))
+    recording = rr.RecordingStream("kdil-test")
+    recording.save(str(world / "x.rrd"))  # a small recording (~6 kB) for replay --save
+    recording.log("world/points", rr.Points3D([[0, 0, 0], [1, 1, 1]]))
+    recording.disconnect()
+    assert (world / "x.rrd").stat().st_size > 2048
+    return world
 
 
 def _fail(code: int):
