@@ -57,7 +57,8 @@ class StudioServer:
     def __init__(self, studio: Studio, host: str = "127.0.0.1", port: int = 8080,
                  allow_origins: tuple[str, ...] = ()) -> None:
         self.studio = studio
-        self.server = guarded_server(host, port, allow_origins, label=f"kdil-studio: {studio.data['name']}", verbose=False)
+        self.server = guarded_server(host, port, allow_origins, label=f"kdil-studio: {studio.data['name']}",
+                                     verbose=False)
         self.host, self.port = host, self.server.get_port()
         self.timings_ms: dict[str, float] = {}
         """Wall time of the last click, heatmap repaint and frame switch, milliseconds."""
