@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from _hostile import assert_refused, build_world, fresh, kdil, make_template_dict, tree_digest
+from _hostile import assert_refused, kdil, make_template_dict, tree_digest
 
 TEMPLATE = make_template_dict(dim=8, k=4)
 
@@ -159,11 +159,6 @@ RAW_CASES: dict[str, bytes] = {
     "two_documents": json.dumps(TEMPLATE).encode() * 2,
     "zero_bytes": b"\x00" * 4096,
 }
-
-
-@pytest.fixture(scope="module")
-def pristine(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return build_world(tmp_path_factory.mktemp("pristine"))
 
 
 @pytest.mark.parametrize("command", ["validate", "show"])
