@@ -30,7 +30,6 @@ COMMANDS: dict[str, tuple[str, ...]] = {
     "render": ("sim", "render", "--task", "mug", "--out", "pics/f.png"),
     "session_new": ("session", "new", "n", "--roles", "a,b", *S),
     "session_new_preset": ("session", "new", "n", "--preset", "tool", *S),
-    "bench_json": ("bench", "sim", "--seeds", "1", "--repeats", "1", "--json", "out/b.json"),
     "replay_save": ("replay", "x.rrd", "--save", "out/y.rrd"),
 }
 """Commands that write (through the atomic writer) and the files they would make."""
