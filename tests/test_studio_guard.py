@@ -118,3 +118,28 @@ def test_only_the_studios_gui_events_are_accepted(server, capfd) -> None:
     send(port, [update(dropdown, value="pca"), update(slider, value=6.5), update(text, value="rim")])
     assert dropdown.value == "pca" and slider.value == 6.5 and text.value == "rim"  # what the studio defines passes
     assert "dropped" not in capfd.readouterr().err
+
+
+def test_serve_binds_the_loopback_address_by_default(tmp_path) -> None:
+    import inspect
+
+    from _hostile import build_world
+    from kdil_studio.studio.app import serve
+
+    assert inspect.signature(serve).parameters["host"].default == "127.0.0.1"
+    app = serve("s", port=0, root=build_world(tmp_path) / "sessions", block=False)
+    try:
+        sockets = app.server._websock_server  # viser's bound address is the one it was given
+        assert app.host == "127.0.0.1" and sockets._host == "127.0.0.1"
+        assert http_status(app.port, f"127.0.0.1:{app.port}") == 200
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:  # this machine's outward address, if any
+            try:
+                probe.connect(("192.0.2.1", 9))
+                outward = probe.getsockname()[0]
+            except OSError:
+                outward = None
+        if outward and not outward.startswith("127."):
+            with pytest.raises(OSError):
+                socket.create_connection((outward, app.port), timeout=3).close()
+    finally:
+        app.stop()
