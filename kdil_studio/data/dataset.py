@@ -101,6 +101,30 @@ def _compressor() -> BloscCodec:
     return BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle")
 
 
+MAX_FRAMES = 10**9
+"""Most frames of one episode a record may claim."""
+
+
+def _drain_writes(timeout: float = 60.0) -> None:
+    """Wait for the chunk writes still in flight in zarr's event loop: when one write of an array
+    assignment fails (a full disk), zarr raises at once and its sibling writes run on; taking the
+    episode back before they end would let them put chunks back afterwards."""
+    import asyncio
+
+    from zarr.core.sync import loop
+
+    if loop[0] is None or not loop[0].is_running():
+        return
+
+    async def others() -> None:
+        me = asyncio.current_task()
+        await asyncio.gather(*(t for t in asyncio.all_tasks() if t is not me), return_exceptions=True)
+    try:
+        asyncio.run_coroutine_threadsafe(others(), loop[0]).result(timeout)
+    except Exception:  # a loop that is shutting down: nothing left to wait for
+        pass
+
+
 def key_dtype(key: str) -> np.dtype:
     """The dtype the layout prescribes for frame key ``key``."""
     kind = image_kind(key)
@@ -206,13 +230,17 @@ class EpisodeDataset:
             for name, member in root["data"].members(max_depth=None)
             if isinstance(member, zarr.Array)
         }
+        for name, array in self._arrays.items():
+            if any(n > MAX_FRAMES for n in array.shape):
+                raise FormatError(f"{path}: data/{name} claims the shape {str(array.shape)[:60]}; its metadata is damaged")
 
     def _read_record(self) -> list[dict[str, Any]]:
         episodes = self._root["meta"].attrs.get("episodes")
         if not isinstance(episodes, list) or not all(
-            isinstance(e, dict) and isinstance(e.get("length"), int) and e["length"] > 0 for e in episodes
+            isinstance(e, dict) and isinstance(e.get("length"), int) and 0 < e["length"] <= MAX_FRAMES for e in episodes
         ):
-            raise FormatError(f"{self.path}: meta attribute 'episodes' must be a list of records with a length > 0")
+            raise FormatError(f"{self.path}: meta attribute 'episodes' must be a list of records with a length in "
+                              f"[1, {MAX_FRAMES}]")
         for i, e in enumerate(episodes):
             if "objects" in e and not (isinstance(e["objects"], list) and all(isinstance(o, str) for o in e["objects"])):
                 raise FormatError(f"{self.path}: episode {i} field 'objects' must be a list of names")
@@ -268,7 +296,8 @@ class EpisodeDataset:
             root = zarr.open_group(store, mode="r" if mode == "r" else "r+", zarr_format=3)
             info = root.attrs.get("kdil_dataset")
             has_parts = "data" in root and "meta" in root
-        except (zarr.errors.GroupNotFoundError, zarr.errors.NodeTypeValidationError, ValueError, TypeError) as exc:
+        except (zarr.errors.GroupNotFoundError, zarr.errors.NodeTypeValidationError, ValueError, TypeError,
+                RecursionError, OverflowError, KeyError) as exc:
             raise FormatError(f"{path} is not a kdil-studio dataset, or its metadata is damaged "
                               f"({first_line(exc)})") from None
         if not isinstance(info, dict) or not has_parts:
@@ -279,7 +308,8 @@ class EpisodeDataset:
                               f"(this kdil-studio reads {', '.join(map(str, READABLE_VERSIONS))})")
         try:
             dataset = EpisodeDataset(root, store, path, mode)
-        except (zarr.errors.NodeTypeValidationError, ValueError, TypeError, KeyError) as exc:
+        except (zarr.errors.NodeTypeValidationError, ValueError, TypeError, KeyError, RecursionError,
+                OverflowError) as exc:
             raise FormatError(f"{path}: the store's metadata is damaged ({first_line(exc)})") from None
         dataset.version = version
         dataset._check_ends()
@@ -431,6 +461,7 @@ class EpisodeDataset:
                 ends.resize((len(self._episodes) + 1,))
                 ends[len(self._episodes)] = end
             except BaseException:
+                _drain_writes()
                 self._truncate_to_record()
                 raise
         record["length"] = end - start

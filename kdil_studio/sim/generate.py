@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 
@@ -28,10 +29,14 @@ def resolve_instances(task: str, instances: str) -> list[str]:
     return [instances]
 
 
+MAX_EPISODES = 100_000
+"""Most demonstrations one ``sim generate`` records."""
+
+
 def episode_plan(task: str, instances: str, episodes: int, seed: int) -> list[tuple[str, int]]:
     """(instance, seed) of each episode: instances cycle, seeds count up from ``seed``."""
-    if episodes < 1:
-        raise InputError(f"--episodes must be at least 1, got {episodes}")
+    if not 1 <= episodes <= MAX_EPISODES:
+        raise InputError(f"--episodes must be in [1, {MAX_EPISODES}], got {str(episodes)[:20]}")
     names = resolve_instances(task, instances)
     return [(names[i % len(names)], seed + i) for i in range(episodes)]
 
@@ -66,6 +71,7 @@ def generate(
         Per episode: ``{"instance", "seed", "success", "steps"}``.
     """
     plan = episode_plan(task, instances, episodes, seed)
+    made = [p for p in (Path(out), *Path(out).parents) if not p.exists()]  # what a failed first episode removes
     if append and Path(out).exists():
         dataset = EpisodeDataset.open(out, mode="a")
     else:
@@ -73,12 +79,23 @@ def generate(
 
         dataset = EpisodeDataset.create(out, default_cameras())
     summary = []
-    for i, (name, episode_seed) in enumerate(plan):
-        episode = run_expert_episode(task, name, seed=episode_seed, render=True, depth_noise=depth_noise)
-        dataset.append(episode)
-        summary.append({"instance": name, "seed": episode_seed, "success": episode.success, "steps": episode.length})
-        if on_episode is not None:
-            on_episode(i, episode)
+    try:
+        for i, (name, episode_seed) in enumerate(plan):
+            episode = run_expert_episode(task, name, seed=episode_seed, render=True, depth_noise=depth_noise)
+            dataset.append(episode)
+            summary.append({"instance": name, "seed": episode_seed, "success": episode.success,
+                            "steps": episode.length})
+            if on_episode is not None:
+                on_episode(i, episode)
+    except BaseException:
+        if made and not summary:  # nothing was committed to the dataset this call made: take it back
+            shutil.rmtree(made[0], ignore_errors=True)
+            for folder in made[1:]:
+                try:
+                    folder.rmdir()
+                except OSError:
+                    break
+        raise
     return summary
 
 
