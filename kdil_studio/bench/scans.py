@@ -19,12 +19,15 @@ object-frame coordinates (divided by the half extent) as features.
 
 from __future__ import annotations
 
+import functools
+import io
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import mujoco
 import numpy as np
+from PIL import Image, ImageDraw
 
 from kdil_studio.bench.scenes import VOXEL_M, EvalScene, render_scene
 from kdil_studio.errors import NotFoundError
@@ -83,23 +86,96 @@ def meshes_root(root: Path | None = None) -> Path | None:
     return root if root.is_dir() else None
 
 
-def load_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices (V, 3) float64 and triangles (F, 3) int64 of an OBJ file (polygons fanned)."""
-    verts, faces = [], []
+@dataclass(frozen=True)
+class ObjMesh:
+    """The triangles of an OBJ file with their texture coordinates (polygons fanned)."""
+
+    vertices: np.ndarray
+    """(V, 3) float64 positions, file units."""
+    faces: np.ndarray
+    """(F, 3) int64 vertex indices."""
+    uv: np.ndarray
+    """(T, 2) float64 texture coordinates (OBJ convention: v = 0 at the image's bottom row)."""
+    face_uv: np.ndarray
+    """(F, 3) int64 indices into ``uv`` (face-varying, as in the file); -1 where a corner has none."""
+
+
+@functools.lru_cache(maxsize=16)
+def load_obj(path: Path) -> ObjMesh:
+    """The :class:`ObjMesh` of an OBJ file (cached per path: the scans are read-only data)."""
+    verts, uvs, faces, face_uv = [], [], [], []
     with open(path, encoding="utf-8", errors="replace") as f:
         for line in f:
             if line.startswith("v "):
                 verts.append([float(x) for x in line.split()[1:4]])
+            elif line.startswith("vt "):
+                uvs.append([float(x) for x in line.split()[1:3]])
             elif line.startswith("f "):
-                idx = [int(tok.split("/")[0]) for tok in line.split()[1:]]
+                toks = [tok.split("/") for tok in line.split()[1:]]
+                idx = [int(t[0]) for t in toks]
                 idx = [i - 1 if i > 0 else len(verts) + i for i in idx]
+                tix = [int(t[1]) if len(t) > 1 and t[1] else 0 for t in toks]
+                tix = [i - 1 if i > 0 else (len(uvs) + i if i < 0 else -1) for i in tix]
                 faces += [[idx[0], idx[j], idx[j + 1]] for j in range(1, len(idx) - 1)]
-    return np.asarray(verts, dtype=np.float64), np.asarray(faces, dtype=np.int64)
+                face_uv += [[tix[0], tix[j], tix[j + 1]] for j in range(1, len(tix) - 1)]
+    return ObjMesh(np.asarray(verts, dtype=np.float64), np.asarray(faces, dtype=np.int64).reshape(-1, 3),
+                   np.asarray(uvs, dtype=np.float64).reshape(-1, 2), np.asarray(face_uv, dtype=np.int64).reshape(-1, 3))
+
+
+def used_texels(mesh: ObjMesh, height: int, width: int) -> np.ndarray:
+    """(H, W) bool: texels covered by the mesh's UV triangles (rasterised, edges included)."""
+    ok = (mesh.face_uv >= 0).all(axis=1)
+    corners = mesh.uv[mesh.face_uv[ok]]
+    # OBJ v runs up from the image's bottom row; texel centres at (i + 0.5)
+    xy = np.stack([corners[..., 0] * width - 0.5, (1.0 - corners[..., 1]) * height - 0.5], axis=-1)
+    mask = Image.new("L", (width, height), 0)
+    draw = ImageDraw.Draw(mask)
+    for tri in xy.tolist():
+        draw.polygon([tuple(p) for p in tri], fill=255, outline=255)
+    return np.asarray(mask) > 0
+
+
+def pad_texture(image: np.ndarray, used: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 ``image`` with every unused texel set to the colour of the nearest used ones.
+
+    Texture atlases leave black between their UV islands. A GPU renderer samples a
+    minified texture from its mip-maps, which average the islands with that black: the
+    YCB mug (a 2048² atlas, ~60 px on screen) rendered at a quarter of its colour. Filled
+    by pull-push: used texels are averaged down a pyramid (2×2 sums of colour and weight)
+    and every empty texel takes the colour of the finest level that covers it.
+    """
+    colour = image.astype(np.float32) * used[..., None]
+    weight = used.astype(np.float32)
+    levels = [(colour, weight)]
+    while weight.shape[0] > 1 or weight.shape[1] > 1:
+        h, w = weight.shape
+        ph, pw = h % 2, w % 2
+        c = np.pad(colour, ((0, ph), (0, pw), (0, 0)))
+        wt = np.pad(weight, ((0, ph), (0, pw)))
+        colour = c.reshape(c.shape[0] // 2, 2, c.shape[1] // 2, 2, 3).sum(axis=(1, 3))
+        weight = wt.reshape(wt.shape[0] // 2, 2, wt.shape[1] // 2, 2).sum(axis=(1, 3))
+        levels.append((colour, weight))
+    fill = levels[-1][0] / np.maximum(levels[-1][1], 1e-6)[..., None]
+    for c, wt in reversed(levels[:-1]):
+        up = np.repeat(np.repeat(fill, 2, axis=0), 2, axis=1)[: wt.shape[0], : wt.shape[1]]
+        fill = np.where(wt[..., None] > 0, c / np.maximum(wt, 1e-6)[..., None], up)
+    out = np.where(used[..., None], image, np.clip(np.rint(fill), 0, 255).astype(np.uint8))
+    return out.astype(np.uint8)
+
+
+@functools.lru_cache(maxsize=16)
+def padded_texture_png(obj: Path, png: Path) -> bytes:
+    """PNG bytes of ``png`` padded by :func:`pad_texture` over the UV islands of ``obj`` (cached)."""
+    image = np.asarray(Image.open(png).convert("RGB"))
+    padded = pad_texture(image, used_texels(load_obj(obj), *image.shape[:2]))
+    buf = io.BytesIO()
+    Image.fromarray(padded).save(buf, format="PNG", compress_level=1)
+    return buf.getvalue()
 
 
 def _placement(spec: ScanSpec, root: Path) -> tuple[float, np.ndarray]:
     """(scale, offset): body-frame point = scale * file point + offset (footprint centred, bottom at z = 0)."""
-    verts = np.concatenate([load_obj(root / spec.folder / obj)[0] for obj, _ in spec.parts])
+    verts = np.concatenate([load_obj(root / spec.folder / obj).vertices for obj, _ in spec.parts])
     lo, hi = verts.min(0), verts.max(0)
     scale = spec.scale if spec.scale is not None else CABINET_WIDTH_M / float(hi[0] - lo[0])
     offset = -scale * np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])
@@ -113,8 +189,8 @@ def surface_points(spec: ScanSpec, root: Path | None = None, spacing: float = 0.
     rng = np.random.default_rng(seed)
     tris = []
     for obj, _ in spec.parts:
-        v, f = load_obj(root / spec.folder / obj)
-        tris.append(v[f] * scale + offset)
+        mesh = load_obj(root / spec.folder / obj)
+        tris.append(mesh.vertices[mesh.faces] * scale + offset)
     tri = np.concatenate(tris)
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     n = int(np.clip(area.sum() / spacing**2, 10_000, 2_000_000))
@@ -127,15 +203,17 @@ def surface_points(spec: ScanSpec, root: Path | None = None, spacing: float = 0.
     return np.concatenate([tri.reshape(-1, 3), pts]).astype(np.float32)
 
 
-def scan_mjcf(spec: ScanSpec, root: Path | None = None) -> str:
-    """The MJCF of the table, the default cameras and the object as mocap body ``scan``."""
+def scan_mjcf(spec: ScanSpec, root: Path | None = None) -> tuple[str, dict[str, bytes]]:
+    """The MJCF of the table, the default cameras and the object as mocap body ``scan``, and its
+    assets: part i's texture as ``tex{i}.png``, padded by :func:`pad_texture`."""
     root = meshes_root(root)
     if root is None or not (root / spec.folder).is_dir():
         raise NotFoundError(f"scan folder {spec.folder} not found under {MESHES_DIR}")
     scale, offset = _placement(spec, root)
-    assets, geoms = [], []
+    assets, geoms, files = [], [], {}
     for i, (obj, png) in enumerate(spec.parts):
-        assets.append(f'<texture name="tex{i}" type="2d" file="{root / spec.folder / png}"/>'
+        files[f"tex{i}.png"] = padded_texture_png(root / spec.folder / obj, root / spec.folder / png)
+        assets.append(f'<texture name="tex{i}" type="2d" file="tex{i}.png"/>'
                       f'<material name="mat{i}" texture="tex{i}" specular="0.2" shininess="0.2"/>'
                       f'<mesh name="mesh{i}" file="{root / spec.folder / obj}" scale="{scale:.9g} {scale:.9g} {scale:.9g}" '
                       'inertia="shell"/>')
@@ -155,7 +233,7 @@ def scan_mjcf(spec: ScanSpec, root: Path | None = None) -> str:
     <body name="scan" mocap="true" pos="0.5 0 0">{''.join(geoms)}</body>
   </worldbody>
 </mujoco>
-"""
+""", files
 
 
 class ScanWorld:
@@ -168,7 +246,7 @@ class ScanWorld:
 
     def __init__(self, spec: ScanSpec, root: Path | None = None) -> None:
         self.spec = spec
-        self.model = mujoco.MjModel.from_xml_string(scan_mjcf(spec, root))
+        self.model = mujoco.MjModel.from_xml_string(*scan_mjcf(spec, root))
         self.data = mujoco.MjData(self.model)
         self.cameras = default_cameras()
         self.body = int(mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "scan"))
