@@ -53,3 +53,60 @@ def test_textured_scan_renders_with_its_texture_mean_colour(folder):
     ratio = rendered.sum() / expected.sum()
     assert 0.75 < ratio < 1.33, (rendered, expected)
     assert np.argmax(rendered) == np.argmax(expected)
+
+
+def _object_mean(world: scans.ScanWorld, view) -> np.ndarray:
+    on = np.isin(view.geom_id, np.flatnonzero(world.geom_object == 0))
+    return view.rgb[on].astype(np.float64).mean(axis=0)
+
+
+@needs_meshes
+def test_scan_normals_face_the_light():
+    """With the texture removed, the YCB mug is lit like the GSO mug (same grey, same pose), within 20 %.
+
+    52 % of the YCB OBJ's normals point inwards; before :func:`scans.orient_normals` it
+    got 0.46 of the GSO mug's light (ambient only)."""
+    means = {}
+    for folder in ("mug_ycb_025", "mug_gso_cole_blue"):
+        world = scans.ScanWorld(next(s for s in scans.SCANS if s.folder == folder), rendering="mujoco/untextured")
+        try:
+            world.set_pose(np.array([0.52, 0.0, 0.0005]), 0.3)
+            means[folder] = _object_mean(world, world.render_views()["front"]).mean()
+        finally:
+            world.close()
+    assert 0.8 < means["mug_ycb_025"] / means["mug_gso_cole_blue"] < 1.25, means
+
+
+@needs_meshes
+def test_raycast_flat_matches_mujoco_unlit_and_its_geometry():
+    """The ray caster images the same surface as MuJoCo (depth within 0.1 mm, geom ids on ≥ 99.9 %
+    of pixels) and, flat, the same texture colours as MuJoCo's unlit render (mean within 10 %)."""
+    spec = next(s for s in scans.SCANS if s.folder == "mug_ycb_025")
+    views, means = {}, {}
+    for rendering in ("mujoco/textured", "raycast/flat"):
+        world = scans.ScanWorld(spec, rendering=rendering)
+        try:
+            world.model.mat_emission[:] = 1.0
+            world.set_pose(np.array([0.55, 0.05, 0.0005]), 1.1)
+            views[rendering] = world.render_views()["front"]
+            means[rendering] = _object_mean(world, views[rendering])
+        finally:
+            world.close()
+    a, b = views["mujoco/textured"], views["raycast/flat"]
+    both = (a.depth_m > 0) & (b.depth_m > 0)
+    assert both.mean() > 0.5 and np.abs(a.depth_m - b.depth_m)[both].max() < 1e-4
+    assert np.mean(a.geom_id == b.geom_id) > 0.999
+    ratio = means["raycast/flat"].sum() / means["mujoco/textured"].sum()
+    assert 0.9 < ratio < 1.1, means
+
+
+def test_procedural_albedo_is_seeded_and_patterned():
+    from kdil_studio.sim.raycast import PROCEDURAL, procedural_albedo
+
+    p = np.random.default_rng(0).uniform(-0.05, 0.05, (4000, 3))
+    for mode in PROCEDURAL:
+        a = procedural_albedo(mode, p, seed=3, scale_m=0.02)
+        assert a.shape == (4000, 3) and a.min() >= 0 and a.max() <= 1
+        assert np.array_equal(a, procedural_albedo(mode, p, seed=3, scale_m=0.02))
+        assert not np.array_equal(a, procedural_albedo(mode, p, seed=4, scale_m=0.02))
+        assert a.std(axis=0).max() > 0.03, mode  # a pattern, not one flat colour

@@ -30,10 +30,11 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from kdil_studio.bench.scenes import VOXEL_M, EvalScene, render_scene
-from kdil_studio.errors import NotFoundError
+from kdil_studio.errors import InputError, NotFoundError
 from kdil_studio.geometry.cloud import Box
 from kdil_studio.sim.cameras import Renderer, camera_mjcf, default_cameras
 from kdil_studio.sim.objects.base import fmt, quat_about_z
+from kdil_studio.sim.raycast import UNTEXTURED_RGB, Appearance, RaycastRenderer
 from kdil_studio.sim.world import HEADLIGHT_XML, STAGE_XML, TABLE_ASSETS_XML, body_pose_matrix
 from kdil_studio.template.model import FeatureBackend, Keypoint, KnowledgeTemplate
 
@@ -236,22 +237,71 @@ def scan_mjcf(spec: ScanSpec, root: Path | None = None) -> tuple[str, dict[str, 
 """, files
 
 
+RENDERINGS = ("mujoco/textured", "mujoco/untextured", "raycast/flat", "raycast/lambert", "raycast/specular",
+              "raycast/untextured")
+"""``renderer/appearance`` of a scan render: MuJoCo's OpenGL renderer (the scan's texture,
+or with it removed: grey material) or :class:`~kdil_studio.sim.raycast.RaycastRenderer`
+with an :data:`~kdil_studio.sim.raycast.APPEARANCES` mode."""
+RENDERER_SETS = {"mujoco": ("mujoco/textured", "mujoco/untextured"),
+                 "raycast": ("raycast/flat", "raycast/lambert", "raycast/untextured"),
+                 "all": ("mujoco/textured", "mujoco/untextured", "raycast/flat", "raycast/lambert", "raycast/untextured")}
+"""What ``bench matching --renderer`` runs the scans under."""
+
+
+def orient_normals(model: mujoco.MjModel) -> int:
+    """Flip, in place, every mesh normal of ``model`` that points against the winding of the
+    faces that use it; returns how many were flipped.
+
+    The YCB mug's OBJ has 52 % of its ``vn`` inverted (against its outward winding, volume
+    > 0): lit, those faces got only ambient light, and with its texture's mip-map gaps the
+    mug rendered near black."""
+    flipped = 0
+    for mid in range(model.nmesh):
+        va, fa, fn = model.mesh_vertadr[mid], model.mesh_faceadr[mid], model.mesh_facenum[mid]
+        na, nn = model.mesh_normaladr[mid], model.mesh_normalnum[mid]
+        tri = model.mesh_vert[va:va + model.mesh_vertnum[mid]][model.mesh_face[fa:fa + fn]].astype(np.float64)
+        winding = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        corner = model.mesh_facenormal[fa:fa + fn]
+        normals = model.mesh_normal[na:na + nn]
+        vote = np.zeros(nn)
+        np.add.at(vote, corner.ravel(), np.einsum("fcd,fd->fc", normals[corner], winding).ravel())
+        flip = vote < 0
+        model.mesh_normal[na:na + nn][flip] *= -1.0
+        flipped += int(flip.sum())
+    return flipped
+
+
 class ScanWorld:
     """A scanned object on the table, posed by :meth:`set_pose`, rendered by the default cameras.
+
+    ``rendering`` is one of :data:`RENDERINGS`; ``appearance_seed`` seeds the ray caster's
+    procedural albedos.
 
     Duck-types the parts of :class:`~kdil_studio.sim.world.SimEnv` that
     :func:`~kdil_studio.bench.scenes.render_scene` reads (``model``, ``data``, ``cameras``,
     ``geom_object``, ``render_views``); the object is task object 0.
     """
 
-    def __init__(self, spec: ScanSpec, root: Path | None = None) -> None:
+    def __init__(self, spec: ScanSpec, root: Path | None = None, rendering: str = "mujoco/textured",
+                 appearance_seed: int = 0) -> None:
+        if rendering not in RENDERINGS and not rendering.startswith("raycast/"):
+            raise InputError(f"unknown scan rendering {rendering!r}; use one of {', '.join(RENDERINGS)}")
         self.spec = spec
+        self.rendering = rendering
+        self._appearance = None
+        if rendering.startswith("raycast/"):
+            self._appearance = Appearance(rendering.split("/", 1)[1], seed=appearance_seed)
         self.model = mujoco.MjModel.from_xml_string(*scan_mjcf(spec, root))
+        orient_normals(self.model)
         self.data = mujoco.MjData(self.model)
         self.cameras = default_cameras()
         self.body = int(mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "scan"))
         self.geom_object = np.where(self.model.geom_bodyid == self.body, 0, -1).astype(np.int16)
-        self._renderer: Renderer | None = None
+        self._renderer: Renderer | RaycastRenderer | None = None
+        if rendering == "mujoco/untextured":
+            mats = np.unique(self.model.geom_matid[self.geom_object == 0])
+            self.model.mat_texid[mats] = -1
+            self.model.mat_rgba[mats] = (*UNTEXTURED_RGB, 1.0)
         mujoco.mj_forward(self.model, self.data)
 
     def set_pose(self, position: np.ndarray, yaw: float) -> None:
@@ -267,7 +317,11 @@ class ScanWorld:
 
     def render_views(self) -> dict:
         if self._renderer is None:
-            self._renderer = Renderer(self.model, self.cameras)
+            if self._appearance is None:
+                self._renderer = Renderer(self.model, self.cameras)
+            else:
+                self._renderer = RaycastRenderer(self.model, self.cameras, self._appearance,
+                                                 object_geoms=np.flatnonzero(self.geom_object == 0))
         return self._renderer.render(self.data)
 
     def close(self) -> None:
