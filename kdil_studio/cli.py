@@ -255,13 +255,27 @@ def bench_matching(
     features: str = typer.Option("kdil-dense", "--features", help="Feature backend."),
     weights: Path = typer.Option(None, "--weights", help="Backend weights (default: shipped)."),
     scenes: int = typer.Option(None, min=1, help="Scenes per category (default 100, quick 6)."),
+    renderer: str = typer.Option("mujoco", help="Scan renderings: mujoco (textured, untextured), raycast "
+                                 "(flat, lambert, untextured) or all."),
+    scans_only: bool = typer.Option(False, help="Only the real-scan rows (no simulated categories)."),
+    scan_poses: int = typer.Option(None, min=2, help="Poses per scan (default 31, quick 6; pose 0 makes the template)."),
 ) -> None:
     """Matching accuracy on unseen instances and real scans (paper Table IV): error cm, <3 cm rate, ms."""
-    from kdil_studio.bench.matching_accuracy import format_table, run
+    from kdil_studio.bench.matching_accuracy import CATEGORIES, format_table, run
 
-    result = run(quick=quick, backend=features, weights=weights, n_scenes=scenes, echo=typer.echo)
+    result = run(quick=quick, backend=features, weights=weights, n_scenes=scenes, renderer=renderer,
+                 categories=() if scans_only else CATEGORIES, scan_poses=scan_poses, echo=typer.echo)
     typer.echo(format_table(result))
     _write_json(json_path, result)
+
+
+@bench_app.command("scan-labels")
+def bench_scan_labels() -> None:
+    """Label the shipped templates' keypoints on the scanned mugs and tools (geometry rules) and store them."""
+    from kdil_studio.bench.scan_labels import LABELS_PATH, write_labels
+
+    labels = write_labels()
+    typer.echo(f"wrote {LABELS_PATH} ({len(labels['scans'])} scans)")
 
 
 @template_app.command("build-shipped")

@@ -189,10 +189,11 @@ def hidden_keypoints(truth: np.ndarray, cloud_points: np.ndarray) -> np.ndarray:
 
 def match_all(tally: _Tally, category: str, backend_name: str, templates: dict[str, KnowledgeTemplate],
               truths: dict[str, np.ndarray], scene: EvalScene, params: MatchParams, seed: int,
-              tables: tuple[str, ...] = ("in", "removed"), groups: dict[str, str] | None = None) -> None:
+              tables: tuple[str, ...] = ("in", "removed"), groups: dict[str, str] | None = None,
+              results: dict | None = None) -> None:
     """Match every template by every method on ``scene`` with the table in and/or removed; tally
     errors (also under the scene's ``groups``, see :meth:`_Tally.add`, and per keypoint with its
-    hidden flag)."""
+    hidden flag); ``results``, when given, receives each MatchResult under (table, template, method label)."""
     hidden = {tname: hidden_keypoints(truths[tname], scene.cloud.points) for tname in templates}
     for table in tables:
         s = scene if table == "in" else scene.without_table()
@@ -200,6 +201,8 @@ def match_all(tally: _Tally, category: str, backend_name: str, templates: dict[s
             for method, label in METHODS:
                 result = match(template, s.cloud, method=method, params=params, seed=seed)
                 err = np.linalg.norm(result.positions - truths[tname], axis=1)
+                if results is not None:
+                    results[(table, tname, label)] = result
                 tally.add((category, backend_name, tname, label, table), err, result.timings_ms["total"], groups,
                           hidden=hidden[tname], names=template.names)
 
@@ -272,6 +275,8 @@ def run(
     categories: tuple[str, ...] = CATEGORIES,
     scans: bool = True,
     templates_dir: Path | None = SHIPPED_DIR,
+    renderer: str = "mujoco",
+    scan_poses: int | None = None,
     echo: Callable[[str], None] = lambda s: None,
 ) -> dict:
     """The whole benchmark: ``{"rows": [...], "instance_rows": [...], "opening_rows": [...], "keypoint_rows": [...],
@@ -286,9 +291,14 @@ def run(
     mean_error_cm, matched_rate, hidden_rate, n_scenes``), so a miss can be traced to the
     instance and the keypoints that cause it; opening rows split the drawer's rows by how
     far its tray is open (``opening_cm``, :func:`opening_bin`; same fields as instance rows).
+    ``scan_poses`` overrides the poses per scan; ``renderer`` picks the scan renderings (:data:`~kdil_studio.bench.scans.RENDERER_SETS`:
+    mujoco, raycast or all); the simulated categories are MuJoCo's.
     """
+    from kdil_studio.bench.scans import RENDERER_SETS
     from kdil_studio.features.registry import get_extractor
 
+    if renderer not in RENDERER_SETS:
+        raise InputError(f"unknown renderer {renderer!r}; use one of {', '.join(RENDERER_SETS)}")
     extractor = get_extractor(backend, weights=weights)
     n = n_scenes if n_scenes is not None else (N_SCENES_QUICK if quick else N_SCENES)
     start = time.perf_counter()
@@ -308,7 +318,8 @@ def run(
             echo(msg)
             notes.append(msg)
         else:
-            scan_rows, scan_info = scan_bench.run(extractor, quick=quick, seed=seed, echo=echo)
+            scan_rows, scan_info = scan_bench.run(extractor, quick=quick, seed=seed, echo=echo, n_poses=scan_poses,
+                                                  renderings=scan_bench.RENDERER_SETS[renderer])
             rows += scan_rows
     goal = {}
     for category in categories:
@@ -396,6 +407,11 @@ def format_table(result: dict) -> str:
     if by_kp:
         lines.append("\nper keypoint (coarse+fine, table in, cm / <3cm):")
         lines += [f"- {cat} | {backend} | {tname}: " + ", ".join(cells) for (cat, backend, tname), cells in by_kp.items()]
+    handle = {cat: i["shipped_handle_on_handle"] for cat, i in (result.get("scans") or {}).items()
+              if "shipped_handle_on_handle" in i}
+    if handle:
+        lines.append("\nshipped mug template on the scans: handle keypoints on the handle (table in):")
+        lines += [f"- {cat}: " + ", ".join(f"{m} {v:.0%}" for m, v in rates.items()) for cat, rates in handle.items()]
     for note in result.get("notes", []):
         lines.append(note)
     lines.append(f"{result['settings']['n_scenes']} scenes per category; wall {result['wall_s']:.0f} s; "

@@ -29,6 +29,7 @@ import mujoco
 import numpy as np
 from PIL import Image, ImageDraw
 
+from kdil_studio.bench.scan_labels import load_labels
 from kdil_studio.bench.scenes import VOXEL_M, EvalScene, render_scene
 from kdil_studio.errors import InputError, NotFoundError
 from kdil_studio.geometry.cloud import Box
@@ -361,9 +362,18 @@ def _oracle(points_obj: np.ndarray, on_object: np.ndarray, half: np.ndarray) -> 
     return f
 
 
+def scan_category(folder: str, rendering: str = "mujoco/textured") -> str:
+    """The row category of a scan under a rendering: ``scan:<folder>``, ``scan:<folder> [<rendering>]``
+    for any rendering but MuJoCo's textured one."""
+    return f"scan:{folder}" if rendering == "mujoco/textured" else f"scan:{folder} [{rendering}]"
+
+
 def run(extractor, quick: bool = False, seed: int = 0, n_poses: int | None = None, root: Path | None = None,
+        renderings: tuple[str, ...] = ("mujoco/textured",), folders: tuple[str, ...] | None = None,
         echo: Callable[[str], None] = lambda s: None) -> tuple[list[dict], dict]:
-    """Rows ``category = "scan:<folder>"`` for every scan (see the module docstring) and per-scan info."""
+    """Rows ``category =`` :func:`scan_category` for every scan (or those in ``folders``) under every
+    one of ``renderings`` (see the module docstring; the template is made on pose 0 of the same
+    rendering, the poses are the same under each), and per-scan info."""
     from kdil_studio.bench.matching_accuracy import ORACLE, ROW_FIELDS, _Tally, match_all
     from kdil_studio.matching.params import MatchParams
     from kdil_studio.template.sampling import sample_keypoints
@@ -374,15 +384,21 @@ def run(extractor, quick: bool = False, seed: int = 0, n_poses: int | None = Non
     tally, info = _Tally(), {}
     params = MatchParams()
     backend = extractor.backend()
-    for spec in SCANS:
+    shipped = shipped_scan_templates(backend)
+    labels = load_labels() if shipped else {}
+    for spec, rendering in ((s, r) for s in SCANS for r in renderings):
+        if folders is not None and spec.folder not in folders:
+            continue
         if not (root / spec.folder).is_dir():
             echo(f"scan {spec.folder}: folder missing, skipped")
             continue
-        category = f"scan:{spec.folder}"
-        world = ScanWorld(spec, root)
+        category = scan_category(spec.folder, rendering)
+        world = ScanWorld(spec, root, rendering=rendering)
         rng = np.random.default_rng([seed, len(spec.folder)])
         half = None
         template = otemplate = None
+        cross = shipped.get(spec.kind) if spec.folder in labels else None
+        on_handle = HandleCheck(spec, root) if cross is not None and spec.kind == "mug" else None
         for j in range(n):
             world.set_pose(*random_pose(spec.kind, rng))
             scene = render_scene(world, extractor, np.random.default_rng([seed, j]), voxel=VOXEL_M,
@@ -405,10 +421,63 @@ def run(extractor, quick: bool = False, seed: int = 0, n_poses: int | None = Non
                 continue
             T = world.pose()
             truth = (kp_obj @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
-            match_all(tally, category, backend.name, {"fps": template}, {"fps": truth}, scene, params, seed=j)
+            templates, truths = {"fps": template}, {"fps": truth}
+            if cross is not None:
+                lab = np.stack([labels[spec.folder][name] for name in cross.names])
+                templates["shipped"], truths["shipped"] = cross, (lab @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+            results = {}
+            match_all(tally, category, backend.name, templates, truths, scene, params, seed=j, results=results)
+            if on_handle is not None:
+                on_handle.add(results, cross, T)
             oscene = scene.with_features(_oracle(np.nan_to_num(pts_obj), on, half))
             match_all(tally, category, ORACLE, {"fps": otemplate}, {"fps": truth}, oscene, params, seed=j,
                       tables=("in",))
             echo(f"{category}: pose {j}/{n - 1}")
         world.close()
+        if on_handle is not None:
+            info[category]["shipped_handle_on_handle"] = on_handle.rates()
     return tally.rows(ROW_FIELDS), info
+
+
+HANDLE_ON_M = 0.01
+"""A matched handle keypoint is on the handle when the scan's handle surface is this close."""
+
+
+def shipped_scan_templates(backend) -> dict[str, KnowledgeTemplate]:
+    """kind ("mug", "tool") -> the shipped template, where it was made with ``backend``."""
+    from kdil_studio.template.packaged import SHIPPED_DIR
+
+    out = {}
+    for kind in ("mug", "tool"):
+        path = SHIPPED_DIR / f"{kind}.json"
+        if path.is_file():
+            t = KnowledgeTemplate.load(path)
+            if t.backend == backend:
+                out[kind] = t
+    return out
+
+
+class HandleCheck:
+    """Per method (table in), the share of a mug template's ``handle_*`` keypoints matched within
+    :data:`HANDLE_ON_M` of the scan's handle surface (:func:`~kdil_studio.bench.scan_labels.mug_handle_mask`)."""
+
+    def __init__(self, spec: ScanSpec, root: Path) -> None:
+        from scipy.spatial import cKDTree
+
+        from kdil_studio.bench.scan_labels import mug_handle_mask
+
+        pts = surface_points(spec, root)
+        self._tree = cKDTree(pts[mug_handle_mask(pts)])
+        self._hits: dict[str, list[bool]] = {}
+
+    def add(self, results: dict, template: KnowledgeTemplate, T: np.ndarray) -> None:
+        """Tally one pose: ``results`` from :func:`match_all`, the object pose ``T`` (4, 4)."""
+        k = [i for i, name in enumerate(template.names) if name.startswith("handle")]
+        for (table, tname, label), result in results.items():
+            if table == "in" and tname == "shipped":
+                body = (result.positions[k] - T[:3, 3]) @ T[:3, :3]
+                dist, _ = self._tree.query(body)
+                self._hits.setdefault(label, []).extend((dist < HANDLE_ON_M).tolist())
+
+    def rates(self) -> dict[str, float]:
+        return {label: float(np.mean(h)) for label, h in self._hits.items()}

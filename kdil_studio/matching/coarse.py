@@ -104,7 +104,8 @@ def find_candidates(
 
 
 def ransac(
-    template_positions: torch.Tensor, candidates: Candidates, params: MatchParams, generator: torch.Generator
+    template_positions: torch.Tensor, candidates: Candidates, params: MatchParams, generator: torch.Generator,
+    dense: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> CoarseFit:
     """Fit the template to the candidates: batched triplet RANSAC, then inlier refits.
 
@@ -112,13 +113,19 @@ def ransac(
     inliers of the biweight ``(1 - (gap/ε)²)²`` times the pair's feature similarity to
     the power ``params.similarity_power`` (MSAC-like: it counts inliers and prefers tight,
     well-matched ones over loose or poorly matched ones; see :func:`_pair` for how a
-    keypoint is paired and :func:`_weights`). The best is refined by :func:`_refit`.
+    keypoint is paired and :func:`_weights`). The best ``params.refine_top`` are refined
+    by :func:`_refit`; the winner is the refit of most support. With ``params.verify`` and
+    ``dense`` given, the ``params.verify_top`` most supported hypotheses are scored by
+    :func:`verify`, the best ``refine_top`` of them refit, and the winner is the refit of
+    best :func:`verify` score.
 
     Args:
         template_positions: (K, 3) float32 template keypoint positions, metres.
         candidates: from :func:`find_candidates`, same device.
         params: inlier_threshold, beta, scale_bounds, n_hypotheses, max_refits, min_triangle_ratio.
         generator: torch generator on that device (the only randomness).
+        dense: (N, 3) cloud positions and (K, N) cosine similarity of every keypoint to
+            every cloud point, for :func:`verify`; None scores by support only.
 
     Returns:
         The :class:`CoarseFit`; ``ok`` is False (never an exception) when fewer than 3
@@ -140,12 +147,19 @@ def ransac(
     predicted = _apply(*hypotheses, template_positions)
     inliers, gap, slot = _pair(predicted, reach, candidates, eps, params.beta)
     weights = _weights(gap, inliers, slot, candidates, params)
-    top = torch.topk(weights.sum(dim=1), min(params.refine_top, gap.shape[0])).indices
+    verifying = params.verify and dense is not None
+    top = torch.topk(weights.sum(dim=1), min(params.verify_top if verifying else params.refine_top, gap.shape[0])).indices
+    if verifying:  # the refits start from the best verified of the most supported
+        score = verify(predicted[top], *dense, params)
+        top = top[torch.topk(score, min(params.refine_top, top.numel())).indices]
     fit, inliers, slot, support = _refit(
         tuple(x[top] for x in hypotheses), predicted[top], inliers[top], weights[top], slot[top], template_positions,
         candidates, reach, params,
     )
-    best = int(torch.argmax(support))
+    if verifying:
+        best = int(torch.argmax(verify(_apply(*fit, template_positions), *dense, params)))
+    else:
+        best = int(torch.argmax(support))
     fit, inliers, slot = tuple(x[best : best + 1] for x in fit), inliers[best], slot[best]
 
     transform = Sim3(float(fit[0][0]), fit[1][0].cpu().numpy(), fit[2][0].cpu().numpy())
@@ -159,6 +173,33 @@ def ransac(
         index=index.cpu().numpy(),
         feature_distance=distance.cpu().numpy().astype(np.float32),
     )
+
+
+def verify(predicted: torch.Tensor, points: torch.Tensor, sim: torch.Tensor, params: MatchParams) -> torch.Tensor:
+    """(B,) dense verification score of B transformed templates (B, K, 3), metres.
+
+    Per keypoint, the best agreement over *every* cloud point (N, 3) within
+    ``params.verify_radius`` of its prediction, not only over its candidates: the point's
+    feature similarity ``s = 1 - d/2`` (d the feature distance from the (K, N) cosine
+    similarity ``sim``) to the power ``params.similarity_power``, times the biweight of its
+    gap. Summed over keypoints. A keypoint predicted in empty space scores 0, one on the
+    wrong part scores what its features say there: a mug spun about its axis keeps most
+    RANSAC inliers on the body (candidates within ε exist all round it) but loses its
+    handle keypoints here.
+    """
+    b, k, _ = predicted.shape
+    r = params.verify_radius
+    flat = predicted.reshape(-1, 3)
+    low, high = flat.min(dim=0).values - r, flat.max(dim=0).values + r
+    nearby = torch.nonzero(((points >= low) & (points <= high)).all(dim=1))[:, 0]
+    if nearby.numel() == 0:
+        return torch.zeros(b, device=predicted.device)
+    local = points.index_select(0, nearby)
+    centre = flat.mean(dim=0)
+    gap = torch.cdist(predicted - centre, (local - centre).expand(b, -1, -1))  # (B, K, n)
+    biweight = (1.0 - (gap / r) ** 2).clamp_min(0.0) ** 2
+    similarity = (1.0 - 0.5 * feature_distance(sim.index_select(1, nearby))).clamp_min(0.0) ** params.similarity_power
+    return (biweight * similarity[None]).max(dim=2).values.sum(dim=1)
 
 
 def _hypotheses(

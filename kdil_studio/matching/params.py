@@ -72,16 +72,26 @@ class MatchParams:
     (N = 50k, K = 12, 72 matches) 3, 5 and 10 rounds give the same errors (coarse mean
     2.33 vs 2.36 mm); on 12 rendered scenes per category with kdil-dense, 3 rounds match
     5 to 0.1 cm in every row (tool fps coarse+fine 4.16 vs 4.21 cm)."""
+    verify: bool = True
+    """Pick the coarse transform by dense verification (:func:`kdil_studio.matching.coarse.verify`)
+    among the ``refine_top`` refits instead of by their soft inlier count."""
+    verify_top: int = 64
+    """With ``verify``: the most supported hypotheses scored densely before the refits (the
+    ``refine_top`` best verified are refit). On a symmetric wall a keypoint's 30 candidates
+    cover part of it, so the true pose can rank below 8 spun ones by support."""
+    verify_radius: float = 0.01
+    """Metres: how far from a predicted keypoint dense verification looks for agreeing points."""
     min_triangle_ratio: float = 0.1
     """A template triplet is degenerate when 2·area / (longest side)² is below this
     (a needle-like triangle leaves the rotation about its long side undetermined)."""
 
     def __post_init__(self) -> None:
-        positive = ("feature_threshold", "nms_radius", "inlier_threshold", "fine_radius", "min_triangle_ratio")
+        positive = ("feature_threshold", "nms_radius", "inlier_threshold", "fine_radius", "min_triangle_ratio",
+                    "verify_radius")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise InputError(f"MatchParams.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("max_candidates", "candidate_pool", "n_hypotheses", "refine_top"):
+        for name in ("max_candidates", "candidate_pool", "n_hypotheses", "refine_top", "verify_top"):
             if getattr(self, name) < 1:
                 raise InputError(f"MatchParams.{name} must be >= 1, got {getattr(self, name)}")
         if self.candidate_pool < self.max_candidates:

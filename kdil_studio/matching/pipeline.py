@@ -28,10 +28,11 @@ from kdil_studio.template.model import FeatureBackend, KnowledgeTemplate
 
 METHODS = ("top1", "coarse", "fine")
 """Valid values of ``match(method=...)``."""
-VERSION = 2
+VERSION = 3
 """Bumped by a change that moves what :func:`match` returns for the same inputs, so that
 caches of matched keypoints (the policy's) are recomputed. 2: coarse inliers weighted by
-their feature similarity (``MatchParams.similarity_power``)."""
+their feature similarity (``MatchParams.similarity_power``). 3: the coarse transform is
+chosen by dense verification (``MatchParams.verify``)."""
 TIMING_KEYS = ("normalise", "top1", "candidates", "ransac", "fine", "total")
 """Keys of :attr:`MatchResult.timings_ms`; stages a method does not run report 0.
 "normalise" is the (K, N) similarity, "top1" the ranking of it that top-1 and the
@@ -213,7 +214,7 @@ def match(
     lap("candidates")
     generator = torch.Generator(device=points.device).manual_seed(seed)
     template_positions = torch.from_numpy(np.ascontiguousarray(template.positions, dtype=np.float32))
-    fit = ransac(template_positions, candidates, params, generator)
+    fit = ransac(template_positions, candidates, params, generator, dense=(points, sim))
     lap("ransac")
     if not fit.ok:
         return finish(
