@@ -7,14 +7,23 @@ drawers and handles, kept closed). kdil-dense never trains on them.
 
 Per object (:data:`SCANS`): a MuJoCo world with the table and the two default cameras and
 the object as one mocap body of textured mesh geoms (MuJoCo loads OBJ with texture
-coordinates; ``<texture type="2d" file=...png>`` + ``<material>``). The mesh is scaled to
+coordinates; ``<texture type="2d">`` + ``<material>``). Two things in the scan files made
+the YCB mug render near black and are corrected on load: its texture atlas is padded over
+the black between its UV islands (:func:`pad_texture`; mip-maps averaged that black in) and
+its inverted normals are flipped to its winding (:func:`orient_normals`). A world renders
+under one of :data:`RENDERINGS`: MuJoCo's renderer with the texture or with it removed, or
+the ray caster of :mod:`kdil_studio.sim.raycast` in one of its appearances. The mesh is scaled to
 metres (``mug_ycb_025`` is in centimetres; the cabinet is scaled to :data:`CABINET_WIDTH_M`
 wide), centred on its footprint and set on the table. It is rendered in ``n_poses``
 random table poses (yaw + position; the cabinet's front turned toward the cameras ±30°),
 both cameras fused, depth noise on. A template (FPS, K = 12) is built on pose 0 and
 matched on all the others. Ground truth: each keypoint's noise-free surface point at its
 source pixel, in the object frame, moved by the known pose. The oracle row uses the
-object-frame coordinates (divided by the half extent) as features.
+object-frame coordinates (divided by the half extent) as features. On the mugs and tools the
+shipped templates (``templates/mug.json``, ``tool.json``, made on the simulated seen
+instances) are matched too (template ``shipped``), against the geometry labels of
+:mod:`kdil_studio.bench.scan_labels`; for the mugs :class:`HandleCheck` counts the handle
+keypoints matched on the scan's handle.
 """
 
 from __future__ import annotations
