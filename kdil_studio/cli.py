@@ -231,12 +231,15 @@ def features_train(
         None, help="Optional wall-clock cap; a capped run stops early, and its weights then differ from the seed's."),
     same_part_targets: bool = typer.Option(
         False, help="Targets on the query's own part only (TrainConfig.same_part_targets; not the shipped weights)."),
+    raycast_fraction: float = typer.Option(
+        0.0, min=0.0, max=1.0,
+        help="Share of scenes ray-cast in a random appearance (TrainConfig.raycast_fraction; not the shipped weights)."),
 ) -> None:
     """Train kdil-dense on renders of freshly randomised instances (reproduces the shipped weights)."""
     from kdil_studio.sim.feature_train import TrainConfig, train
 
     train(out, seed=seed, minutes=minutes, progress=typer.echo,  # its last line: "wrote OUT (hash)"
-          config=TrainConfig(same_part_targets=same_part_targets))
+          config=TrainConfig(same_part_targets=same_part_targets, raycast_fraction=raycast_fraction))
 
 
 @features_app.command("list")

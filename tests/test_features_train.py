@@ -216,3 +216,20 @@ def test_keypoint_transfer_error_separates_background_landings():
     assert decoyed["off_object_rate"] == pytest.approx(0.25)
     assert decoyed["mean_cm"] == pytest.approx(3 * np.sqrt(2) / 4, abs=1e-4)
     assert decoyed["object_mean_cm"] == pytest.approx(0, abs=1e-6) and decoyed["object_median_cm"] == 0
+
+
+def test_raycast_fraction_renders_the_same_labels_in_other_appearances(tmp_path):
+    """Ray-cast training scenes (appearance randomisation): labels from the same geometry as a
+    MuJoCo scene (object cells where the object is), other colours; a tiny training runs on them."""
+    from kdil_studio.sim.feature_data import render_views
+
+    mj = render_views("mug", 2, 1, seed=5, crop=(128, 128))
+    rc = render_views("mug", 2, 1, seed=5, crop=(128, 128), raycast_fraction=1.0)
+    assert (rc.part >= 0).sum() > 50 and abs(int((rc.part >= 0).sum()) - int((mj.part >= 0).sum())) < 0.5 * (mj.part >= 0).sum()
+    assert not np.array_equal(rc.rgb, mj.rgb)
+    with pytest.raises(InputError, match="raycast_fraction"):
+        render_views("mug", 1, 1, seed=5, raycast_fraction=1.5)
+    cfg = TrainConfig(scenes_per_category=2, views_per_scene=2, store_crop=128, train_crop=96, pairs_per_step=2,
+                      queries=16, candidates=256, val_scenes=1, val_views=1, raycast_fraction=0.5)
+    record = train(tmp_path / "rc.pt", seed=3, steps=2, progress=lambda _: None, config=cfg)
+    assert record["steps_done"] == 2 and record["config"]["raycast_fraction"] == 0.5

@@ -33,6 +33,7 @@ from kdil_studio.sim.objects.base import ObjectInstance, fmt, quat_about_z
 from kdil_studio.sim.objects.drawer import make_drawer, random_drawer_params
 from kdil_studio.sim.objects.mug import make_mug, random_mug_params
 from kdil_studio.sim.objects.tool import make_tool, random_tool_params
+from kdil_studio.sim.raycast import APPEARANCES, Appearance, RaycastRenderer
 
 CATEGORIES = ("mug", "tool", "drawer")
 """Categories kdil-dense trains on."""
@@ -215,11 +216,15 @@ def _crop_origin(mask: np.ndarray, size: tuple[int, int] | None, rng: np.random.
 
 
 def render_scene(category: str, rng: np.random.Generator, n_views: int,
-                 crop: tuple[int, int] | None = (256, 256)) -> dict[str, np.ndarray]:
+                 crop: tuple[int, int] | None = (256, 256), raycast_fraction: float = 0.0) -> dict[str, np.ndarray]:
     """Render ``n_views`` random views of one random scene of ``category``.
 
     Returns a dict of the :class:`ViewSet` arrays (without ``instance``) for these views.
-    ``crop`` (w, h) multiples of 32, or None for the full 640x480 frame.
+    ``crop`` (w, h) multiples of 32, or None for the full 640x480 frame. With
+    ``raycast_fraction`` > 0 that share of the scenes (drawn from ``rng``; at 0 nothing is
+    drawn, so the shipped weights' data is unchanged) is rendered by
+    :class:`~kdil_studio.sim.raycast.RaycastRenderer` in a random appearance of
+    :data:`~kdil_studio.sim.raycast.APPEARANCES` (random procedural seed) instead of MuJoCo.
     """
     instance = random_training_instance(category, rng)
     pos = np.array([rng.uniform(0.35, 0.7), rng.uniform(-0.25, 0.25), 0.0005 if category == "tool" else 0.0])
@@ -246,7 +251,11 @@ def render_scene(category: str, rng: np.random.Generator, n_views: int,
         b = root if not suffix else mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"obj/{suffix}")
         kp_world[k] = data.xmat[b].reshape(3, 3) @ kp_local[k] + data.xpos[b]
 
-    renderer = Renderer(model, cameras)
+    if raycast_fraction > 0 and rng.uniform() < raycast_fraction:
+        appearance = Appearance(str(rng.choice(APPEARANCES)), seed=int(rng.integers(1 << 30)))
+        renderer = RaycastRenderer(model, cameras, appearance, object_geoms=np.flatnonzero(is_obj_geom))
+    else:
+        renderer = Renderer(model, cameras)
     try:
         views = renderer.render(data)
     finally:
@@ -302,20 +311,23 @@ def render_scene(category: str, rng: np.random.Generator, n_views: int,
 
 
 def render_views(category: str, n_scenes: int, views_per_scene: int, seed: int,
-                 crop: tuple[int, int] | None = (256, 256), progress=None) -> ViewSet:
+                 crop: tuple[int, int] | None = (256, 256), progress=None, raycast_fraction: float = 0.0) -> ViewSet:
     """A :class:`ViewSet` of ``n_scenes`` random scenes x ``views_per_scene`` views.
 
-    Deterministic for (category, n_scenes, views_per_scene, seed, crop). ``progress``,
-    if given, is called with the number of scenes done.
+    Deterministic for (category, n_scenes, views_per_scene, seed, crop, raycast_fraction).
+    ``progress``, if given, is called with the number of scenes done; ``raycast_fraction``
+    as in :func:`render_scene`.
     """
     if category not in CATEGORIES:
         raise InputError(f"unknown category {category!r}; choose one of {', '.join(CATEGORIES)}")
+    if not 0.0 <= raycast_fraction <= 1.0:
+        raise InputError(f"raycast_fraction must be in [0, 1], got {raycast_fraction}")
     if crop is not None and (crop[0] % 32 or crop[1] % 32 or crop[0] > FRAME_W or crop[1] > FRAME_H):
         raise InputError(f"crop must be multiples of 32 within {FRAME_W}x{FRAME_H}, got {crop}")
     seeds = np.random.SeedSequence([seed, CATEGORIES.index(category)]).spawn(n_scenes)
     scenes = []
     for i, ss in enumerate(seeds):
-        scenes.append(render_scene(category, np.random.default_rng(ss), views_per_scene, crop))
+        scenes.append(render_scene(category, np.random.default_rng(ss), views_per_scene, crop, raycast_fraction))
         if progress is not None:
             progress(i + 1)
     keys = ("rgb", "part", "coords", "xyz")

@@ -77,6 +77,10 @@ class TrainConfig:
     threads: int = 2
     """torch threads; the result is deterministic for a given thread count."""
     dim: int = 32
+    raycast_fraction: float = 0.0
+    """Share of the training scenes rendered by the ray caster in a random appearance
+    (:func:`kdil_studio.sim.feature_data.render_scene`): appearance randomisation beyond
+    MuJoCo's lighting. 0 for the shipped weights; no full training with it has been run."""
     same_part_targets: bool = False
     """Restrict each query's targets to cells of its own part (:func:`_targets`). Off for the
     shipped weights, whose targets put 6 % (mug, drawer) to 36 % (tool) of their weight on
@@ -308,7 +312,7 @@ def render_training_data(cfg: TrainConfig, log: Callable[[str], None]) -> tuple[
     for cat in CATEGORIES:
         t = time.time()
         train_sets[cat] = render_views(cat, cfg.scenes_per_category, cfg.views_per_scene, seed=cfg.seed,
-                                       crop=(cfg.store_crop, cfg.store_crop))
+                                       crop=(cfg.store_crop, cfg.store_crop), raycast_fraction=cfg.raycast_fraction)
         val_sets[cat] = render_views(cat, cfg.val_scenes, cfg.val_views, seed=cfg.seed + 1_000_003, crop=None)
         log(f"rendered {cat}: {len(train_sets[cat])} training + {len(val_sets[cat])} validation views "
             f"in {time.time() - t:.0f} s")
