@@ -276,8 +276,9 @@ def bench_matching(
 def bench_scan_labels() -> None:
     """Label the shipped templates' keypoints on the scanned mugs and tools (geometry rules) and store them."""
     from kdil_studio.bench.scan_labels import LABELS_PATH, write_labels
+    from kdil_studio.bench.scans import labelled_surfaces
 
-    labels = write_labels()
+    labels = write_labels(labelled_surfaces())
     typer.echo(f"wrote {LABELS_PATH} ({len(labels['scans'])} scans)")
 
 

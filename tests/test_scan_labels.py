@@ -61,7 +61,7 @@ def test_tool_labels_run_from_handle_to_the_wide_head():
 @pytest.mark.skipif(scans.meshes_root() is None, reason=f"no meshes at {scans.MESHES_DIR}")
 def test_stored_labels_are_the_rules_on_the_scans():
     stored = sl.load_labels()
-    fresh = sl.compute_labels()["scans"]
+    fresh = sl.compute_labels(scans.labelled_surfaces())["scans"]
     assert set(stored) == set(fresh) == {s.folder for s in scans.SCANS if s.kind in ("mug", "tool")}
     for folder, names in fresh.items():
         for name, p in names.items():

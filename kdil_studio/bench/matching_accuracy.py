@@ -294,11 +294,11 @@ def run(
     ``scan_poses`` overrides the poses per scan; ``renderer`` picks the scan renderings (:data:`~kdil_studio.bench.scans.RENDERER_SETS`:
     mujoco, raycast or all); the simulated categories are MuJoCo's.
     """
-    from kdil_studio.bench.scans import RENDERER_SETS
+    from kdil_studio.bench import scans as scan_bench
     from kdil_studio.features.registry import get_extractor
 
-    if renderer not in RENDERER_SETS:
-        raise InputError(f"unknown renderer {renderer!r}; use one of {', '.join(RENDERER_SETS)}")
+    if renderer not in scan_bench.RENDERER_SETS:
+        raise InputError(f"unknown renderer {renderer!r}; use one of {', '.join(scan_bench.RENDERER_SETS)}")
     extractor = get_extractor(backend, weights=weights)
     n = n_scenes if n_scenes is not None else (N_SCENES_QUICK if quick else N_SCENES)
     start = time.perf_counter()
@@ -311,8 +311,6 @@ def run(
     notes = []
     scan_info = None
     if scans:
-        from kdil_studio.bench import scans as scan_bench
-
         if scan_bench.meshes_root() is None:
             msg = f"scan rows skipped: no meshes at {scan_bench.MESHES_DIR}"
             echo(msg)

@@ -4,8 +4,8 @@ The labels are the ground truth of the shipped ``templates/mug.json`` and ``tool
 (made on the simulated seen instances) matched on real scans: a cross-instance test.
 They are computed from each scan's surface (:func:`kdil_studio.bench.scans.surface_points`,
 the body frame: footprint centred, bottom at z = 0, metres) by the rules below, and stored
-in :data:`LABELS_PATH` (``kdil-studio bench scan-labels`` rewrites it; a test checks the
-file against the rules).
+in :data:`LABELS_PATH` (``kdil-studio bench scan-labels`` rewrites it from the meshes, via
+:func:`kdil_studio.bench.scans.labelled_surfaces`; a test checks the file against the rules).
 
 Mug (names as in ``mug.json``):
   - axis: the xy centre of the base (points below 8 mm: the handle does not reach the
@@ -111,24 +111,19 @@ def label_tool(points: np.ndarray) -> dict[str, np.ndarray]:
     return {k: np.asarray(out[k], dtype=np.float32) for k in TOOL_NAMES}
 
 
-def compute_labels(root: Path | None = None) -> dict:
-    """The labels of every scanned mug and tool found under the meshes folder (see the module docstring)."""
-    from kdil_studio.bench.scans import SCANS, meshes_root, surface_points
-
-    root = meshes_root(root)
+def compute_labels(surfaces: dict[str, tuple[str, np.ndarray]]) -> dict:
+    """The stored form of the labels of ``surfaces`` (folder -> (kind "mug" or "tool", (M, 3)
+    body-frame surface points)); see the module docstring."""
     scans = {}
-    for spec in SCANS:
-        if spec.kind not in ("mug", "tool") or root is None or not (root / spec.folder).is_dir():
-            continue
-        pts = surface_points(spec, root)
-        labels = label_mug(pts) if spec.kind == "mug" else label_tool(pts)
-        scans[spec.folder] = {k: [round(float(x), 5) for x in v] for k, v in labels.items()}
+    for folder, (kind, pts) in surfaces.items():
+        labels = label_mug(pts) if kind == "mug" else label_tool(pts)
+        scans[folder] = {k: [round(float(x), 5) for x in v] for k, v in labels.items()}
     return {"method": "kdil_studio/bench/scan_labels.py (geometry rules in its docstring)", "scans": scans}
 
 
-def write_labels(path: Path = LABELS_PATH, root: Path | None = None) -> dict:
-    """Compute the labels and write them to ``path`` atomically; returns them."""
-    labels = compute_labels(root)
+def write_labels(surfaces: dict[str, tuple[str, np.ndarray]], path: Path = LABELS_PATH) -> dict:
+    """:func:`compute_labels` written to ``path`` atomically; returns them."""
+    labels = compute_labels(surfaces)
     atomic_write_json(path, labels)
     return labels
 

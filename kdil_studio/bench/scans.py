@@ -38,7 +38,7 @@ import mujoco
 import numpy as np
 from PIL import Image, ImageDraw
 
-from kdil_studio.bench.scan_labels import load_labels
+from kdil_studio.bench.scan_labels import load_labels, mug_handle_mask
 from kdil_studio.bench.scenes import VOXEL_M, EvalScene, render_scene
 from kdil_studio.errors import InputError, NotFoundError
 from kdil_studio.geometry.cloud import Box
@@ -448,6 +448,14 @@ def run(extractor, quick: bool = False, seed: int = 0, n_poses: int | None = Non
     return tally.rows(ROW_FIELDS), info
 
 
+def labelled_surfaces(root: Path | None = None) -> dict[str, tuple[str, np.ndarray]]:
+    """folder -> (kind, (M, 3) body-frame surface points) of every scanned mug and tool found,
+    the input of :func:`kdil_studio.bench.scan_labels.compute_labels`."""
+    root = meshes_root(root)
+    return {s.folder: (s.kind, surface_points(s, root)) for s in SCANS
+            if s.kind in ("mug", "tool") and root is not None and (root / s.folder).is_dir()}
+
+
 HANDLE_ON_M = 0.01
 """A matched handle keypoint is on the handle when the scan's handle surface is this close."""
 
@@ -472,8 +480,6 @@ class HandleCheck:
 
     def __init__(self, spec: ScanSpec, root: Path) -> None:
         from scipy.spatial import cKDTree
-
-        from kdil_studio.bench.scan_labels import mug_handle_mask
 
         pts = surface_points(spec, root)
         self._tree = cKDTree(pts[mug_handle_mask(pts)])
