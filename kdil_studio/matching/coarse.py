@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from kdil_studio.geometry.transforms import Sim3, umeyama_batched
 from kdil_studio.matching.params import MatchParams
@@ -189,17 +190,21 @@ def verify(predicted: torch.Tensor, points: torch.Tensor, sim: torch.Tensor, par
     """
     b, k, _ = predicted.shape
     r = params.verify_radius
-    flat = predicted.reshape(-1, 3)
-    low, high = flat.min(dim=0).values - r, flat.max(dim=0).values + r
-    nearby = torch.nonzero(((points >= low) & (points <= high)).all(dim=1))[:, 0]
-    if nearby.numel() == 0:
-        return torch.zeros(b, device=predicted.device)
-    local = points.index_select(0, nearby)
-    centre = flat.mean(dim=0)
-    gap = torch.cdist(predicted - centre, (local - centre).expand(b, -1, -1))  # (B, K, n)
-    biweight = (1.0 - (gap / r) ** 2).clamp_min(0.0) ** 2
-    similarity = (1.0 - 0.5 * feature_distance(sim.index_select(1, nearby))).clamp_min(0.0) ** params.similarity_power
-    return (biweight * similarity[None]).max(dim=2).values.sum(dim=1)
+    flat = predicted.reshape(-1, 3).cpu().numpy().astype(np.float64)
+    cloud = points.cpu().numpy()
+    inside = np.flatnonzero(np.all((cloud >= flat.min(axis=0) - r) & (cloud <= flat.max(axis=0) + r), axis=1))
+    best = np.zeros(b * k)
+    if inside.size:
+        # KD-tree pairs (prediction, point) within r: ~20 per prediction, not a (B, K, N) block; in numpy,
+        # as these few small steps would each cost a thread hand-off in torch
+        tree = cKDTree(cloud[inside].astype(np.float64), balanced_tree=False, compact_nodes=False)
+        pairs = cKDTree(flat).sparse_distance_matrix(tree, r, output_type="ndarray")
+        owner, index = pairs["i"].astype(np.int64), inside[pairs["j"]]
+        biweight = (1.0 - (pairs["v"] / r) ** 2).clip(0.0) ** 2
+        cosine = sim.cpu().numpy()[owner % k, index].astype(np.float64)
+        similarity = (1.0 - 0.5 * np.sqrt((2.0 - 2.0 * cosine).clip(0.0))).clip(0.0) ** params.similarity_power
+        np.maximum.at(best, owner, biweight * similarity)
+    return torch.from_numpy(best.reshape(b, k).sum(axis=1).astype(np.float32)).to(predicted.device)
 
 
 def _hypotheses(
