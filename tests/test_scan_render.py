@@ -110,3 +110,11 @@ def test_procedural_albedo_is_seeded_and_patterned():
         assert np.array_equal(a, procedural_albedo(mode, p, seed=3, scale_m=0.02))
         assert not np.array_equal(a, procedural_albedo(mode, p, seed=4, scale_m=0.02))
         assert a.std(axis=0).max() > 0.03, mode  # a pattern, not one flat colour
+
+
+def test_unknown_renderer_is_refused_before_any_work():
+    from kdil_studio.bench.matching_accuracy import run
+    from kdil_studio.errors import InputError
+
+    with pytest.raises(InputError, match="unknown renderer 'pov'; use one of mujoco, raycast, all"):
+        run(renderer="pov", categories=())
