@@ -74,7 +74,10 @@ class MatchParams:
     5 to 0.1 cm in every row (tool fps coarse+fine 4.16 vs 4.21 cm)."""
     verify: bool = True
     """Pick the coarse transform by dense verification (:func:`kdil_studio.matching.coarse.verify`)
-    among the ``refine_top`` refits instead of by their soft inlier count."""
+    instead of by the soft inlier count (docs/appearance.md). Scan FPS rows, coarse+fine, 10
+    poses, off / on: YCB mug 2.97 / 2.95 cm, GSO mug 1.61 / 1.44, spatula 3.18 / 1.06 (MuJoCo);
+    2.45 / 2.27, 1.69 / 1.42, 0.97 / 0.84 (ray-cast, flat). Simulated, 6 scenes: mug named
+    1.11 / 0.99, tool named 1.03 / 0.84, fps 1.32 / 1.24 and 1.33 / 1.34."""
     verify_top: int = 64
     """With ``verify``: the most supported hypotheses scored densely before the refits (the
     ``refine_top`` best verified are refit). On a symmetric wall a keypoint's 30 candidates
