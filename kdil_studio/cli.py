@@ -302,12 +302,15 @@ def features_train(
         None, min=0.01, max=10**5, help="Optional wall-clock cap; a capped run stops early, and its weights then differ from the seed's."),
     same_part_targets: bool = typer.Option(
         False, help="Targets on the query's own part only (TrainConfig.same_part_targets; not the shipped weights)."),
+    raycast_fraction: float = typer.Option(
+        0.0, min=0.0, max=1.0,
+        help="Share of scenes ray-cast in a random appearance (TrainConfig.raycast_fraction; not the shipped weights)."),
 ) -> None:
     """Train kdil-dense on renders of freshly randomised instances (reproduces the shipped weights)."""
     from kdil_studio.sim.feature_train import TrainConfig, train
 
     train(out, seed=seed, minutes=minutes, progress=typer.echo,  # its last line: "wrote OUT (hash)"
-          config=TrainConfig(same_part_targets=same_part_targets))
+          config=TrainConfig(same_part_targets=same_part_targets, raycast_fraction=raycast_fraction))
 
 
 @features_app.command("list")
@@ -326,17 +329,32 @@ def bench_matching(
     features: str = typer.Option("kdil-dense", "--features", help="Feature backend."),
     weights: Path = typer.Option(None, "--weights", help="Backend weights (default: shipped)."),
     scenes: int = typer.Option(None, min=1, help="Scenes per category (default 100, quick 6)."),
+    renderer: str = typer.Option("mujoco", help="Scan renderings: mujoco (textured, untextured), raycast "
+                                 "(flat, lambert, untextured) or all."),
+    scans_only: bool = typer.Option(False, help="Only the real-scan rows (no simulated categories)."),
+    scan_poses: int = typer.Option(None, min=2, help="Poses per scan (default 31, quick 6; pose 0 makes the template)."),
     ray: bool = RAY_OPTION,
     ray_address: str = RAY_ADDRESS_OPTION,
 ) -> None:
     """Matching accuracy on unseen instances and real scans (paper Table IV): error cm, <3 cm rate, ms."""
-    from kdil_studio.bench.matching_accuracy import format_table, run
+    from kdil_studio.bench.matching_accuracy import CATEGORIES, format_table, run
     from kdil_studio.fanout import ray_spec
 
-    result = run(quick=quick, backend=features, weights=weights, n_scenes=scenes, echo=typer.echo,
+    result = run(quick=quick, backend=features, weights=weights, n_scenes=scenes, renderer=renderer,
+                 categories=() if scans_only else CATEGORIES, scan_poses=scan_poses, echo=typer.echo,
                  ray=ray_spec(ray, ray_address))
     typer.echo(format_table(result))
     _write_json(json_path, result)
+
+
+@bench_app.command("scan-labels")
+def bench_scan_labels() -> None:
+    """Label the shipped templates' keypoints on the scanned mugs and tools (geometry rules) and store them."""
+    from kdil_studio.bench.scan_labels import LABELS_PATH, write_labels
+    from kdil_studio.bench.scans import labelled_surfaces
+
+    labels = write_labels(labelled_surfaces())
+    typer.echo(f"wrote {LABELS_PATH} ({len(labels['scans'])} scans)")
 
 
 @template_app.command("build-shipped")
