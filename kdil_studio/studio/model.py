@@ -28,7 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from kdil_studio.errors import InputError, KdilError, NotFoundError
+from kdil_studio.errors import FormatError, InputError, KdilError, NotFoundError
+from kdil_studio.io import atomic_write_json, read_json
 from kdil_studio.geometry.scene import CloudConfig, FeatureCache, frame_cloud
 from kdil_studio.matching.dataset import DatasetMatcher, FrameMatch, failure
 import kdil_studio.session.format as fmt
@@ -36,12 +37,18 @@ from kdil_studio.session.store import SessionStore
 from kdil_studio.session.task import TaskSpec, check_name
 from kdil_studio.session.templates import (DIR_NAME, draft_from_template, draft_template, file_hash,
                                            same_template, template_path, write_draft)
+from kdil_studio.studio.events import Change
 from kdil_studio.studio.scene import FrameKey, FrameScene, nearest_point, pick
 
-HISTORY_LIMIT = 200
-"""Undo steps kept per server."""
+HISTORY_LIMIT = 100
+"""Undo steps kept (in memory and in ``studio/history.json``)."""
 EXPORTS = "exports"
 """Folder of exported copies inside the session's templates folder."""
+STATE_DIR = "studio"
+"""Folder of the studio's own state inside the session: ``history.json`` (undo/redo) and
+``last_match.json`` (the match result shown), so both survive a restart or reload."""
+PER_VIEW = ("selected_keypoint", "color_mode")
+"""View settings each browser has for itself (the others are the session's)."""
 
 
 # --------------------------------------------------------------------------- paths
@@ -68,12 +75,29 @@ def confine(base: Path, user_path: str, roots: Sequence[Path] = ()) -> Path:
 
 
 class History:
-    """Undo/redo of template drafts: each entry is (object role, draft before, draft after)."""
+    """Undo/redo of template drafts: each entry is (object role, draft before, draft after).
 
-    def __init__(self, limit: int = HISTORY_LIMIT) -> None:
+    With ``path`` every change is written there atomically and a new History reads it back,
+    so the undo history survives a server restart; an unreadable file starts an empty one.
+    """
+
+    def __init__(self, limit: int = HISTORY_LIMIT, path: Path | None = None) -> None:
         self.limit = limit
+        self.path = path
         self._undo: list[tuple[str, dict, dict]] = []
         self._redo: list[tuple[str, dict, dict]] = []
+        if path is not None and path.is_file():
+            try:
+                data = read_json(path, "studio undo history")
+                self._undo = [(str(r), dict(b), dict(a)) for r, b, a in data["undo"]][-limit:]
+                self._redo = [(str(r), dict(b), dict(a)) for r, b, a in data["redo"]][-limit:]
+            except (KdilError, KeyError, TypeError, ValueError):
+                self._undo, self._redo = [], []
+
+    def _save(self) -> None:
+        if self.path is not None:
+            atomic_write_json(self.path, {"undo": [list(e) for e in self._undo],
+                                          "redo": [list(e) for e in self._redo]})
 
     def record(self, role: str, before: dict, after: dict) -> None:
         if before == after:
@@ -81,6 +105,7 @@ class History:
         self._undo.append((role, copy.deepcopy(before), copy.deepcopy(after)))
         del self._undo[: -self.limit]
         self._redo.clear()
+        self._save()
 
     def undo(self) -> tuple[str, dict] | None:
         """(role, draft to restore) or None when there is nothing to undo."""
@@ -88,6 +113,7 @@ class History:
             return None
         entry = self._undo.pop()
         self._redo.append(entry)
+        self._save()
         return entry[0], copy.deepcopy(entry[1])
 
     def redo(self) -> tuple[str, dict] | None:
@@ -95,6 +121,7 @@ class History:
             return None
         entry = self._redo.pop()
         self._undo.append(entry)
+        self._save()
         return entry[0], copy.deepcopy(entry[2])
 
     @property
@@ -112,32 +139,63 @@ class History:
 class Studio:
     """One session being edited: the current frame's scene, the template drafts, matching.
 
+    A Studio is one *view* of the session: its own current frame, object, selected keypoint
+    and colour mode (one per browser, :meth:`view`), over state all views share: the
+    session file, the template drafts, the undo history, the datasets and the scene cache.
+    A view starts where the session was last viewed, and writes its moves back there (so a
+    restarted server opens where the user was); it never reads another view's moves.
+
     Args:
         store: the session file.
         extractor: a feature extractor to use instead of building the session's backend
             (tests and benchmarks pass one).
+        shared: the view whose shared state this one uses (see :meth:`view`).
     """
 
-    def __init__(self, store: SessionStore, extractor: Any = None) -> None:
+    def __init__(self, store: SessionStore, extractor: Any = None, shared: Studio | None = None) -> None:
         self.store = store
         self.folder = store.folder
-        self.history = History()
-        self._lock = threading.RLock()
-        self._datasets: dict[str, Any] = {}
-        self._extractor = extractor
-        self._features: FeatureCache | None = None
+        root = shared._root if shared is not None else self
+        self._root: Studio = root
+        if shared is None:
+            self.history = History(path=self.folder / STATE_DIR / "history.json")
+            self._lock = threading.RLock()
+            self._datasets: dict[str, Any] = {}
+            self._extractor = extractor
+            self._features: FeatureCache | None = None
+            self._scenes: OrderedDict[tuple, FrameScene] = OrderedDict()
+            self._scenes_lock = threading.Lock()
+            self._clusters: dict[tuple[FrameKey, str], int] = {}
+            self._views: list[Studio] = []
+        else:
+            self.history, self._lock, self._datasets = root.history, root._lock, root._datasets
+            self._scenes, self._scenes_lock, self._clusters = root._scenes, root._scenes_lock, root._clusters
+        with root._lock:
+            root._views.append(self)
         self._scene: FrameScene | None = None
-        self._scenes: OrderedDict[tuple, FrameScene] = OrderedDict()
-        self._scenes_lock = threading.Lock()
-        self._clusters: dict[tuple[FrameKey, str], int] = {}
         self.scene_cache_size = 12
         """Built scenes kept in memory (a 40k-point scene with D = 32 features is ~6 MB)."""
-        self._listeners: list[Callable[[str], None]] = []
+        self._listeners: list[Callable[[Change], None]] = []
+        self.current: dict[str, Any] = {**copy.deepcopy(self.data["current"]),
+                                        **{k: self.data["view"][k] for k in PER_VIEW}}
+        """This view's dataset, episode, frame, object, selected_keypoint and color_mode."""
+        self._open_on_task_dataset()
         self.last_match: Any = None
         """The :class:`~kdil_studio.matching.pipeline.MatchResult` shown (the last :meth:`run_match` or a stored one)."""
         self.last_match_key: FrameKey | None = None
         self.last_match_template: Any = None
         """The :class:`~kdil_studio.template.model.KnowledgeTemplate` :attr:`last_match` matched."""
+        self._load_last_match()
+
+    def view(self) -> Studio:
+        """A new view of the same session (another browser): its own frame, object and selection."""
+        return Studio(self.store, shared=self)
+
+    def close(self) -> None:
+        """Forget this view (its browser left); the shared state stays."""
+        with self._lock:
+            if self in self._root._views:
+                self._root._views.remove(self)
 
     # ---- plumbing
 
@@ -163,28 +221,34 @@ class Studio:
     def templates_dir(self) -> Path:
         return self.folder / DIR_NAME
 
-    def on_change(self, listener: Callable[[str], None]) -> None:
-        """Call ``listener(what)`` after every change; ``what`` is "scene", "template", "view" or "match"."""
+    def on_change(self, listener: Callable[[Change], None]) -> None:
+        """Call ``listener(change)`` after every change this view sees (:class:`~kdil_studio.studio.events.Change`)."""
         self._listeners.append(listener)
 
-    def _emit(self, what: str) -> None:
-        for listener in list(self._listeners):
-            listener(what)
+    def _emit(self, what: Change) -> None:
+        """Tell this view's listeners; a change of shared state (:attr:`Change.shared`) tells every view's."""
+        with self._lock:
+            views = list(self._root._views) if what.shared else [self]
+        for view in views:
+            for listener in list(view._listeners):
+                listener(what)
 
     @property
     def extractor(self) -> Any:
-        if self._extractor is None:
+        root = self._root
+        if root._extractor is None:
             from kdil_studio.policy.observe import make_extractor
 
-            self._extractor = make_extractor(self.data["backend"], device=self.data["backend"].get("device", "cpu"),
+            root._extractor = make_extractor(self.data["backend"], device=self.data["backend"].get("device", "cpu"),
                                              folder=self.folder)
-        return self._extractor
+        return root._extractor
 
     @property
     def features(self) -> FeatureCache:
-        if self._features is None:
-            self._features = FeatureCache(self.extractor)
-        return self._features
+        root = self._root
+        if root._features is None:
+            root._features = FeatureCache(self.extractor)
+        return root._features
 
     def backend_dict(self) -> dict[str, Any]:
         b = self.extractor.backend()
@@ -222,15 +286,46 @@ class Studio:
 
     @property
     def key(self) -> FrameKey | None:
-        cur = self.data["current"]
+        """This view's frame; None when the session has no dataset."""
+        cur = self.current
         ds = cur.get("dataset")
         names = self.datasets()
         if ds not in names:
-            ds = names[0] if names else None  # the file names no dataset of the session: show its first
+            ds = self.task_datasets()[0] if names else None  # the file names no dataset of the session
             if ds is None:
                 return None
             return FrameKey(ds, 0, 0)
         return FrameKey(ds, int(cur["episode"]), int(cur["frame"]))
+
+    def task_datasets(self) -> list[str]:
+        """The session's datasets, those recorded for its task first (:meth:`records_task`), each
+        group sorted by name."""
+        return sorted(self.datasets(), key=lambda rel: not self.records_task(rel))
+
+    def records_task(self, rel: str) -> bool:
+        """True when dataset ``rel`` was recorded for the session's task (episode 0's objects are
+        the task's roles); True for every dataset of a session that declares no task."""
+        task = self.task
+        if task is None:
+            return True
+        try:
+            ds = self.dataset(rel)
+            return len(ds) > 0 and ds.episode(0).meta.get("objects") == task.role_names
+        except KdilError:
+            return False
+
+    def _open_on_task_dataset(self) -> None:
+        """Where a view opens: the session's last frame, unless that is no dataset of the session,
+        or the session is untouched (no keypoint yet) and it is not a dataset of the task (a new
+        session lists its datasets by name: the drawer's before the mug's)."""
+        firsts = self.task_datasets()
+        ds = self.current.get("dataset")
+        if firsts and (ds not in firsts or self._is_fresh() and not self.records_task(ds)):
+            self.current.update(dataset=firsts[0], episode=0, frame=0, object=None)
+
+    def _is_fresh(self) -> bool:
+        """True while no template of the session has a keypoint (nobody has worked in it yet)."""
+        return not any(t["keypoints"] for t in self.data["templates"].values())
 
     def scene(self) -> FrameScene:
         """The current frame's scene (built on first use)."""
@@ -305,13 +400,12 @@ class Studio:
 
     def _ensure_templates(self, roles: Sequence[str]) -> None:
         missing = [r for r in roles if r not in self.data["templates"]]
-        obj = self.data["current"].get("object")
-        if missing or obj not in roles:
+        if self.current.get("object") not in roles and roles:
+            self.current["object"] = roles[-1]  # the manipulated object: mug, tool, drawer
+        if missing:
             def change(d: dict) -> None:
                 for r in missing:
-                    d["templates"][r] = fmt.empty_template(r)
-                if d["current"].get("object") not in roles and roles:
-                    d["current"]["object"] = roles[-1]  # the manipulated object: mug, tool, drawer
+                    d["templates"].setdefault(r, fmt.empty_template(r))
             self.store.update(change)
 
     def set_frame(self, dataset: str | None = None, episode: int | None = None, frame: int | None = None) -> FrameScene:
@@ -333,14 +427,18 @@ class Studio:
             scene = self._build(key) if self._scene is None or self._scene.key != key else self._scene
             self._scene = scene
             roles = self.roles(scene)
-
-            def change(d: dict) -> None:
-                d["current"].update(dataset=ds_name, episode=ep, frame=fr)
-                if d["current"].get("object") not in roles and roles:
-                    d["current"]["object"] = roles[-1]
-            self.store.update(change)
-        self._emit("scene")
+            self.current.update(dataset=ds_name, episode=ep, frame=fr)
+            if self.current.get("object") not in roles and roles:
+                self.current["object"] = roles[-1]
+            self._save_current()
+        self._emit(Change.SCENE)
         return scene
+
+    def _save_current(self) -> None:
+        """Write this view's frame and object to the session: where the next server opens."""
+        cur = {k: self.current[k] for k in ("dataset", "episode", "frame", "object")}
+        if self.data["current"] != cur:
+            self.store.update(lambda d: d["current"].update(cur))
 
     def set_cameras(self, names: Sequence[str]) -> None:
         """Fuse only these cameras (names of the dataset's cameras) into the session's cloud."""
@@ -350,7 +448,7 @@ class Studio:
             self.store.update(lambda d: d["cloud"].__setitem__("cameras", list(names)))
             self._scene = None
             self.scene()
-        self._emit("scene")
+        self._emit(Change.CLOUD)
 
     def set_view(self, **values: Any) -> None:
         """Change view settings: color_mode, point_size, selected_keypoint, fps_k, fps_weights, fps_seed, camera."""
@@ -363,15 +461,35 @@ class Studio:
             self.store.update(lambda d: d["view"].update(values))
         except KdilError as exc:  # the session format bounds every value
             raise InputError(str(exc)) from None
-        self._emit("view")
+        mine = {k: v for k, v in values.items() if k in PER_VIEW}
+        self.current.update(mine)
+        self._emit(Change.VIEW if len(mine) == len(values) else Change.SHARED_VIEW)
+
+    def save_camera(self, position: Sequence[float], look_at: Sequence[float]) -> None:
+        """Remember where a browser looks (``view.camera``): a reloaded page or restarted server opens there."""
+        cam = {"position": [float(x) for x in position], "look_at": [float(x) for x in look_at]}
+        try:
+            self.store.update(lambda d: d["view"].__setitem__("camera", cam))
+        except KdilError as exc:  # a camera the session format refuses (not finite, too far)
+            raise InputError(str(exc)) from None
+
+    @property
+    def selected(self) -> int | None:
+        """This view's selected keypoint (an index into the current object's draft), or None."""
+        return self.current.get("selected_keypoint")
+
+    @property
+    def color_mode(self) -> str:
+        return self.current["color_mode"]
 
     def set_object(self, role: str) -> None:
-        """Make ``role`` the object being annotated (its template is the one edited)."""
+        """Make ``role`` the object this view annotates (its template is the one edited)."""
         roles = self.roles()
         if role not in roles:
             raise InputError(f"object {role!r} is not a role of this session; roles: {', '.join(roles)}")
-        self.store.update(lambda d: d["current"].__setitem__("object", role))
-        self._emit("template")
+        self.current["object"] = role
+        self._save_current()
+        self._emit(Change.VIEW)
 
     def select_object_at(self, origin: Sequence[float], direction: Sequence[float]) -> str | None:
         """The object under a click ray becomes the one annotated; None when the ray hits no object.
@@ -389,15 +507,16 @@ class Studio:
             return found
         with self._lock:
             self._clusters[(scene.key, self.role)] = int(scene.labels[i])
-        self._emit("template")
+        self._emit(Change.VIEW)
         return self.role
 
     @property
     def role(self) -> str:
-        role = self.data["current"].get("object")
+        """The object this view annotates."""
+        role = self.current.get("object")
         if role is None or role not in self.roles():
-            self.scene()
-            role = self.data["current"].get("object")
+            self._ensure_templates(self.roles(self.scene()))
+            role = self.current.get("object")
         if role is None:
             raise NotFoundError("no object to annotate in this frame")
         return role
@@ -440,7 +559,7 @@ class Studio:
             self.store.update(apply)
             self.history.record(role, before, holder["after"])
             self._sync_file(role, holder["after"])
-        self._emit("template")
+        self._emit(Change.TEMPLATE)
         return holder["result"]
 
     def _check_source(self, tpl: dict[str, Any]) -> None:
@@ -489,8 +608,9 @@ class Studio:
             i += 1
         return f"kp{i:02d}"
 
-    def add_keypoint(self, point_index: int, name: str | None = None) -> int:
-        """Add the current scene's point ``point_index`` as a keypoint; returns its position in the list."""
+    def add_keypoint(self, point_index: int, name: str | None = None, role: str | None = None) -> int:
+        """Add the current scene's point ``point_index`` as a keypoint of ``role`` (default the current
+        object); returns its position in the list."""
         scene = self.scene()
         if isinstance(point_index, bool) or not isinstance(point_index, (int, np.integer)) \
                 or not 0 <= point_index < len(scene.cloud):
@@ -508,60 +628,77 @@ class Studio:
             self._stamp(tpl)
             tpl["keypoints"].append(self._keypoint(scene, int(point_index), kp_name))
             return len(tpl["keypoints"]) - 1
-        return self._edit(change)
+        return self._edit(change, role=role)
 
-    def add_keypoint_at(self, origin: Sequence[float], direction: Sequence[float]) -> int | None:
-        """Add a keypoint at the current object's point nearest the click ray; None when the ray hits
-        none of its points (a click on the table or another object adds nothing)."""
-        mask = self.object_mask()
-        idx = np.flatnonzero(mask)
+    def add_keypoint_at(self, origin: Sequence[float], direction: Sequence[float], role: str | None = None) -> int | None:
+        """Add a keypoint at the point of object ``role`` (default the current one) nearest the click
+        ray; None when the ray hits none of its points (a click on the table, the background or
+        another object adds nothing)."""
+        role = role or self.role
+        idx = np.flatnonzero(self.object_mask(role))
         i = pick(self.scene().cloud.points[idx], origin, direction)
-        return None if i is None else self.add_keypoint(int(idx[i]))
+        return None if i is None else self.add_keypoint(int(idx[i]), role=role)
 
-    def _index(self, tpl: dict, i: int) -> int:
-        if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not 0 <= i < len(tpl["keypoints"]):
-            raise InputError(f"keypoint {i!r} does not exist (the template has {len(tpl['keypoints'])})")
+    def _index(self, tpl: dict, i: int, expect: str | None = None) -> int:
+        """The position of the keypoint an edit targets: ``i``, or, with ``expect`` (the name the
+        editor saw at ``i``), wherever the keypoint of that name is now (another browser may have
+        reordered); InputError when it no longer exists."""
+        n = len(tpl["keypoints"])
+        if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not 0 <= i < max(n, 1) and expect is None:
+            raise InputError(f"keypoint {i!r} does not exist (the template has {n})")
+        if expect is not None:
+            names = [kp["name"] for kp in tpl["keypoints"]]
+            if not (0 <= i < n and names[i] == expect):
+                if expect not in names:
+                    raise InputError(f"keypoint {expect!r} no longer exists in {tpl['name']!r} (changed meanwhile, "
+                                     "perhaps in another browser); select a keypoint again")
+                return names.index(expect)
+        if not 0 <= i < n:
+            raise InputError(f"keypoint {i!r} does not exist (the template has {n})")
         return int(i)
 
-    def rename_keypoint(self, i: int, name: str) -> None:
+    def rename_keypoint(self, i: int, name: str, role: str | None = None, expect: str | None = None) -> None:
+        """Rename keypoint ``i`` of ``role`` (default the current object); ``expect``: see :meth:`_index`."""
         name = _keypoint_name(name)
 
         def change(tpl: dict) -> None:
-            self._index(tpl, i)
-            if any(kp["name"] == name for j, kp in enumerate(tpl["keypoints"]) if j != i):
+            k = self._index(tpl, i, expect)
+            if any(kp["name"] == name for j, kp in enumerate(tpl["keypoints"]) if j != k):
                 raise InputError(f"keypoint name {name!r} is already used")
-            tpl["keypoints"][i]["name"] = name
-        self._edit(change)
+            tpl["keypoints"][k]["name"] = name
+        self._edit(change, role=role)
 
-    def delete_keypoint(self, i: int) -> None:
-        self._edit(lambda tpl: tpl["keypoints"].pop(self._index(tpl, i)))
+    def delete_keypoint(self, i: int, role: str | None = None, expect: str | None = None) -> None:
+        self._edit(lambda tpl: tpl["keypoints"].pop(self._index(tpl, i, expect)), role=role)
 
-    def reorder_keypoint(self, i: int, j: int) -> None:
-        """Move keypoint ``i`` to position ``j`` (the order is the policy's input order)."""
-        def change(tpl: dict) -> None:
-            self._index(tpl, i)
+    def reorder_keypoint(self, i: int, j: int, role: str | None = None, expect: str | None = None) -> int:
+        """Move keypoint ``i`` to position ``j`` (the order is the policy's input order); returns ``j``."""
+        def change(tpl: dict) -> int:
+            k = self._index(tpl, i, expect)
             self._index(tpl, j)
-            tpl["keypoints"].insert(j, tpl["keypoints"].pop(i))
-        self._edit(change)
+            tpl["keypoints"].insert(j, tpl["keypoints"].pop(k))
+            return j
+        return self._edit(change, role=role)
 
-    def move_keypoint(self, i: int, position: Sequence[float]) -> int:
+    def move_keypoint(self, i: int, position: Sequence[float], role: str | None = None,
+                      expect: str | None = None) -> int:
         """Move keypoint ``i`` to the cloud point nearest ``position`` (snap); returns that point's index."""
         scene = self.scene()
         p = nearest_point(scene.cloud.points, position)
 
         def change(tpl: dict) -> int:
-            self._index(tpl, i)
+            k = self._index(tpl, i, expect)
             self._check_source(tpl)
-            tpl["keypoints"][i] = self._keypoint(scene, p, tpl["keypoints"][i]["name"])
+            tpl["keypoints"][k] = self._keypoint(scene, p, tpl["keypoints"][k]["name"])
             return p
-        return self._edit(change)
+        return self._edit(change, role=role)
 
-    def clear_template(self) -> None:
-        self._edit(lambda tpl: tpl["keypoints"].clear())
+    def clear_template(self, role: str | None = None) -> None:
+        self._edit(lambda tpl: tpl["keypoints"].clear(), role=role)
 
-    def rename_template(self, name: str) -> None:
+    def rename_template(self, name: str, role: str | None = None) -> None:
         name = check_name(name.strip() if isinstance(name, str) else name, "template name")
-        self._edit(lambda tpl: tpl.__setitem__("name", name))
+        self._edit(lambda tpl: tpl.__setitem__("name", name), role=role)
 
     def sample(self, k: int | None = None, weights: Sequence[float] | None = None, seed: int | None = None) -> list[int]:
         """Replace the current object's keypoints by FPS over position + color + feature inside its mask."""
@@ -627,7 +764,7 @@ class Studio:
         with self._lock:
             self.store.update(lambda d: d["templates"].__setitem__(role, draft))
             self._sync_file(role, draft)
-        self._emit("template")
+        self._emit(Change.TEMPLATE)
         return True
 
     # ---- templates
@@ -692,7 +829,7 @@ class Studio:
         from kdil_studio.features.similarity import similarity
 
         tpl = self.draft(role)
-        i = self.data["view"].get("selected_keypoint") if keypoint is None else keypoint
+        i = self.selected if keypoint is None else keypoint
         if i is None or not 0 <= i < len(tpl["keypoints"]):
             raise InputError("select a template keypoint first (the heatmap shows how much each point looks like it)")
         scene = self.scene()
@@ -716,7 +853,68 @@ class Studio:
     def _show(self, result: Any, key: FrameKey, template: Any) -> None:
         with self._lock:
             self.last_match, self.last_match_key, self.last_match_template = result, key, template
-        self._emit("match")
+            atomic_write_json(self.folder / STATE_DIR / "last_match.json",
+                              {"key": {"dataset": key.dataset, "episode": key.episode, "frame": key.frame},
+                               "template": template.to_dict(), "result": result.to_dict()})
+        self._emit(Change.MATCH)
+
+    def _load_last_match(self) -> None:
+        """Show again the match result shown last (``studio/last_match.json``), if it reads back."""
+        from kdil_studio.matching.pipeline import MatchResult
+        from kdil_studio.template.model import KnowledgeTemplate
+
+        path = self.folder / STATE_DIR / "last_match.json"
+        if not path.is_file():
+            return
+        try:
+            data = read_json(path, "last match")
+            key = FrameKey(str(data["key"]["dataset"]), int(data["key"]["episode"]), int(data["key"]["frame"]))
+            template = KnowledgeTemplate.from_dict(data["template"])
+            result = MatchResult.from_dict(data["result"])
+        except (KdilError, KeyError, TypeError, ValueError):
+            return  # a stale or damaged file: show nothing rather than something wrong
+        if len(result.positions) == len(template.keypoints):
+            self.last_match, self.last_match_key, self.last_match_template = result, key, template
+
+    def truth(self, key: FrameKey | None = None, template: Any = None, role: str | None = None) -> np.ndarray | None:
+        """(K, 3) float32 where ``template``'s keypoints truly are on frame ``key`` (defaults: the shown
+        match), metres; None when the dataset cannot say.
+
+        Known where both the template's source frame and ``key`` record ``object_pose`` (the
+        simulator does) and the object is the same rigid body: the same episode, or an episode
+        of the same instance with the same parameters (then only for the manipulated object).
+        Each keypoint is carried from its source frame by the object's pose change.
+        """
+        key = key or self.last_match_key
+        template = template or self.last_match_template
+        role = role or self.role
+        draft = self.draft(role)
+        src = draft.get("source") or {}
+        if key is None or template is None or "dataset" not in src or len(draft["keypoints"]) != len(template.names) \
+                or not np.allclose([kp["position"] for kp in draft["keypoints"]], template.positions, atol=1e-6):
+            return None  # the draft (whose source frame is known) is not the template matched
+        try:
+            src_ds, dst_ds = self.dataset(src["dataset"]), self.dataset(key.dataset)
+            if "object_pose" not in src_ds.keys or "object_pose" not in dst_ds.keys:
+                return None
+            src_ep, dst_ep = src_ds.episode(int(src["episode"])), dst_ds.episode(key.episode)
+            src_meta, dst_meta = src_ep.meta, dst_ep.meta
+            objects = src_meta.get("objects") or []
+            if role not in objects or dst_meta.get("objects") != objects:
+                return None
+            same_body = (src["dataset"], int(src["episode"])) == (key.dataset, key.episode) or (
+                role == objects[-1] and src_meta.get("instance") is not None
+                and (src_meta.get("instance"), src_meta.get("params")) == (dst_meta.get("instance"), dst_meta.get("params")))
+            if not same_body:
+                return None
+            j = objects.index(role)
+            t_src = src_ep.array("object_pose")[int(src["frame"]), j].astype(np.float64)
+            t_dst = dst_ep.array("object_pose")[key.frame, j].astype(np.float64)
+        except (KdilError, IndexError, ValueError):
+            return None
+        rel = t_dst @ np.linalg.inv(t_src)
+        pts = np.asarray(template.positions, np.float64)
+        return (pts @ rel[:3, :3].T + rel[:3, 3]).astype(np.float32)
 
     def matcher(self, roles: Sequence[str] | None = None) -> DatasetMatcher:
         """The dataset matcher of ``roles`` (default all) over the session's template files, cache
@@ -772,7 +970,7 @@ class Studio:
                 progress(n + 1, len(jobs))
         out = {"role": role, "template": matcher.templates[role], "sha256": matcher.hashes[role], "rows": rows, "count": len(rows), "failures": sum(r["failure"] is not None for r in rows)}
         if not cached_only:
-            self._emit("match")
+            self._emit(Change.MATCH)
         return out
 
     def show_stored(self, row: dict[str, Any], template: Any) -> None:
