@@ -99,12 +99,7 @@ class StudioServer:
         with self._clients_lock:  # one browser's panels at a time (tab contexts are per thread)
             ui = ClientUI(self, client)
             self._clients[client.client_id] = ui
-        try:
-            ui.redraw_all()
-            ui.restore_matches()
-            ui.frame_camera()
-        except KdilError as exc:
-            ui.notify("could not show the session", str(exc))
+        ui.start()
 
     def _on_disconnect(self, client: Any) -> None:
         with self._clients_lock:

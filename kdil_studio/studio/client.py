@@ -71,9 +71,27 @@ class ClientUI:
         self._jumps: dict[str, tuple[dict[str, Any], Any]] = {}
         """Jump label -> (stored row, the template it matched)."""
         self._camera_timer: threading.Timer | None = None
+        self._target_name: str | None = None
+        """The name of the keypoint this browser selected: the one its edits target (worker thread only)."""
+        self._typed_lock = threading.Lock()
+        self._typed = ""
+        self._shown_selection: tuple[int, str] | None = None
+        """(index, name) of the keypoint the panels last showed selected."""
+        """The keypoint name field as this browser last typed it or the server last filled it."""
         self._build()
         self.view.on_change(self._on_change)
         self._worker.start()
+
+    def start(self) -> None:
+        """Draw this browser's first view (on its worker, like everything it shows)."""
+        def first() -> None:
+            try:
+                self.redraw_all()
+                self.restore_matches()
+                self.frame_camera()
+            except KdilError as exc:
+                self.notify("could not show the session", str(exc))
+        self._queue.put((first, None))
 
     # ---- events in order
 
@@ -159,12 +177,12 @@ class ClientUI:
             if e.ray_origin is not None else None)
         # Annotate: every edit carries the keypoint it targets (index + the name shown), read now.
         bind(a.keypoint.on_update, lambda e: later(self._select, self._chosen(a.keypoint.value)))
+        bind(a.kp_name.on_update, lambda e: self._set_typed(a.kp_name.value))
         bind(a.name_form.on_submit, lambda e: later(self._save_name, a.template_name.value))
         bind(a.save_name.on_click, lambda e: later(self._save_name, a.template_name.value))
-        bind(a.kp_form.on_submit, lambda e: later(self._rename, self._chosen(a.keypoint.value), a.kp_name.value))
-        bind(a.rename.on_click, lambda e: later(self._rename, self._chosen(a.keypoint.value), a.kp_name.value))
-        bind(a.kp_buttons.on_click, lambda e: later(self._kp_button, a.kp_buttons.value,
-                                                    self._chosen(a.keypoint.value)))
+        bind(a.kp_form.on_submit, lambda e: later(self._rename, self._typed))
+        bind(a.rename.on_click, lambda e: later(self._rename, self._typed))
+        bind(a.kp_buttons.on_click, lambda e: later(self._kp_button, a.kp_buttons.value))
         bind(a.undo_redo.on_click, lambda e: later(self._history, a.undo_redo.value))
         bind(a.gizmo.on_update, lambda e: later(self.draw_keypoints))
         bind(a.shipped.on_click, lambda e: later(st.start_from_template))
@@ -172,7 +190,7 @@ class ClientUI:
         bind(a.export.on_click, lambda e: later(self._export))
         # Inspect
         bind(i.keypoint.on_update, lambda e: later(self._select, self._chosen(i.keypoint.value)))
-        bind(i.heatmap.on_click, lambda e: later(self.show_heatmap, self._chosen(i.keypoint.value)))
+        bind(i.heatmap.on_click, lambda e: later(self.show_heatmap))
         bind(i.match.on_click, lambda e: later(st.run_match))
         for box in (*i.show.values(), i.links, i.labels):
             bind(box.on_update, lambda e: later(self.draw_match))
@@ -201,17 +219,37 @@ class ClientUI:
 
     # ---- actions (run on the worker, in order)
 
-    def _need(self, chosen: tuple[int, str] | None) -> tuple[int, str]:
-        if chosen is None:
+    def _set_typed(self, text: str) -> None:
+        with self._typed_lock:
+            self._typed = text
+
+    def _fill_name(self, text: str) -> None:
+        """Show ``text`` in the keypoint name field (what Enter then renames to)."""
+        with self._typed_lock:
+            self._typed = text
+            self.annotate.kp_name.value = text
+
+    def _target(self) -> tuple[int, str]:
+        """(index, name) of the keypoint this browser's edits target: the one it selected."""
+        i = self.view.selected
+        if i is None or self._target_name is None:
             raise KdilError("select a keypoint in the Keypoint dropdown first")
-        return chosen
+        return i, self._target_name
 
     def _select(self, chosen: tuple[int, str] | None) -> None:
+        """Select keypoint ``chosen`` (index, the name the browser showed there) or none."""
+        self._target_name = None if chosen is None else chosen[1]
         self.view.set_view(selected_keypoint=None if chosen is None else chosen[0])
 
-    def _rename(self, chosen: tuple[int, str] | None, name: str) -> None:
-        i, old = self._need(chosen)
+    def _set_selected(self, i: int | None) -> None:
+        """Select keypoint ``i`` of the draft as it is now (after this browser's own edit)."""
+        kps = self.view.draft()["keypoints"]
+        self._select(None if i is None or not 0 <= i < len(kps) else (i, kps[i]["name"]))
+
+    def _rename(self, name: str) -> None:
+        i, old = self._target()
         self.view.rename_keypoint(i, name, expect=old)
+        self._target_name = name.strip()
 
     def _save_name(self, name: str) -> None:
         if not name.strip():
@@ -221,19 +259,20 @@ class ClientUI:
         self.view.rename_template(name)
         self.notify("template name saved", f"{self.view.role}: {name.strip()}", color="green")
 
-    def _kp_button(self, action: str, chosen: tuple[int, str] | None) -> None:
+    def _kp_button(self, action: str) -> None:
         st = self.view
         if action == "Clear":
             st.clear_template()
+            self._set_selected(None)
             return
-        i, name = self._need(chosen)
+        i, name = self._target()
         if action == "Delete":
             st.delete_keypoint(i, expect=name)
             n = len(st.draft()["keypoints"])
-            st.set_view(selected_keypoint=min(i, n - 1) if n else None)
+            self._set_selected(min(i, n - 1) if n else None)
         else:
             j = i - 1 if action == "Up" else i + 1
-            st.set_view(selected_keypoint=st.reorder_keypoint(i, j, expect=name))
+            self._set_selected(st.reorder_keypoint(i, j, expect=name))
 
     def _history(self, action: str) -> None:
         done = self.view.undo() if action == "Undo" else self.view.redo()
@@ -243,7 +282,7 @@ class ClientUI:
 
     def _sample(self, k: int, weights: tuple[float, float, float], seed: int) -> None:
         self.view.sample(k=k, weights=weights, seed=seed)
-        self.view.set_view(selected_keypoint=0)
+        self._set_selected(0)
 
     def _export(self) -> None:
         st = self.view
@@ -295,10 +334,9 @@ class ClientUI:
         self.timings_ms["frame_switch"] = 1000 * (time.perf_counter() - t0)
         self.view.prefetch(self.view.neighbours())
 
-    def show_heatmap(self, chosen: tuple[int, str] | None = None) -> None:
+    def show_heatmap(self) -> None:
+        """Colour the cloud by similarity to the selected keypoint (the Inspect tab's chooser selects too)."""
         st = self.view
-        if chosen is not None and chosen[0] != st.selected:
-            st.set_view(selected_keypoint=chosen[0])
         if st.color_mode != "similarity":
             st.set_view(color_mode="similarity")  # redraws the cloud
         else:
@@ -315,7 +353,7 @@ class ClientUI:
                 self.notify("no keypoint added", f"the click hit no point of the selected object `{role}` "
                             "(table, background or another object); click on its bright points", color="yellow")
                 return
-            st.set_view(selected_keypoint=i)
+            self._set_selected(i)
         elif mode == "select object":
             role = st.select_object_at(event.ray_origin, event.ray_direction)
             if role is None:
@@ -352,6 +390,10 @@ class ClientUI:
     # ---- drawing
 
     def _on_change(self, what: Change) -> None:
+        """Redraw on this browser's worker (after the events queued before), whoever changed what."""
+        self._queue.put((lambda: self._redraw(what), None))
+
+    def _redraw(self, what: Change) -> None:
         with self._draw_lock:
             if what in (Change.SCENE, Change.CLOUD):
                 self.redraw_all()
@@ -375,6 +417,18 @@ class ClientUI:
             self.draw_keypoints()
             self.draw_match()
 
+    def _follow_selection(self, names: list[str]) -> None:
+        """Keep this browser's selection on *its* keypoint when another browser reorders (follow the
+        name) or deletes it (select none); a fresh selection takes the name at its index."""
+        st, sel, target = self.view, self.view.selected, self._target_name
+        if sel is not None and not 0 <= sel < len(names):
+            sel = None
+        if target is not None and (sel is None or names[sel] != target):
+            sel = names.index(target) if target in names else None
+        if sel != st.selected:
+            st.current["selected_keypoint"] = sel  # this view only: no event, we are drawing it now
+        self._target_name = None if sel is None else names[sel]
+
     def sync_gui(self) -> None:
         """Make every value of this browser's panels show its view and the session."""
         st, s, a, i = self.view, self.scene, self.annotate, self.inspect
@@ -395,17 +449,20 @@ class ClientUI:
         draft = st.draft()
         a.template_name.value = draft["name"]
         kps = draft["keypoints"]
+        self._follow_selection([kp["name"] for kp in kps])
         options = [f"{j}: {kp['name']}" for j, kp in enumerate(kps)] or [NONE]
         sel = st.selected
         sel_label = options[sel] if sel is not None and 0 <= sel < len(kps) else NONE
-        before = a.keypoint.value
+        before = self._shown_selection
+        self._shown_selection = self._chosen(sel_label)
         for dropdown in (a.keypoint, i.keypoint):
             dropdown.options = options
             dropdown.value = sel_label
         # The name field follows the selection unless the user typed something else in it.
-        if before != sel_label and (not a.kp_name.value or self._chosen(before) is None
-                                    or a.kp_name.value == self._chosen(before)[1]):
-            a.kp_name.value = kps[sel]["name"] if sel_label != NONE else ""
+        with self._typed_lock:
+            typed = self._typed
+        if self._shown_selection != before and (not typed or before is None or typed == before[1]):
+            self._fill_name(kps[sel]["name"] if sel_label != NONE else "")
         rows = ["| # | name | x mm | y mm | z mm |", "|---|---|---|---|---|"]
         rows += [f"| {j} | {kp['name']} | " + " | ".join(f"{1000 * c:.1f}" for c in kp["position"]) + " |"
                  for j, kp in enumerate(kps)]

@@ -1,0 +1,126 @@
+"""Two browsers on one studio, without a browser: two websocket clients speaking viser's wire
+protocol (msgpack messages, the ones a page sends) to a live server.
+
+Each has its own view (frame, selected keypoint); their rapid "select, type, Rename" events
+land on the keypoint each one named, in the order it sent them.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import msgpack
+import pytest
+import viser
+from websockets.sync.client import connect
+
+from kdil_studio.studio.app import serve
+from test_studio_browser import free_port, wait_for
+from test_studio_state import extractor, make_session, studio_data  # noqa: F401  (shared fixtures)
+
+
+class WireClient:
+    """A websocket client that connects like a viser page and sends GUI events; it drains what the server sends."""
+
+    def __init__(self, url: str) -> None:
+        ws_url = url.replace("http://", "ws://")
+        self.ws = connect(ws_url, subprotocols=[f"viser-v{viser.__version__}"], origin=url, max_size=None,
+                          open_timeout=30)
+        self._reader = threading.Thread(target=self._drain, daemon=True)
+        self._reader.start()
+        # A page counts as connected once it reports its camera.
+        self.ws.send(msgpack.packb({"type": "ViewerCameraMessage", "wxyz": [1.0, 0.0, 0.0, 0.0],
+                                    "position": [1.0, -0.5, 0.6], "fov": 0.9, "near": 0.01, "far": 100.0,
+                                    "image_height": 720, "image_width": 1280, "look_at": [0.5, 0.0, 0.05],
+                                    "up_direction": [0.0, 0.0, 1.0]}))
+
+    def _drain(self) -> None:
+        try:
+            while True:
+                self.ws.recv()
+        except Exception:  # closed
+            return
+
+    def update(self, handle, value) -> None:
+        """What a page sends when the user changes an input (or clicks a button: value True)."""
+        self.ws.send(msgpack.packb({"type": "GuiUpdateMessage", "uuid": handle._impl.uuid,
+                                    "updates": {"value": value}}))
+
+    def submit(self, form) -> None:
+        """What a page sends on Enter in a form's text input."""
+        self.ws.send(msgpack.packb({"type": "GuiFormSubmitMessage", "uuid": form._impl.uuid}))
+
+    def close(self) -> None:
+        self.ws.close()
+
+
+@pytest.fixture
+def two_clients(tmp_path, studio_data, extractor):  # noqa: F811
+    make_session(tmp_path, "two", studio_data)
+    app = serve("two", port=free_port(), root=tmp_path, block=False, extractor=extractor)
+    clients = []
+    try:
+        clients = [WireClient(app.url), WireClient(app.url)]
+        uis = wait_for(lambda: len(app.clients()) == 2 and app.clients(), timeout=60, what="two client views")
+        yield app, clients, uis
+    finally:
+        for c in clients:
+            c.close()
+        app.stop()
+
+
+def test_rapid_select_type_rename_from_two_clients_lands_on_the_named_keypoints(two_clients):
+    app, (a, b), (ua, ub) = two_clients
+    ua.view.sample(k=8, seed=0)
+    for ui in (ua, ub):
+        ui.wait_idle()
+        assert len(ui.annotate.keypoint.options) == 8
+    # Back to back, without waiting: client a renames the even keypoints, b the odd ones,
+    # each "select i, type a name, Rename" (b by Enter in the name field) interleaved.
+    for n in range(8):
+        wire, ui = (a, ua) if n % 2 == 0 else (b, ub)
+        wire.update(ui.annotate.keypoint, f"{n}: kp{n:02d}")
+        wire.update(ui.annotate.kp_name, f"name{n}")
+        if wire is a:
+            wire.update(ui.annotate.rename, True)
+        else:
+            wire.submit(ui.annotate.kp_form)
+    deadline = time.time() + 60
+    while time.time() < deadline and [k["name"] for k in app.studio.draft("mug")["keypoints"]] != \
+            [f"name{n}" for n in range(8)]:
+        time.sleep(0.05)
+    ua.wait_idle()
+    ub.wait_idle()
+    names = [k["name"] for k in app.studio.draft("mug")["keypoints"]]
+    right = sum(name == f"name{n}" for n, name in enumerate(names))
+    assert right == 8, names
+    # Each client kept its own selection: the last keypoint it picked.
+    assert (ua.view.selected, ub.view.selected) == (6, 7)
+
+
+def test_each_client_has_its_own_frame_and_a_moved_keypoint_is_followed(two_clients):
+    app, (a, b), (ua, ub) = two_clients
+    a.update(ua.scene.frame, 3)
+    wait_for(lambda: ua.view.key.frame == 3, what="client a on frame 3")
+    ua.wait_idle()
+    assert ub.view.key.frame == 0  # b still shows frame 0
+    assert ua.view.scene().key.frame == 3 and ub.view.scene().key.frame == 0
+    # b annotates on its frame; a sees the edit in its table (templates are shared).
+    ub.view.sample(k=5, seed=0)
+    ub.wait_idle()
+    b.update(ub.annotate.keypoint, "2: kp02")
+    wait_for(lambda: ub.view.selected == 2, what="b selects keypoint 2")
+    ua.wait_idle()
+    assert "kp04" in ua.annotate.table.content
+    # a moves keypoint 2 to the top: b's selection follows kp02 (now index 0), and b's Delete
+    # deletes kp02, not what is at index 2 now.
+    ua.view.reorder_keypoint(2, 0)
+    ub.wait_idle()
+    assert ub.view.selected == 0
+    b.update(ub.annotate.kp_buttons, "Delete")
+    wait_for(lambda: len(app.studio.draft("mug")["keypoints"]) == 4, what="the delete")
+    assert [k["name"] for k in app.studio.draft("mug")["keypoints"]] == ["kp00", "kp01", "kp03", "kp04"]
+    # One undo history for the session: three edits, three undos, then nothing to undo.
+    assert [ua.view.undo() for _ in range(4)] == [True, True, True, False]
+    assert len(app.studio.draft("mug")["keypoints"]) == 0
