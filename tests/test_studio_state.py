@@ -371,3 +371,78 @@ def test_bad_input_is_an_error_not_a_crash(studio):
         studio.set_object("teapot")
     with pytest.raises(InputError, match="color mode"):
         studio.set_view(color_mode="rainbow")
+
+
+# --------------------------------------------------------------------------- views, targets, what survives
+
+
+def test_views_have_their_own_frame_object_and_selection_and_share_templates(studio):
+    other = studio.view()
+    seen: list = []
+    studio.on_change(seen.append)
+    other.set_frame(frame=2)
+    other.set_object("coaster")
+    other.set_view(selected_keypoint=1, color_mode="pca")
+    assert studio.key.frame == 0 and studio.role == "mug" and studio.selected is None and studio.color_mode == "rgb"
+    assert other.key.frame == 2 and other.role == "coaster" and other.color_mode == "pca"
+    assert seen == []  # another view's moves are not this view's business
+    other.set_frame(frame=0)
+    other.sample(k=4, seed=0)  # a template edit is every view's
+    from kdil_studio.studio.events import Change
+
+    assert Change.TEMPLATE in seen and len(studio.draft("coaster")["keypoints"]) == 4
+    # The session remembers the last view's place: a restarted server opens there.
+    assert Studio(SessionStore(studio.folder), extractor=studio.extractor).role == "coaster"
+
+
+def test_an_edit_names_its_keypoint_and_finds_it_after_another_reorder(studio):
+    studio.sample(k=4, seed=0)
+    other = studio.view()
+    other.reorder_keypoint(2, 0)  # another browser moves kp02 to the top
+    studio.rename_keypoint(2, "spout", expect="kp02")  # this one still shows kp02 at 2
+    assert [k["name"] for k in studio.draft()["keypoints"]] == ["spout", "kp00", "kp01", "kp03"]
+    other.delete_keypoint(3, expect="kp03")
+    with pytest.raises(InputError, match="'kp03' no longer exists"):
+        studio.delete_keypoint(3, expect="kp03")
+    with pytest.raises(InputError, match="does not exist"):
+        studio.rename_keypoint(7, "x")
+
+
+def test_undo_history_and_the_shown_match_survive_a_restart(studio, extractor):
+    studio.sample(k=6, seed=2)
+    studio.rename_keypoint(0, "rim")
+    result = studio.run_match()
+    again = Studio(SessionStore(studio.folder), extractor=extractor)
+    assert again.last_match_key == studio.key
+    np.testing.assert_array_equal(again.last_match.positions, result.positions)
+    assert again.last_match_template.names == studio.template().names
+    assert again.undo() and again.draft()["keypoints"][0]["name"] == "kp00"  # the rename, undone after a restart
+    assert again.undo() and again.draft()["keypoints"] == [] and not again.undo()
+    assert again.redo() and len(again.draft()["keypoints"]) == 6
+    # A damaged history file starts an empty history instead of failing.
+    (studio.folder / "studio" / "history.json").write_text("{ nope")
+    assert not Studio(SessionStore(studio.folder), extractor=extractor).undo()
+
+
+def test_match_error_against_the_ground_truth_of_the_episode(studio):
+    studio.sample(k=8, seed=1)
+    truth = studio.truth(studio.key, studio.template())
+    np.testing.assert_allclose(truth, studio.template().positions, atol=1e-5)  # its own frame: itself
+    last = studio.dataset("mug_seen.zarr").episode(0).length - 1
+    studio.set_frame(frame=last)  # the mug has been carried: the truth moved with it
+    result = studio.run_match()
+    truth = studio.truth()
+    moved_mm = 1000 * np.linalg.norm(truth - studio.template().positions, axis=1)
+    fine_mm = 1000 * np.linalg.norm(result.positions - truth, axis=1)
+    top1_mm = 1000 * np.linalg.norm(result.top1_positions - truth, axis=1)
+    assert moved_mm.min() > 30, moved_mm
+    # The truth lies on the carried mug's surface (where its points are seen), the old positions do not.
+    mug = studio.scene().cloud.points[studio.object_mask()]
+    gap_mm = 1000 * np.array([np.linalg.norm(mug - p, axis=1).min() for p in truth])
+    old_mm = 1000 * np.array([np.linalg.norm(mug - p, axis=1).min() for p in studio.template().positions])
+    assert np.median(gap_mm) < 6 and np.median(old_mm) > 20, (gap_mm, old_mm)
+    fine_mm = 1000 * np.linalg.norm(result.positions - truth, axis=1)
+    assert np.isfinite(fine_mm).all()
+    # Once the draft is edited the matched template's source frame is unknown: no truth.
+    studio.delete_keypoint(0)
+    assert studio.truth() is None
