@@ -1,16 +1,20 @@
 """The studio in a real browser: Debian chromium (WebGL on SwiftShader) driven by playwright
 against a live server on a free port.
 
-Loads a session, adds keypoints by clicking canvas positions computed from the browser
-camera the server set, runs FPS, opens a heatmap, runs matching and exports a template;
-asserts on the server state and the exported file. A second test trains a policy from the
-Train tab (progress bar and loss plot in the browser, across a reload and a server restart),
-then runs a recorded rollout from the Rollout tab and opens its replay in Rerun's web viewer.
-Screenshots go to test-artifacts/.
+The first test walks through "annotate your own object": opens a session, picks the object
+by clicking it, adds keypoints by clicking canvas positions computed from the browser
+camera the server set, runs FPS, opens a heatmap, matches on the source frame and on
+another episode, compares top-1 / coarse / fine, exports a template and matches all
+episodes; it asserts on the server state and the exported file. The second trains a policy
+from the Train tab (progress bar and loss plot in the browser, across a reload and a server
+restart), runs a recorded rollout from the Rollout tab and opens its replay in Rerun's web
+viewer. The screenshots of both are the walkthrough's in ``docs/studio.md``
+(``docs/images/*.png``, each under 300 kB).
 """
 
 from __future__ import annotations
 
+import io
 import json
 import socket
 import time
@@ -29,8 +33,32 @@ from test_studio_state import extractor, make_session, studio_data  # noqa: F401
 CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--no-sandbox", "--enable-unsafe-swiftshader", "--disable-background-networking",
         "--disable-component-update", "--disable-sync", "--no-first-run"]
-ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts"
+IMAGES = Path(__file__).resolve().parent.parent / "docs" / "images"
+IMAGE_LIMIT = 300_000
+"""Bytes: the most a walkthrough screenshot may weigh in the repository."""
 EYE = np.array([1.05, -0.55, 0.60])
+
+
+def shot(page, name: str) -> Path:
+    """Save a screenshot of ``page`` as ``docs/images/<name>.png``, 256 colours (small enough to commit)."""
+    from PIL import Image
+
+    IMAGES.mkdir(parents=True, exist_ok=True)
+    image = Image.open(io.BytesIO(page.screenshot())).convert("RGB")
+    path = IMAGES / f"{name}.png"
+    image.quantize(colors=256, method=Image.Quantize.MEDIANCUT).save(path, optimize=True)
+    assert path.stat().st_size < IMAGE_LIMIT, (path, path.stat().st_size)
+    return path
+
+
+@pytest.fixture(scope="module")
+def two_episodes(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A simulated mug dataset of two episodes (two instances): "match another episode"."""
+    from kdil_studio.sim.generate import generate
+
+    out = tmp_path_factory.mktemp("two-episodes") / "mug_seen.zarr"
+    generate("mug", 2, "seen", 0, out)
+    return out
 
 
 def free_port() -> int:
@@ -70,18 +98,33 @@ def to_canvas(camera, points: np.ndarray) -> np.ndarray:
     return np.stack([f * pc[:, 0] / pc[:, 2] + w / 2, f * pc[:, 1] / pc[:, 2] + h / 2], axis=1)
 
 
-def test_studio_in_a_real_browser(tmp_path, studio_data, extractor):  # noqa: F811
+def ui_of(app):
+    """The one browser's view of the server (its panels, its Studio view)."""
+    return wait_for(lambda: next(iter(app.clients()), None), what="the browser's view")
+
+
+def click_points(page, client, points: np.ndarray) -> None:
+    """Click the canvas where each base-frame point shows in ``client``'s view."""
+    box = page.locator("canvas").first.bounding_box()
+    for u, v in to_canvas(client.camera, points):
+        page.mouse.click(box["x"] + u, box["y"] + v)
+
+
+def test_studio_in_a_real_browser(tmp_path, studio_data, extractor, two_episodes):  # noqa: F811
     from playwright.sync_api import sync_playwright
 
-    ARTIFACTS.mkdir(exist_ok=True)
-    make_session(tmp_path, "demo", studio_data)
+    make_session(tmp_path, "demo", {**studio_data, "dataset": two_episodes})
     app = serve("demo", port=free_port(), root=tmp_path, block=False, extractor=extractor)
-    st = app.studio
     try:
         with sync_playwright() as p:
             browser, page = open_studio(p, app.url, 800)
             client = wait_for(lambda: next(iter(app.server.get_clients().values()), None), what="a client")
+            ui = ui_of(app)
+            st = ui.view
             wait_for(lambda: client.camera.image_width > 0, what="the browser camera")
+            ui.wait_idle()
+            time.sleep(2.0)  # let SwiftShader draw the cloud
+            shot(page, "01-open-session")  # the first view: the object framed
             # A known view: the server sets the browser camera, the browser reports it back.
             client.camera.up_direction = (0.0, 0.0, 1.0)
             client.camera.position = tuple(EYE)
@@ -89,52 +132,93 @@ def test_studio_in_a_real_browser(tmp_path, studio_data, extractor):  # noqa: F8
             client.camera.fov = np.radians(50.0)
             wait_for(lambda: np.allclose(client.camera.position, EYE, atol=1e-3)
                      and abs(client.camera.fov - np.radians(50.0)) < 1e-3, what="camera pose round trip")
-            time.sleep(1.5)  # let SwiftShader draw the cloud
-            page.screenshot(path=str(ARTIFACTS / "studio-scene.png"))
 
-            # --- click three visible mug points: each becomes a keypoint at (or next to) it.
+            # --- pick the object by clicking it (Click does: select object).
+            st.set_object("coaster")
+            ui.wait_idle()
             scene = st.scene()
             pts = scene.cloud.points
             candidates = [i for i in np.flatnonzero(scene.object_mask("mug"))[::5]
                           if pick(pts, EYE, pts[i] - EYE) == i]
+            ui.scene.click_mode.value = "select object"
+            click_points(page, client, pts[candidates[len(candidates) // 2]][None])
+            wait_for(lambda: st.role == "mug", what="the mug picked by a click")
+            ui.wait_idle()
+            time.sleep(1.0)
+            shot(page, "02-pick-object")
+
+            # --- click three visible mug points: each becomes a keypoint at (or next to) it; a
+            # click on the table adds nothing.
+            ui.scene.click_mode.value = "add keypoint"
             chosen = [candidates[j] for j in np.linspace(0, len(candidates) - 1, 3).astype(int)]
-            pixels = to_canvas(client.camera, pts[chosen])
-            box = page.locator("canvas").first.bounding_box()
-            for n, (i, (u, v)) in enumerate(zip(chosen, pixels)):
-                page.mouse.click(box["x"] + u, box["y"] + v)
+            for n, i in enumerate(chosen):
+                click_points(page, client, pts[i][None])
                 wait_for(lambda: len(st.draft("mug")["keypoints"]) == n + 1, what=f"keypoint {n} from a click")
                 got = np.asarray(st.draft("mug")["keypoints"][n]["position"])
                 # Within a few pixels of the aimed point: ~1 cm at this distance.
                 assert np.linalg.norm(got - pts[i]) < 0.015, (n, got, pts[i])
-            assert app.timings_ms["click"] < 1000
+            assert ui.timings_ms["click"] < 1000
+            table = [i for i in np.flatnonzero(scene.labels < 0)[::50] if pick(pts, EYE, pts[i] - EYE) == i]
+            click_points(page, client, pts[table[len(table) // 2]][None])
+            ui.wait_idle()
+            assert len(st.draft("mug")["keypoints"]) == 3  # the table is not the mug
             time.sleep(0.5)
-            page.screenshot(path=str(ARTIFACTS / "studio-clicked.png"))
 
             # --- FPS with K = 7 from the Annotate tab.
             page.get_by_role("tab", name="Annotate").click()
-            app._handles["fps_k"].value = 7
+            ui.annotate.fps_k.value = 7
             page.get_by_role("button", name="Sample").click()
             wait_for(lambda: len(st.draft("mug")["keypoints"]) == 7, what="FPS keypoints")
             mask = st.object_mask()
             assert mask[[kp["point"] for kp in st.draft("mug")["keypoints"]]].all()
+            # Rename keypoint 2 by typing its name and pressing Enter.
+            st.set_view(selected_keypoint=2)
+            ui.wait_idle()
+            field = page.locator('xpath=//label[normalize-space()="Keypoint name"]/ancestor::div[.//input][1]//input')
+            field.fill("rim")
+            field.press("Enter")
+            wait_for(lambda: st.draft("mug")["keypoints"][2]["name"] == "rim", what="Enter renames")
+            ui.wait_idle()
             time.sleep(1.0)
-            page.screenshot(path=str(ARTIFACTS / "studio-fps.png"))
+            shot(page, "03-fps-and-clicks")
 
-            # --- heatmap of keypoint 0, then matching on this frame.
+            # --- heatmap of keypoint 2 (the Inspect tab's chooser), then matching on this frame.
             page.get_by_role("tab", name="Inspect").click()
             page.get_by_role("button", name="Heatmap of selected keypoint").click()
-            wait_for(lambda: st.data["view"]["color_mode"] == "similarity", what="heatmap")
+            wait_for(lambda: st.color_mode == "similarity", what="heatmap")
+            ui.wait_idle()
+            assert "keypoint **2: rim**" in ui.inspect.scale.content
             time.sleep(1.0)
-            page.screenshot(path=str(ARTIFACTS / "studio-heatmap.png"))
+            shot(page, "04-heatmap")
             page.get_by_role("button", name="Match this frame").click()
             result = wait_for(lambda: st.last_match, what="a match result")
             assert result.ok and int(result.inliers.sum()) == 7
             assert np.abs(result.positions - st.template().positions).max() < 1e-6
-            wait_for(lambda: "inliers" in app._handles["match_info"].content, what="match table")
+            ui.wait_idle()
+            assert "fine err mm" in ui.inspect.match_info.content  # the simulator knows the truth
+
+            # --- another episode (another mug): match there, compare top-1 / coarse / fine.
+            st.set_view(color_mode="rgb")
+            ui.set_frame(episode=1)
+            assert st.key.episode == 1
+            page.get_by_role("button", name="Match this frame").click()
+            wait_for(lambda: st.last_match_key == st.key, what="a match on episode 1")
+            ui.wait_idle()
+            info = ui.inspect.match_info.content
+            assert "RANSAC inliers" in info and info.count("| kp") + info.count("| rim") >= 7
+            assert ("outlier" in info) == (not st.last_match.inliers.all())  # outliers are called so
+            time.sleep(1.5)
+            shot(page, "05-match-another-episode")
+            ui.inspect.show["coarse"].value = False
+            ui.inspect.links.value = True
+            ui.draw_match()
             time.sleep(1.0)
-            page.screenshot(path=str(ARTIFACTS / "studio-match.png"))
+            shot(page, "06-compare-top1-coarse-fine")
+            ui.inspect.show["coarse"].value = True
+            ui.inspect.links.value = False
 
             # --- export from the Annotate tab; the file validates and matches back.
+            st.set_frame(episode=0, frame=0)
             page.get_by_role("tab", name="Annotate").click()
             assert (st.folder / "templates" / "mug.json").is_file()  # written from the draft by every edit
             page.get_by_role("button", name="Export a copy").click()
@@ -147,16 +231,40 @@ def test_studio_in_a_real_browser(tmp_path, studio_data, extractor):  # noqa: F8
 
             again = match(template, st.scene().cloud, backend=extractor.backend())
             assert again.ok and np.abs(again.positions - template.positions).max() < 1e-6
-            page.screenshot(path=str(ARTIFACTS / "studio-export.png"))
+            page.get_by_text("wrote `templates/exports/mug.json`").first.wait_for(timeout=30_000)
+            time.sleep(0.5)
+            shot(page, "07-export")
+
+            # --- match all episodes: a row per episode, cached for training.
+            page.get_by_role("tab", name="Inspect").click()
+            page.get_by_role("button", name="Match all episodes").click()
+            wait_for(lambda: "2 episodes" in ui.inspect.match_all_info.content, timeout=120, what="match all")
+            time.sleep(1.0)
+            shot(page, "08-match-all")
+
+            # --- a reload: the same frame, the shown match and the camera come back.
+            st.run_match()
+            ui.wait_idle()
+            moved = (0.9, -0.7, 0.5)
+            client.camera.position = moved
+            wait_for(lambda: st.data["view"]["camera"] is not None
+                     and np.allclose(st.data["view"]["camera"]["position"], moved, atol=1e-3), what="camera saved")
+            page.reload()
+            page.wait_for_selector("canvas", timeout=60_000)
+            ui2 = wait_for(lambda: next((u for u in app.clients() if u is not ui), None), what="the reloaded view")
+            ui2.wait_idle()
+            assert ui2.view.key == st.key and ui2.view.last_match_key == st.key
+            assert "RANSAC inliers" in ui2.inspect.match_info.content
+            client2 = ui2.client
+            wait_for(lambda: np.allclose(client2.camera.position, moved, atol=1e-3), what="the saved camera")
             browser.close()
     finally:
         app.stop()
-    # Everything was autosaved: the session file holds the 7 keypoints and the heatmap view.
+    # Everything was autosaved: the session file holds the 7 keypoints.
     from kdil_studio.session.format import load_session
 
     saved = load_session(tmp_path / "demo" / "session.json")
-    assert len(saved["templates"]["mug"]["keypoints"]) == 7 and saved["view"]["color_mode"] == "similarity"
-
+    assert len(saved["templates"]["mug"]["keypoints"]) == 7 and saved["templates"]["mug"]["keypoints"][2]["name"] == "rim"
 
 
 def _chart_points(page) -> list[int]:
@@ -174,7 +282,6 @@ def test_training_from_the_train_tab(tmp_path, studio_data, extractor, monkeypat
     from kdil_studio.session.templates import file_hash
 
     monkeypatch.setenv("OMP_NUM_THREADS", "1")  # the job's torch: one thread on the shared machine
-    ARTIFACTS.mkdir(exist_ok=True)
     make_session(tmp_path, "demo", studio_data, preset="mug")
     app = serve("demo", port=free_port(), root=tmp_path, block=False, extractor=extractor)
     st = app.studio
@@ -184,7 +291,8 @@ def test_training_from_the_train_tab(tmp_path, studio_data, extractor, monkeypat
             page.get_by_role("tab", name="Train").click()
             page.get_by_text("Cannot train yet").first.wait_for(timeout=30_000)  # no templates yet: it says so
             page.get_by_role("tab", name="Annotate").click()
-            app._handles["fps_k"].value = 6
+            ui = ui_of(app)
+            ui.annotate.fps_k.value = 6
             page.get_by_role("button", name="Sample").click()  # the mug's template, in the browser
             wait_for(lambda: len(st.draft("mug")["keypoints"]) == 6, what="FPS keypoints")
             st.set_object("coaster")
@@ -233,7 +341,7 @@ def test_training_from_the_train_tab(tmp_path, studio_data, extractor, monkeypat
                              what="a loss value in the plot's legend")
             assert np.isclose(float(shown), losses, rtol=1e-2).any(), (shown, losses)  # one of the logged losses
             time.sleep(0.5)
-            page.screenshot(path=str(ARTIFACTS / "studio-train.png"))
+            shot(page, "09-train")
 
             # --- one recorded rollout of the new run from the Rollout tab, then its replay. The
             # restarted server runs the unmodified `kdil-studio rollout` (the run's network is small).
@@ -260,7 +368,12 @@ def test_training_from_the_train_tab(tmp_path, studio_data, extractor, monkeypat
             with urllib.request.urlopen(f"http://{viewer.netloc}/", timeout=10) as answer:  # the viewer serves
                 assert answer.status == 200
             time.sleep(0.5)
-            page.screenshot(path=str(ARTIFACTS / "studio-rollout.png"))
+            shot(page, "10-roll-out")
+            viewer_page = page.context.new_page()
+            viewer_page.goto(link.get_attribute("href"))
+            viewer_page.wait_for_selector("canvas", timeout=90_000)
+            time.sleep(8.0)  # the wasm viewer loads the recording
+            shot(viewer_page, "11-replay")
             browser.close()
     finally:
         app.stop()
