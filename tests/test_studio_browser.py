@@ -123,7 +123,11 @@ def test_studio_in_a_real_browser(tmp_path, studio_data, extractor, two_episodes
             st = ui.view
             wait_for(lambda: client.camera.image_width > 0, what="the browser camera")
             ui.wait_idle()
-            time.sleep(2.0)  # let SwiftShader draw the cloud
+            try:  # the "software WebGL" notice would sit on every screenshot
+                page.locator(".mantine-Notification-root button").first.click(timeout=5_000)
+            except Exception:
+                pass
+            time.sleep(4.0)  # let SwiftShader draw (and fade in) the cloud
             shot(page, "01-open-session")  # the first view: the object framed
             # A known view: the server sets the browser camera, the browser reports it back.
             client.camera.up_direction = (0.0, 0.0, 1.0)
@@ -172,7 +176,7 @@ def test_studio_in_a_real_browser(tmp_path, studio_data, extractor, two_episodes
             mask = st.object_mask()
             assert mask[[kp["point"] for kp in st.draft("mug")["keypoints"]]].all()
             # Rename keypoint 2 by typing its name and pressing Enter.
-            st.set_view(selected_keypoint=2)
+            ui.select(2)
             ui.wait_idle()
             field = page.locator('xpath=//label[normalize-space()="Keypoint name"]/ancestor::div[.//input][1]//input')
             field.fill("rim")

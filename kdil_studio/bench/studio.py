@@ -72,6 +72,8 @@ def run(session: str = "demo", root: Path = Path("sessions"), repeats: int = 10,
         studio = Studio(open_or_create("bench", tmp_root), extractor=extractor)
         app = StudioServer(studio, port=0)
         try:
+            ui = app.headless()  # a view drawn on the server's own scene: no browser
+            studio = ui.view
             scene = studio.scene()
             length = studio.dataset(studio.key.dataset).episode(0).length
             # --- frame switches: cold (nothing cached) and warm (after the UI's prefetch).
@@ -80,15 +82,18 @@ def run(session: str = "demo", root: Path = Path("sessions"), repeats: int = 10,
             for f in frames:
                 studio._scenes.clear()
                 studio.features._maps.clear()
-                app.set_frame(frame=int(f))
-                cold.append(app.timings_ms["frame_switch"])
+                ui.set_frame(frame=int(f))
+                ui.wait_idle()  # until the cloud is sent
+                cold.append(ui.timings_ms["frame_switch"])
                 for thread in _prefetch_threads():
                     thread.join()
-                app.set_frame(frame=int(f) + 1)
-                warm.append(app.timings_ms["frame_switch"])
+                ui.set_frame(frame=int(f) + 1)
+                ui.wait_idle()
+                warm.append(ui.timings_ms["frame_switch"])
                 for thread in _prefetch_threads():
                     thread.join()
-            app.set_frame(frame=0)
+            ui.set_frame(frame=0)
+            ui.wait_idle()
             scene = studio.scene()
             # --- clicks on visible object points, from a fixed eye.
             eye = np.array([1.05, -0.55, 0.60], np.float32)
@@ -97,8 +102,9 @@ def run(session: str = "demo", root: Path = Path("sessions"), repeats: int = 10,
             targets = [i for i in np.flatnonzero(mask)[::3] if pick(pts, eye, pts[i] - eye) == i][:repeats]
             clicks = []
             for i in targets:
-                app.click(tuple(eye), tuple(pts[i] - eye))
-                clicks.append(app.timings_ms["click"])
+                ui.click(tuple(eye), tuple(pts[i] - eye))
+                ui.wait_idle()  # until the keypoint is drawn
+                clicks.append(ui.timings_ms["click"])
             # --- heatmap repaint on a 100k-point cloud (the real cloud resampled to 100k).
             n = len(scene.cloud)
             idx = np.random.default_rng(0).choice(n, HEATMAP_POINTS, replace=n < HEATMAP_POINTS)
@@ -106,12 +112,14 @@ def run(session: str = "demo", root: Path = Path("sessions"), repeats: int = 10,
             jitter = np.random.default_rng(1).normal(0, 0.001, big.points.shape).astype(np.float32)
             big = dataclasses.replace(big, points=big.points + jitter)
             studio._scene = FrameScene(scene.key, dataclasses.replace(scene.scene, cloud=big, labels=scene.labels[idx]))
-            app.draw_cloud()
-            app.show_heatmap(0)  # switches the color mode (first paint)
+            ui.draw_cloud()
+            ui.show_heatmap(0)  # switches the color mode (first paint)
+            ui.wait_idle()
             heat = []
             for j in range(repeats):
                 t0 = time.perf_counter()
-                app.show_heatmap(j % max(1, len(studio.draft()["keypoints"])))
+                ui.show_heatmap(j % max(1, len(studio.draft()["keypoints"])))
+                ui.wait_idle()  # until repainted
                 heat.append(1000 * (time.perf_counter() - t0))
         finally:
             app.stop()

@@ -94,6 +94,16 @@ class StudioServer:
             return None
         return wrapper
 
+    def headless(self) -> ClientUI:
+        """A view drawn on the server-level GUI and scene (what every browser sees), for scripts and
+        the benchmark that drive the studio without a browser."""
+        with self._clients_lock:
+            ui = ClientUI(self, _Headless(self.server))
+            self._clients[-1] = ui
+        ui.start()
+        ui.wait_idle()
+        return ui
+
     def _on_connect(self, client: Any) -> None:
         """A new browser: its own view and panels, drawn, its camera on the object (or where it last looked)."""
         with self._clients_lock:  # one browser's panels at a time (tab contexts are per thread)
@@ -131,6 +141,19 @@ class StudioServer:
         for ui in self.clients():
             ui.close()
         self.server.stop()
+
+
+class _Headless:
+    """Stands in for a viser client where no browser is: the server's own GUI and scene."""
+
+    client_id = -1
+    camera = None
+
+    def __init__(self, server: Any) -> None:
+        self.gui, self.scene = server.gui, server.scene
+
+    def add_notification(self, title: str, body: str, **_: Any) -> None:
+        print(f"kdil-studio: {title}: {body}", file=sys.stderr)
 
 
 def serve(session: str, host: str = "127.0.0.1", port: int = 8080, root: Path = Path("sessions"),

@@ -61,7 +61,9 @@ class ClientUI:
         self.client = client
         self.view = app.studio.view()
         self.timings_ms: dict[str, float] = {}
-        """Wall time of this browser's last click, heatmap repaint and frame switch, milliseconds."""
+        """Wall time of this browser's last click and frame switch until drawn (sent), milliseconds."""
+        self._pending: dict[str, float] = {}
+        """Timings started and not yet drawn: name -> perf_counter() at the start."""
         self._queue: queue.Queue[tuple[Callable[[], Any], Any] | None] = queue.Queue()
         self._worker = threading.Thread(target=self._work, daemon=True, name=f"kdil-client-{client.client_id}")
         self._draw_lock = threading.RLock()
@@ -197,7 +199,8 @@ class ClientUI:
         bind(i.match_all.on_click, lambda e: later(self._match_all))
         bind(i.jump.on_update, lambda e: later(self._jump, i.jump.value))
         bind(i.run_matches.on_update, lambda e: later(self._run_matches, i.run_matches.value))
-        self.client.camera.on_update(self._on_camera)
+        if self.client.camera is not None:
+            self.client.camera.on_update(self._on_camera)
 
     def cameras(self) -> list[Any]:
         """The cameras of this view's episode."""
@@ -240,6 +243,10 @@ class ClientUI:
         """Select keypoint ``chosen`` (index, the name the browser showed there) or none."""
         self._target_name = None if chosen is None else chosen[1]
         self.view.set_view(selected_keypoint=None if chosen is None else chosen[0])
+
+    def select(self, i: int | None) -> None:
+        """Select keypoint ``i`` in this browser, as its Keypoint dropdown does (queued in order)."""
+        self._queue.put((lambda: self._set_selected(i), None))
 
     def _set_selected(self, i: int | None) -> None:
         """Select keypoint ``i`` of the draft as it is now (after this browser's own edit)."""
@@ -328,15 +335,28 @@ class ClientUI:
         self._camera_timer.daemon = True
         self._camera_timer.start()
 
+    def _start(self, name: str) -> None:
+        self._pending[name] = time.perf_counter()
+
+    def _drawn(self) -> None:
+        """Close the timings started before this redraw."""
+        now = time.perf_counter()
+        for name, t0 in list(self._pending.items()):
+            self.timings_ms[name] = 1000 * (now - t0)
+        self._pending.clear()
+
     def set_frame(self, dataset: str | None = None, episode: int | None = None, frame: int | None = None) -> None:
-        t0 = time.perf_counter()
+        """Show another frame (its timing closes once its cloud is drawn)."""
+        self._start("frame_switch")
         self.view.set_frame(dataset=dataset, episode=episode, frame=frame)
-        self.timings_ms["frame_switch"] = 1000 * (time.perf_counter() - t0)
         self.view.prefetch(self.view.neighbours())
 
-    def show_heatmap(self) -> None:
-        """Colour the cloud by similarity to the selected keypoint (the Inspect tab's chooser selects too)."""
+    def show_heatmap(self, keypoint: int | None = None) -> None:
+        """Colour the cloud by similarity to keypoint ``keypoint`` (default the selected one; the
+        Inspect tab's chooser selects)."""
         st = self.view
+        if keypoint is not None:
+            self._set_selected(keypoint)
         if st.color_mode != "similarity":
             st.set_view(color_mode="similarity")  # redraws the cloud
         else:
@@ -344,21 +364,23 @@ class ClientUI:
 
     def click_event(self, event: Click, mode: str) -> None:
         """What a click in the 3D view does in ``mode`` (one of the Scene tab's *Click does*)."""
-        t0 = time.perf_counter()
+        self._start("click")  # closed once the new keypoint is drawn
         st = self.view
+        changed = None
         if mode == "add keypoint":
             role = st.role
-            i = st.add_keypoint_at(event.ray_origin, event.ray_direction, role=role)
-            if i is None:
+            changed = st.add_keypoint_at(event.ray_origin, event.ray_direction, role=role)
+            if changed is None:
                 self.notify("no keypoint added", f"the click hit no point of the selected object `{role}` "
                             "(table, background or another object); click on its bright points", color="yellow")
-                return
-            self._set_selected(i)
+            else:
+                self._set_selected(changed)
         elif mode == "select object":
-            role = st.select_object_at(event.ray_origin, event.ray_direction)
-            if role is None:
+            changed = st.select_object_at(event.ray_origin, event.ray_direction)
+            if changed is None:
                 self.notify("no object there", "that point belongs to no object (table or background)", color="yellow")
-        self.timings_ms["click"] = 1000 * (time.perf_counter() - t0)
+        if changed is None:
+            self._drawn()  # nothing to draw: the click's time is its pick
 
     def click(self, origin: tuple[float, float, float], direction: tuple[float, float, float]) -> None:
         """A scripted click in the current *Click does* mode (what a browser click does)."""
@@ -367,6 +389,8 @@ class ClientUI:
     def frame_camera(self) -> None:
         """Point the browser at the view: the saved camera, else the current object framed from the front-right."""
         cam = self.client.camera
+        if cam is None:  # no browser
+            return
         saved = self.view.data["view"].get("camera")
         cam.up_direction = (0.0, 0.0, 1.0)
         if saved:
@@ -395,19 +419,20 @@ class ClientUI:
 
     def _redraw(self, what: Change) -> None:
         with self._draw_lock:
-            if what in (Change.SCENE, Change.CLOUD):
-                self.redraw_all()
-            elif what in (Change.VIEW, Change.SHARED_VIEW, Change.TEMPLATE):
-                self.sync_gui()
-                self.draw_cloud()
-                self.draw_keypoints()
-                self.draw_match()
-                if what is Change.TEMPLATE:
-                    self.app.jobs.train.describe_plan()
-            elif what is Change.MATCH:
-                self.draw_cloud()
-                self.draw_keypoints()
-                self.draw_match()
+            self._draw(what)
+            self._drawn()
+
+    def _draw(self, what: Change) -> None:
+        if what in (Change.SCENE, Change.CLOUD):
+            self.redraw_all()
+            return
+        if what is not Change.MATCH:
+            self.sync_gui()
+        self.draw_cloud()
+        self.draw_keypoints()
+        self.draw_match()
+        if what is Change.TEMPLATE:
+            self.app.jobs.train.describe_plan()
 
     def redraw_all(self) -> None:
         with self._draw_lock:
