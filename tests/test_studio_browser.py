@@ -124,7 +124,7 @@ def test_studio_in_a_real_browser(tmp_path, studio_data, extractor, two_episodes
             wait_for(lambda: client.camera.image_width > 0, what="the browser camera")
             ui.wait_idle()
             try:  # the "software WebGL" notice would sit on every screenshot
-                page.locator(".mantine-Notification-root button").first.click(timeout=5_000)
+                page.locator(".mantine-Notification-closeButton").first.click(timeout=5_000)
             except Exception:
                 pass
             time.sleep(4.0)  # let SwiftShader draw (and fade in) the cloud
@@ -191,7 +191,7 @@ def test_studio_in_a_real_browser(tmp_path, studio_data, extractor, two_episodes
             page.get_by_role("button", name="Heatmap of selected keypoint").click()
             wait_for(lambda: st.color_mode == "similarity", what="heatmap")
             ui.wait_idle()
-            assert "keypoint **2: rim**" in ui.inspect.scale.content
+            assert "keypoint <b>2: rim</b>" in ui.inspect.scale.content
             time.sleep(1.0)
             shot(page, "04-heatmap")
             page.get_by_role("button", name="Match this frame").click()
@@ -199,7 +199,7 @@ def test_studio_in_a_real_browser(tmp_path, studio_data, extractor, two_episodes
             assert result.ok and int(result.inliers.sum()) == 7
             assert np.abs(result.positions - st.template().positions).max() < 1e-6
             ui.wait_idle()
-            assert "fine err mm" in ui.inspect.match_info.content  # the simulator knows the truth
+            assert "error mm t1 / c / f" in ui.inspect.match_info.content  # the simulator knows the truth
 
             # --- another episode (another mug): match there, compare top-1 / coarse / fine.
             st.set_view(color_mode="rgb")
@@ -207,6 +207,9 @@ def test_studio_in_a_real_browser(tmp_path, studio_data, extractor, two_episodes
             assert st.key.episode == 1
             page.get_by_role("button", name="Match this frame").click()
             wait_for(lambda: st.last_match_key == st.key, what="a match on episode 1")
+            page.get_by_role("tab", name="Scene").click()
+            page.get_by_role("button", name="Frame the object").click()  # closer, for the screenshots
+            page.get_by_role("tab", name="Inspect").click()
             ui.wait_idle()
             info = ui.inspect.match_info.content
             assert "RANSAC inliers" in info and info.count("| kp") + info.count("| rim") >= 7
@@ -235,7 +238,7 @@ def test_studio_in_a_real_browser(tmp_path, studio_data, extractor, two_episodes
 
             again = match(template, st.scene().cloud, backend=extractor.backend())
             assert again.ok and np.abs(again.positions - template.positions).max() < 1e-6
-            page.get_by_text("wrote `templates/exports/mug.json`").first.wait_for(timeout=30_000)
+            page.get_by_text("templates/exports/mug.json").first.wait_for(timeout=30_000)
             time.sleep(0.5)
             shot(page, "07-export")
 

@@ -419,9 +419,15 @@ def test_undo_history_and_the_shown_match_survive_a_restart(studio, extractor):
     assert again.undo() and again.draft()["keypoints"][0]["name"] == "kp00"  # the rename, undone after a restart
     assert again.undo() and again.draft()["keypoints"] == [] and not again.undo()
     assert again.redo() and len(again.draft()["keypoints"]) == 6
-    # A damaged history file starts an empty history instead of failing.
-    (studio.folder / "studio" / "history.json").write_text("{ nope")
-    assert not Studio(SessionStore(studio.folder), extractor=extractor).undo()
+    # A torn last line (a crash while appending) is skipped; the log goes on after it.
+    log = studio.folder / "studio" / "history.jsonl"
+    with open(log, "a") as f:
+        f.write('{"op": "reco')
+    third = Studio(SessionStore(studio.folder), extractor=extractor)
+    third.rename_keypoint(1, "handle")
+    fourth = Studio(SessionStore(studio.folder), extractor=extractor)
+    assert fourth.undo() and fourth.draft()["keypoints"][1]["name"] == "kp01"
+    assert fourth.undo() and fourth.draft()["keypoints"] == []
 
 
 def test_match_error_against_the_ground_truth_of_the_episode(studio):
@@ -446,3 +452,17 @@ def test_match_error_against_the_ground_truth_of_the_episode(studio):
     # Once the draft is edited the matched template's source frame is unknown: no truth.
     studio.delete_keypoint(0)
     assert studio.truth() is None
+
+
+def test_history_log_compacts_and_replays_the_same_stacks(tmp_path):
+    from kdil_studio.studio.model import History
+
+    log = tmp_path / "history.jsonl"
+    h = History(limit=3, path=log)
+    for i in range(20):
+        h.record("mug", {"n": i}, {"n": i + 1})
+    assert h.undo() == ("mug", {"n": 19}) and h.undo() == ("mug", {"n": 18})
+    assert len(log.read_text().splitlines()) <= 4 * 3  # compacted, not 22 lines
+    again = History(limit=3, path=log)
+    assert again.redo() == ("mug", {"n": 19})  # redo gives the draft after
+    assert again.undo() == ("mug", {"n": 18}) and again.undo() == ("mug", {"n": 17}) and again.undo() is None

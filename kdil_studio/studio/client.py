@@ -15,6 +15,7 @@ browser showed), never "whatever is selected when the thread pool gets to it".
 
 from __future__ import annotations
 
+import html
 import queue
 import sys
 import threading
@@ -174,6 +175,7 @@ class ClientUI:
             bind(box.on_update, lambda e: later(st.set_cameras, s.chosen_cameras()))
         bind(s.show_frustums.on_update, lambda e: later(self.draw_static))
         bind(s.show_workspace.on_update, lambda e: later(self.draw_static))
+        bind(s.frame_object.on_click, lambda e: later(self.frame_object))
         bind(self.client.scene.on_click(), lambda e: later(
             self.click_event, Click(tuple(e.ray_origin), tuple(e.ray_direction), e.client), s.click_mode.value)
             if e.ray_origin is not None else None)
@@ -387,15 +389,20 @@ class ClientUI:
         self.click_event(Click(origin, direction), self.scene.click_mode.value)
 
     def frame_camera(self) -> None:
-        """Point the browser at the view: the saved camera, else the current object framed from the front-right."""
+        """Point the browser where it last looked (the session's saved camera), else at the object."""
+        saved = self.view.data["view"].get("camera")
+        if saved and self.client.camera is not None:
+            self.client.camera.up_direction = (0.0, 0.0, 1.0)
+            self.client.camera.position, self.client.camera.look_at = tuple(saved["position"]), tuple(saved["look_at"])
+        else:
+            self.frame_object()
+
+    def frame_object(self) -> None:
+        """Point the browser at the current object from the front-right, at 3 times its size."""
         cam = self.client.camera
         if cam is None:  # no browser
             return
-        saved = self.view.data["view"].get("camera")
         cam.up_direction = (0.0, 0.0, 1.0)
-        if saved:
-            cam.position, cam.look_at = tuple(saved["position"]), tuple(saved["look_at"])
-            return
         ws = self.view.data["cloud"]["workspace"]
         centre = (np.asarray(ws["lower"], np.float64) + np.asarray(ws["upper"], np.float64)) / 2
         size = 0.25
@@ -499,7 +506,8 @@ class ClientUI:
             f"no `templates/{st.role}.json` yet: training needs at least 3 keypoints"
         a.table.content = f"**{draft['name']}** ({st.role}): {len(kps)} keypoints{where}; {file}\n\n" + "\n".join(rows)
         if st.color_mode == "similarity" and sel_label != NONE:
-            i.scale.content = scale_html(f"Heatmap: similarity to keypoint **{sel_label}** of `{st.role}`")
+            i.scale.content = scale_html(f"Heatmap: similarity to keypoint <b>{html.escape(sel_label)}</b> of "
+                                         f"<code>{html.escape(st.role)}</code>")
         elif st.color_mode == "similarity":
             i.scale.content = scale_html("Heatmap: select a keypoint to show")
         else:
@@ -640,20 +648,19 @@ class ClientUI:
                                   FINE_COLOR, thickness=0.0015)
         truth = st.truth()
         disp = result.displacement()
-        head = "| # | name | status | RANSAC | feat. dist | coarse→fine mm | cands |"
+        head = "| # | name | status | RANSAC | feat. dist | c→f mm |"
         if truth is not None:
-            head += " top-1 err mm | coarse err mm | fine err mm |"
+            head += " error mm t1 / c / f |"
         rows = [head, "|" + "---|" * (head.count("|") - 1)]
         for j, name in enumerate(names):
             fd = result.feature_distance[j]
             ransac = "–" if result.method == "top1" or result.transform is None else \
                 "inlier" if result.inliers[j] else "**outlier**"
             row = (f"| {j} | {name} | {result.status[j].value} | {ransac} | {'-' if np.isnan(fd) else f'{fd:.3f}'} | "
-                   f"{'-' if np.isnan(disp[j]) else f'{1000 * disp[j]:.1f}'} | {int(result.candidate_counts[j])} |")
+                   f"{'-' if np.isnan(disp[j]) else f'{1000 * disp[j]:.1f}'} |")
             if truth is not None:
-                for key in ("top1", "coarse", "fine"):
-                    pts = shown[key]
-                    row += " - |" if pts is None else f" {1000 * np.linalg.norm(pts[j] - truth[j]):.1f} |"
+                row += " " + " / ".join("-" if shown[k] is None else f"{1000 * np.linalg.norm(shown[k][j] - truth[j]):.0f}"
+                                        for k in ("top1", "coarse", "fine")) + " |"
             rows.append(row)
         if result.transform is not None:
             tr = result.transform

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from kdil_studio.errors import FormatError, InputError, KdilError, NotFoundError
-from kdil_studio.io import atomic_write_json, read_json
+from kdil_studio.io import atomic_write_json, atomic_write_text, read_json
 from kdil_studio.geometry.scene import CloudConfig, FeatureCache, frame_cloud
 from kdil_studio.matching.dataset import DatasetMatcher, FrameMatch, failure
 import kdil_studio.session.format as fmt
@@ -41,11 +41,11 @@ from kdil_studio.studio.events import Change
 from kdil_studio.studio.scene import FrameKey, FrameScene, nearest_point, pick
 
 HISTORY_LIMIT = 100
-"""Undo steps kept (in memory and in ``studio/history.json``)."""
+"""Undo steps kept (in memory and in ``studio/history.jsonl``)."""
 EXPORTS = "exports"
 """Folder of exported copies inside the session's templates folder."""
 STATE_DIR = "studio"
-"""Folder of the studio's own state inside the session: ``history.json`` (undo/redo) and
+"""Folder of the studio's own state inside the session: ``history.jsonl`` (undo/redo) and
 ``last_match.json`` (the match result shown), so both survive a restart or reload."""
 PER_VIEW = ("selected_keypoint", "color_mode")
 """View settings each browser has for itself (the others are the session's)."""
@@ -77,8 +77,10 @@ def confine(base: Path, user_path: str, roots: Sequence[Path] = ()) -> Path:
 class History:
     """Undo/redo of template drafts: each entry is (object role, draft before, draft after).
 
-    With ``path`` every change is written there atomically and a new History reads it back,
-    so the undo history survives a server restart; an unreadable file starts an empty one.
+    With ``path`` every change is appended to that log (one JSON line: a new entry, an undo,
+    a redo), so the undo history survives a server restart and an edit costs one line, not a
+    rewrite; a new History replays the log. A torn last line (a crash while appending) is
+    skipped; the log is compacted (rewritten atomically) once it holds 4 times ``limit`` lines.
     """
 
     def __init__(self, limit: int = HISTORY_LIMIT, path: Path | None = None) -> None:
@@ -86,42 +88,66 @@ class History:
         self.path = path
         self._undo: list[tuple[str, dict, dict]] = []
         self._redo: list[tuple[str, dict, dict]] = []
+        self._lines = 0
+        self._torn = False
         if path is not None and path.is_file():
-            try:
-                data = read_json(path, "studio undo history")
-                self._undo = [(str(r), dict(b), dict(a)) for r, b, a in data["undo"]][-limit:]
-                self._redo = [(str(r), dict(b), dict(a)) for r, b, a in data["redo"]][-limit:]
-            except (KdilError, KeyError, TypeError, ValueError):
-                self._undo, self._redo = [], []
+            text = path.read_text(encoding="utf-8", errors="replace")
+            self._torn = bool(text) and not text.endswith("\n")
+            for line in text.splitlines():
+                try:
+                    self._apply(json.loads(line))
+                except (ValueError, KeyError, TypeError, IndexError):
+                    continue  # a torn or foreign line
+                self._lines += 1
 
-    def _save(self) -> None:
-        if self.path is not None:
-            atomic_write_json(self.path, {"undo": [list(e) for e in self._undo],
-                                          "redo": [list(e) for e in self._redo]})
+    def _apply(self, op: dict) -> None:
+        kind = op["op"]
+        if kind == "record":
+            self._undo.append((str(op["role"]), dict(op["before"]), dict(op["after"])))
+            del self._undo[: -self.limit]
+            self._redo.clear()
+        elif kind == "undo" and self._undo:
+            self._redo.append(self._undo.pop())
+        elif kind == "redo" and self._redo:
+            self._undo.append(self._redo.pop())
+
+    def _log(self, op: dict) -> None:
+        if self.path is None:
+            return
+        self._lines += 1
+        if self._lines > 4 * self.limit:  # compact: the stacks as records, then the undos that made the redo stack
+            ops = [{"op": "record", "role": r, "before": b, "after": a} for r, b, a in (*self._undo, *reversed(self._redo))]
+            ops += [{"op": "undo"}] * len(self._redo)
+            atomic_write_text(self.path, "".join(json.dumps(o) + "\n" for o in ops))
+            self._lines = len(ops)
+            return
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.path, "a", encoding="utf-8") as f:
+            f.write(("\n" if self._torn else "") + json.dumps(op) + "\n")
+        self._torn = False
 
     def record(self, role: str, before: dict, after: dict) -> None:
         if before == after:
             return
-        self._undo.append((role, copy.deepcopy(before), copy.deepcopy(after)))
-        del self._undo[: -self.limit]
-        self._redo.clear()
-        self._save()
+        op = {"op": "record", "role": role, "before": copy.deepcopy(before), "after": copy.deepcopy(after)}
+        self._apply(op)
+        self._log(op)
 
     def undo(self) -> tuple[str, dict] | None:
         """(role, draft to restore) or None when there is nothing to undo."""
         if not self._undo:
             return None
-        entry = self._undo.pop()
-        self._redo.append(entry)
-        self._save()
+        self._apply({"op": "undo"})
+        self._log({"op": "undo"})
+        entry = self._redo[-1]
         return entry[0], copy.deepcopy(entry[1])
 
     def redo(self) -> tuple[str, dict] | None:
         if not self._redo:
             return None
-        entry = self._redo.pop()
-        self._undo.append(entry)
-        self._save()
+        self._apply({"op": "redo"})
+        self._log({"op": "redo"})
+        entry = self._undo[-1]
         return entry[0], copy.deepcopy(entry[2])
 
     @property
@@ -158,7 +184,7 @@ class Studio:
         root = shared._root if shared is not None else self
         self._root: Studio = root
         if shared is None:
-            self.history = History(path=self.folder / STATE_DIR / "history.json")
+            self.history = History(path=self.folder / STATE_DIR / "history.jsonl")
             self._lock = threading.RLock()
             self._datasets: dict[str, Any] = {}
             self._extractor = extractor

@@ -33,6 +33,7 @@ class ScenePanel:
             """Camera name -> its checkbox (fuse this camera into the cloud)."""
             self.show_frustums = gui.add_checkbox("Show frustums", initial_value=True)
             self.show_workspace = gui.add_checkbox("Show workspace box", initial_value=True)
+        self.frame_object = gui.add_button("Frame the object", hint="point the 3D view at the selected object")
         self.info = gui.add_markdown("")
 
     def chosen_cameras(self) -> list[str]:
