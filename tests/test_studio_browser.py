@@ -124,7 +124,9 @@ def test_studio_in_a_real_browser(tmp_path, studio_data, extractor, two_episodes
             wait_for(lambda: client.camera.image_width > 0, what="the browser camera")
             ui.wait_idle()
             try:  # the "software WebGL" notice would sit on every screenshot
-                page.locator(".mantine-Notification-closeButton").first.click(timeout=5_000)
+                notice = page.locator(".mantine-Notification-root", has_text="Software WebGL")
+                notice.first.wait_for(timeout=15_000)
+                notice.first.locator("button").first.click(timeout=5_000)
             except Exception:
                 pass
             time.sleep(4.0)  # let SwiftShader draw (and fade in) the cloud
@@ -225,7 +227,9 @@ def test_studio_in_a_real_browser(tmp_path, studio_data, extractor, two_episodes
             ui.inspect.links.value = False
 
             # --- export from the Annotate tab; the file validates and matches back.
-            st.set_frame(episode=0, frame=0)
+            ui.set_frame(episode=0, frame=0)
+            ui.wait_idle()
+            ui.frame_object()
             page.get_by_role("tab", name="Annotate").click()
             assert (st.folder / "templates" / "mug.json").is_file()  # written from the draft by every edit
             page.get_by_role("button", name="Export a copy").click()

@@ -130,9 +130,7 @@ class StudioServer:
     def _refresh_session(self) -> None:
         changed = self.studio.store.refresh()
         for ui in self.clients():
-            if changed:
-                ui.redraw_all()
-            ui.list_runs()
+            ui.refresh(redraw=changed)
 
     def stop(self) -> None:
         """Stop serving (background jobs keep running; a new server finds them again)."""

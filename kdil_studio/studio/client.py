@@ -441,6 +441,11 @@ class ClientUI:
         if what is Change.TEMPLATE:
             self.app.jobs.train.describe_plan()
 
+    def refresh(self, redraw: bool) -> None:
+        """Once a second (the server's poll): list the runs again and, when another process changed
+        the session file, redraw everything (queued, like every drawing of this browser)."""
+        self._queue.put(((lambda: (self.redraw_all(), self.list_runs())) if redraw else self.list_runs, None))
+
     def redraw_all(self) -> None:
         with self._draw_lock:
             self.sync_gui()

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from kdil_studio.errors import FormatError, InputError, KdilError, NotFoundError
+from kdil_studio.errors import InputError, KdilError, NotFoundError
 from kdil_studio.io import atomic_write_json, atomic_write_text, read_json
 from kdil_studio.geometry.scene import CloudConfig, FeatureCache, frame_cloud
 from kdil_studio.matching.dataset import DatasetMatcher, FrameMatch, failure
