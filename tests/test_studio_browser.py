@@ -310,7 +310,7 @@ def test_training_from_the_train_tab(tmp_path, studio_data, extractor, monkeypat
             st.sample(k=4)
             hashes = {r: file_hash(st.folder / "templates" / f"{r}.json") for r in ("coaster", "mug")}
             page.get_by_role("tab", name="Train").click()
-            page.get_by_text(hashes["mug"][7:19]).first.wait_for(timeout=30_000)  # the tab names what trains
+            page.get_by_text(hashes["mug"][7:19]).filter(visible=True).first.wait_for(timeout=30_000)  # the tab names what trains
             app.jobs.train.obs.value, app.jobs.train.steps.value = "fine", 600
             app.jobs.train.tiny.value = True  # `kdil-studio train --tiny`: seconds, not minutes
             page.get_by_role("button", name="Start training").click()

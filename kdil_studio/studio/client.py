@@ -74,6 +74,7 @@ class ClientUI:
         self._jumps: dict[str, tuple[dict[str, Any], Any]] = {}
         """Jump label -> (stored row, the template it matched)."""
         self._camera_timer: threading.Timer | None = None
+        self._closed = False
         self._target_name: str | None = None
         """The name of the keypoint this browser selected: the one its edits target (worker thread only)."""
         self._typed_lock = threading.Lock()
@@ -106,11 +107,20 @@ class ClientUI:
             fn, _ = item
             try:
                 fn()
-            except KdilError as exc:
-                self.notify("error", str(exc))
-            except Exception as exc:  # a bug: say so without a traceback in the page
-                traceback.print_exc(file=sys.stderr)
-                self.notify("internal error", f"{type(exc).__name__}: {exc} (details in the server log)")
+            except Exception:
+                if self._closed:  # the browser left while we drew for it: nothing to tell
+                    continue
+                self._report()
+
+    def _report(self) -> None:
+        """Tell this browser about the exception being handled: a KdilError as its one line, a bug with its type."""
+        try:
+            raise
+        except KdilError as exc:
+            self.notify("error", str(exc))
+        except Exception as exc:  # a bug: say so without a traceback in the page
+            traceback.print_exc(file=sys.stderr)
+            self.notify("internal error", f"{type(exc).__name__}: {exc} (details in the server log)")
 
     def _bind(self, register: Callable[[Callable], Any], make: Callable[[Any], Callable[[], Any] | None]) -> None:
         """Register an in-order callback: ``make(event)`` runs on viser's event loop as the event
@@ -132,6 +142,7 @@ class ClientUI:
             raise TimeoutError("the browser's events were not applied in time")
 
     def close(self) -> None:
+        self._closed = True
         self._queue.put(None)
         if self._camera_timer is not None:
             self._camera_timer.cancel()
@@ -483,6 +494,9 @@ class ClientUI:
         s.object.value = st.role
         s.color_mode.value = st.color_mode
         s.point_size.value = 1000 * st.data["view"]["point_size"]
+        chosen = st.data["cloud"]["cameras"]
+        for name, box in s.cameras.items():
+            box.value = not chosen or name in chosen
         draft = st.draft()
         a.template_name.value = draft["name"]
         kps = draft["keypoints"]
