@@ -466,3 +466,25 @@ def test_history_log_compacts_and_replays_the_same_stacks(tmp_path):
     again = History(limit=3, path=log)
     assert again.redo() == ("mug", {"n": 19})  # redo gives the draft after
     assert again.undo() == ("mug", {"n": 18}) and again.undo() == ("mug", {"n": 17}) and again.undo() is None
+
+
+def test_the_first_view_opens_on_the_task_dataset_not_the_first_by_name(tmp_path, studio_data, extractor):
+    from kdil_studio.data.dataset import EpisodeDataset
+    from kdil_studio.data.episode import Episode
+
+    folder = make_session(tmp_path, "s", studio_data, preset="mug")
+    src = EpisodeDataset.open(studio_data["dataset"])
+    frame = src.episode(0).frame(0)
+    other = EpisodeDataset.create(folder / "a_drawer.zarr", src.cameras)  # sorts first, another task's objects
+    other.append(Episode(cameras=src.cameras, frames={k: v[None] for k, v in frame.items()},
+                         objects=["cabinet", "drawer"], task="drawer"))
+    store = SessionStore(folder)
+    store.update(lambda d: d["current"].update(dataset="a_drawer.zarr"))
+    studio = Studio(store, extractor=extractor)
+    assert studio.datasets() == ["a_drawer.zarr", "mug_seen.zarr"]
+    assert studio.task_datasets() == ["mug_seen.zarr", "a_drawer.zarr"]
+    assert studio.key.dataset == "mug_seen.zarr" and studio.role == "mug"
+    # Once the user has worked (a keypoint exists), the session's last frame is where a view opens.
+    studio.set_frame(dataset="a_drawer.zarr")
+    studio.sample(k=3, seed=0)
+    assert Studio(SessionStore(folder), extractor=extractor).key.dataset == "a_drawer.zarr"
