@@ -37,6 +37,12 @@ IMAGES = Path(__file__).resolve().parent.parent / "docs" / "images"
 IMAGE_LIMIT = 300_000
 """Bytes: the most a walkthrough screenshot may weigh in the repository."""
 EYE = np.array([1.05, -0.55, 0.60])
+HIDE_WEBGL_NOTICE = """document.addEventListener("DOMContentLoaded", () => {
+  const style = document.createElement("style");
+  style.textContent = "#webgl-software-rendering { display: none !important; }";
+  document.head.appendChild(style);
+});"""
+"""viser's "software WebGL" notice (SwiftShader here) would sit on every screenshot; the studio's own notices stay."""
 
 
 def shot(page, name: str) -> Path:
@@ -82,6 +88,7 @@ def open_studio(p, url: str, height: int):
     browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
     page = browser.new_page(viewport={"width": 1280, "height": height})
     page.set_default_timeout(90_000)  # WebGL on SwiftShader is slow on a busy 2-core machine
+    page.add_init_script(HIDE_WEBGL_NOTICE)
     page.goto(url)
     page.wait_for_selector("canvas", timeout=60_000)
     return browser, page
@@ -123,12 +130,6 @@ def test_studio_in_a_real_browser(tmp_path, studio_data, extractor, two_episodes
             st = ui.view
             wait_for(lambda: client.camera.image_width > 0, what="the browser camera")
             ui.wait_idle()
-            try:  # the "software WebGL" notice would sit on every screenshot
-                notice = page.locator(".mantine-Notification-root", has_text="Software WebGL")
-                notice.first.wait_for(timeout=15_000)
-                notice.first.locator("button").first.click(timeout=5_000)
-            except Exception:
-                pass
             time.sleep(4.0)  # let SwiftShader draw (and fade in) the cloud
             shot(page, "01-open-session")  # the first view: the object framed
             # A known view: the server sets the browser camera, the browser reports it back.
@@ -311,11 +312,12 @@ def test_training_from_the_train_tab(tmp_path, studio_data, extractor, monkeypat
             hashes = {r: file_hash(st.folder / "templates" / f"{r}.json") for r in ("coaster", "mug")}
             page.get_by_role("tab", name="Train").click()
             page.get_by_text(hashes["mug"][7:19]).filter(visible=True).first.wait_for(timeout=30_000)  # the tab names what trains
-            app.jobs.train.obs.value, app.jobs.train.steps.value = "fine", 600
+            steps_asked = 1500  # long enough that a reload and a restart (each browser's view rebuilt) fit in
+            app.jobs.train.obs.value, app.jobs.train.steps.value = "fine", steps_asked
             app.jobs.train.tiny.value = True  # `kdil-studio train --tiny`: seconds, not minutes
             page.get_by_role("button", name="Start training").click()
             job = wait_for(app.jobs.train.shown, what="the job the click started")
-            assert (job.run, job.params["steps"], job.params["obs"]) == ("mug_fine_s0", 600, "fine")
+            assert (job.run, job.params["steps"], job.params["obs"]) == ("mug_fine_s0", steps_asked, "fine")
             run_json = st.folder / "runs" / "mug_fine_s0" / "run.json"
             wait_for(run_json.exists, timeout=120, what="the run's run.json")
             assert json.loads(run_json.read_text())["templates"] == hashes  # what was annotated is what trains
@@ -334,7 +336,7 @@ def test_training_from_the_train_tab(tmp_path, studio_data, extractor, monkeypat
             page.locator(f'input[value="{label}"]').first.wait_for(state="attached", timeout=30_000)
             bar = page.get_by_role("progressbar").first
             seen = set()
-            end = time.time() + 150
+            end = time.time() + 400
             while app.jobs.manager.job(job.id).status == "running" and time.time() < end:
                 seen.add(float(bar.get_attribute("aria-valuenow")))
                 time.sleep(0.1)
@@ -345,7 +347,7 @@ def test_training_from_the_train_tab(tmp_path, studio_data, extractor, monkeypat
             page.get_by_text("finished").first.wait_for(timeout=10_000)
 
             steps, losses = app.jobs.train.plot.data
-            assert steps.tolist() == list(range(10, 601, 10)) and np.all(np.isfinite(losses))
+            assert steps.tolist() == list(range(10, steps_asked + 1, 10)) and np.all(np.isfinite(losses))
             page.locator(".uplot .u-over").first.hover()  # the legend shows the loss under the cursor
             legend = page.locator(".uplot .u-legend .u-series").nth(1).locator(".u-value")
             shown = wait_for(lambda: legend.inner_text().strip() not in ("", "--") and legend.inner_text(),
@@ -380,9 +382,9 @@ def test_training_from_the_train_tab(tmp_path, studio_data, extractor, monkeypat
                 assert answer.status == 200
             time.sleep(0.5)
             shot(page, "10-roll-out")
-            viewer_page = page.context.new_page()
+            viewer_page = browser.new_page(viewport={"width": 1280, "height": 800})
             viewer_page.goto(link.get_attribute("href"))
-            viewer_page.wait_for_selector("canvas", timeout=90_000)
+            viewer_page.wait_for_selector("canvas.visible", timeout=240_000)  # the wasm viewer starts slowly here
             time.sleep(8.0)  # the wasm viewer loads the recording
             shot(viewer_page, "11-replay")
             browser.close()
