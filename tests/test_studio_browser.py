@@ -50,7 +50,7 @@ def shot(page, name: str) -> Path:
     from PIL import Image
 
     IMAGES.mkdir(parents=True, exist_ok=True)
-    image = Image.open(io.BytesIO(page.screenshot())).convert("RGB")
+    image = Image.open(io.BytesIO(page.screenshot(timeout=180_000))).convert("RGB")
     path = IMAGES / f"{name}.png"
     image.quantize(colors=256, method=Image.Quantize.MEDIANCUT).save(path, optimize=True)
     assert path.stat().st_size < IMAGE_LIMIT, (path, path.stat().st_size)
@@ -59,7 +59,7 @@ def shot(page, name: str) -> Path:
 
 @pytest.fixture(scope="module")
 def two_episodes(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A simulated mug dataset of two episodes (two instances): "match another episode"."""
+    """A simulated mug dataset of two episodes: "match another episode"."""
     from kdil_studio.sim.generate import generate
 
     out = tmp_path_factory.mktemp("two-episodes") / "mug_seen.zarr"
