@@ -10,7 +10,7 @@ from __future__ import annotations
 import threading
 import time
 
-import msgpack
+import msgspec.msgpack
 import pytest
 import viser
 from websockets.sync.client import connect
@@ -30,7 +30,7 @@ class WireClient:
         self._reader = threading.Thread(target=self._drain, daemon=True)
         self._reader.start()
         # A page counts as connected once it reports its camera.
-        self.ws.send(msgpack.packb({"type": "ViewerCameraMessage", "wxyz": [1.0, 0.0, 0.0, 0.0],
+        self.ws.send(msgspec.msgpack.encode({"type": "ViewerCameraMessage", "wxyz": [1.0, 0.0, 0.0, 0.0],
                                     "position": [1.0, -0.5, 0.6], "fov": 0.9, "near": 0.01, "far": 100.0,
                                     "image_height": 720, "image_width": 1280, "look_at": [0.5, 0.0, 0.05],
                                     "up_direction": [0.0, 0.0, 1.0]}))
@@ -44,12 +44,12 @@ class WireClient:
 
     def update(self, handle, value) -> None:
         """What a page sends when the user changes an input (or clicks a button: value True)."""
-        self.ws.send(msgpack.packb({"type": "GuiUpdateMessage", "uuid": handle._impl.uuid,
+        self.ws.send(msgspec.msgpack.encode({"type": "GuiUpdateMessage", "uuid": handle._impl.uuid,
                                     "updates": {"value": value}}))
 
     def submit(self, form) -> None:
         """What a page sends on Enter in a form's text input."""
-        self.ws.send(msgpack.packb({"type": "GuiFormSubmitMessage", "uuid": form._impl.uuid}))
+        self.ws.send(msgspec.msgpack.encode({"type": "GuiFormSubmitMessage", "uuid": form._impl.uuid}))
 
     def close(self) -> None:
         self.ws.close()
