@@ -12,7 +12,7 @@
    refuses instead (unless port 0, any free port, was asked for).
 3. **Only the studio's GUI events.** A client may set the ``value`` of a visible, enabled
    input the studio made, with a value of the input's kind (an option of a dropdown, a
-   number inside a slider's range, a bounded text), click in the scene and drag the gizmo;
+   number inside a slider's range, a bounded text), click in the scene, drag the gizmo and submit a form (Enter);
    every other message (setting ``disabled`` or ``label`` of a handle, share-URL requests,
    uploads, commands, node drags) is dropped with one line on the server's stderr.
 
@@ -180,6 +180,7 @@ def _filter_messages(server: Any) -> None:
     scene = {m.ScenePointerMessage, m.SceneNodeClickMessage, m.TransformControlsUpdateMessage,
              m.TransformControlsDragStartMessage, m.TransformControlsDragEndMessage}
     replies = {m.ViewerCameraMessage, m.GetRenderResponseMessage, m.LocalStorageGetItemResponseMessage}
+    forms = {m.GuiFormSubmitMessage, m.GuiFormDirtyMessage}  # Enter in a form: the studio's on_submit callbacks
 
     def install(handler: Any, gui: Any, allowed: set[type]) -> None:
         dispatch = handler._handle_incoming_message
@@ -193,10 +194,10 @@ def _filter_messages(server: Any) -> None:
 
         handler._handle_incoming_message = filtered
 
-    install(server._websock_server, server.gui, scene)
+    install(server._websock_server, server.gui, scene | forms)
 
     def on_connect(client: Any) -> None:
-        install(client._websock_connection, client.gui, scene | replies)
+        install(client._websock_connection, client.gui, scene | replies | forms)
 
     server.on_client_connect(on_connect)
 
