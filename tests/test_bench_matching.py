@@ -99,7 +99,7 @@ def test_table_removal_drops_exactly_the_table(envs):
 
 
 def test_row_schema_and_table():
-    tally = ma._Tally()
+    tally = ma.Tally()
     names = ("rim", "handle", "base")
     key = ("mug", "kdil-dense", "fps", "coarse+fine", "in")
     tally.add(key, np.array([0.01, 0.02, 0.05]), 12.0, {"instance": "mug_a", "opening_cm": ma.opening_bin(0.047)},

@@ -44,6 +44,7 @@ from kdil_studio.matching.pipeline import match
 from kdil_studio.template.model import FeatureBackend, KnowledgeTemplate, Keypoint
 from kdil_studio.template.packaged import SHIPPED_DIR
 from kdil_studio.bench.shipped_templates import TEMPLATE_SEED, build_template
+from kdil_studio.bench.tally import GROUPS, MATCHED_CM, Tally
 
 if TYPE_CHECKING:
     from kdil_studio.sim.world import SimEnv
@@ -56,17 +57,11 @@ N_SCENES_QUICK = 6
 """Scenes per category with ``--quick``."""
 METHODS = (("top1", "top1"), ("coarse", "coarse"), ("fine", "coarse+fine"))
 """(pipeline method, row label)."""
-MATCHED_CM = 3.0
-"""A keypoint is matched when its error is below this (paper, Table IV)."""
 HIDDEN_M = 0.01
 """A keypoint is hidden in a scene when no cloud point lies this close to its true position:
 only the coarse fit can place it (fine matching searches the visible cloud)."""
 GOAL = {"mean_error_cm": 1.5, "matched_rate": 0.9}
 """Issue goal for kdil-dense coarse+fine, unseen instances, table in, every category."""
-GROUPS = ("instance", "opening_cm")
-"""Breakdowns of the simulated rows: by unseen instance, and by the drawer's opening in
-1 cm bins (``"0-1"`` … ``"4-5"``): the eval scenes open it 0-5 cm while a template is
-rigid, so its tray keypoints and its cabinet keypoints disagree more the wider it is open."""
 ORACLE = "oracle"
 """Backend label of the oracle-feature rows."""
 SCENE_SEED0 = 1000
@@ -105,76 +100,6 @@ def oracle_template(template: KnowledgeTemplate, parts: np.ndarray) -> Knowledge
                              keypoints=kps, provenance=template.provenance)
 
 
-class _Tally:
-    """Errors (m), hidden flags, times (ms) and keypoint names per row key, and the errors per
-    (row key, group value) for the breakdowns of :data:`GROUPS`."""
-
-    def __init__(self) -> None:
-        self.errors: dict[tuple, list[np.ndarray]] = {}
-        self.hidden: dict[tuple, list[np.ndarray]] = {}
-        self.times: dict[tuple, list[float]] = {}
-        self.scenes: dict[tuple, int] = {}
-        self.by_group: dict[str, dict[tuple, list[np.ndarray]]] = {g: {} for g in GROUPS}
-        self.names: dict[tuple, tuple[str, ...]] = {}
-
-    def add(self, key: tuple, errors: np.ndarray, ms: float, groups: dict[str, str] | None = None,
-            hidden: np.ndarray | None = None, names: tuple[str, ...] | None = None) -> None:
-        """One scene's (K,) errors (m) under ``key``; ``groups`` names the scene's value of some
-        of :data:`GROUPS` (e.g. ``{"instance": "mug_tall_red"}``), ``hidden`` (K,) bool marks
-        keypoints whose true position the cloud does not show (default: none), ``names`` the K
-        keypoint names."""
-        errors = np.asarray(errors, dtype=np.float64)
-        hidden = np.zeros(errors.shape, bool) if hidden is None else np.asarray(hidden, bool)
-        self.errors.setdefault(key, []).append(errors)
-        self.hidden.setdefault(key, []).append(hidden)
-        self.times.setdefault(key, []).append(float(ms))
-        self.scenes[key] = self.scenes.get(key, 0) + 1
-        for group, value in (groups or {}).items():
-            self.by_group[group].setdefault((*key, value), []).append(errors)
-        if names is not None:
-            self.names[key] = tuple(names)
-
-    def rows(self, fields: tuple[str, ...]) -> list[dict]:
-        out = []
-        for key, errs in self.errors.items():
-            e = np.concatenate(errs) * 100.0
-            seen = ~np.concatenate(self.hidden[key])
-            out.append({
-                **dict(zip(fields, key)),
-                "mean_error_cm": float(e.mean()),
-                "median_error_cm": float(np.median(e)),
-                "matched_rate": float(np.mean(e < MATCHED_CM)),
-                "median_ms": float(np.median(self.times[key])),
-                "n_scenes": self.scenes[key],
-                "n_keypoints": int(e.size),
-                "hidden_rate": float(1.0 - seen.mean()),
-                "visible_mean_error_cm": float(e[seen].mean()) if seen.any() else None,
-                "visible_matched_rate": float(np.mean(e[seen] < MATCHED_CM)) if seen.any() else None,
-            })
-        return out
-
-    def group_rows(self, fields: tuple[str, ...], group: str) -> list[dict]:
-        """Per (row key, value of ``group``): mean error (cm), matched rate and scene count."""
-        out = []
-        for key, errs in self.by_group[group].items():
-            e = np.concatenate(errs) * 100.0
-            out.append({**dict(zip((*fields, group), key)), "mean_error_cm": float(e.mean()),
-                        "matched_rate": float(np.mean(e < MATCHED_CM)), "n_scenes": len(errs)})
-        return out
-
-    def keypoint_rows(self, fields: tuple[str, ...]) -> list[dict]:
-        """Per (row key, keypoint name): mean error (cm), matched rate, hidden rate, scene count."""
-        out = []
-        for key, names in self.names.items():
-            e = np.stack(self.errors[key]) * 100.0  # (scenes, K): one template per key
-            hidden = np.stack(self.hidden[key])
-            for k, name in enumerate(names):
-                out.append({**dict(zip((*fields, "keypoint"), (*key, name))), "mean_error_cm": float(e[:, k].mean()),
-                            "matched_rate": float(np.mean(e[:, k] < MATCHED_CM)),
-                            "hidden_rate": float(hidden[:, k].mean()), "n_scenes": len(e)})
-        return out
-
-
 ROW_FIELDS = ("category", "backend", "template", "method", "table")
 
 
@@ -194,12 +119,12 @@ def hidden_keypoints(truth: np.ndarray, cloud_points: np.ndarray) -> np.ndarray:
     return (gap > HIDDEN_M).numpy()
 
 
-def match_all(tally: _Tally, category: str, backend_name: str, templates: dict[str, KnowledgeTemplate],
+def match_all(tally: Tally, category: str, backend_name: str, templates: dict[str, KnowledgeTemplate],
               truths: dict[str, np.ndarray], scene: EvalScene, params: MatchParams, seed: int,
               tables: tuple[str, ...] = ("in", "removed"), groups: dict[str, str] | None = None,
               results: dict | None = None) -> None:
     """Match every template by every method on ``scene`` with the table in and/or removed; tally
-    errors (also under the scene's ``groups``, see :meth:`_Tally.add`, and per keypoint with its
+    errors (also under the scene's ``groups``, see :meth:`Tally.add`, and per keypoint with its
     hidden flag); ``results``, when given, receives each MatchResult under (table, template, method label)."""
     hidden = {tname: hidden_keypoints(truths[tname], scene.cloud.points) for tname in templates}
     for table in tables:
@@ -216,16 +141,16 @@ def match_all(tally: _Tally, category: str, backend_name: str, templates: dict[s
 
 def run_category(
     category: str, extractor, n_scenes: int, seed: int = 0, params: MatchParams = MatchParams(),
-    tally: _Tally | None = None, echo: Callable[[str], None] = lambda s: None,
+    tally: Tally | None = None, echo: Callable[[str], None] = lambda s: None,
     templates_dir: Path | None = None, ray: RaySpec | None = None,
-) -> tuple[_Tally, dict]:
+) -> tuple[Tally, dict]:
     """All scenes of one category; returns the tally and the templates' description. With
     ``ray``, one Ray task per scene (:class:`SceneJob`); the tally is the serial one's but for
     the timings (each match's ms is its worker's wall time)."""
     from kdil_studio.sim.objects.registry import list_instances
     from kdil_studio.bench.shipped_templates import template_scene
 
-    tally = tally or _Tally()
+    tally = tally or Tally()
     backend = extractor.backend()
     env_seen, tscene = template_scene(category, extractor, TEMPLATE_SEED, rng_seed=seed)
     role = env_seen.roles.index(category)
@@ -273,8 +198,8 @@ def run_category(
 
 
 class _Calls:
-    """Stands in for a :class:`_Tally` where a scene is matched (a Ray worker): records its
-    :meth:`_Tally.add` calls for the driver to replay into the real tally, in scene order."""
+    """Stands in for a :class:`Tally` where a scene is matched (a Ray worker): records its
+    :meth:`Tally.add` calls for the driver to replay into the real tally, in scene order."""
 
     def __init__(self) -> None:
         self.calls: list[tuple[tuple, dict]] = []
@@ -282,7 +207,7 @@ class _Calls:
     def add(self, *args, **kwargs) -> None:
         self.calls.append((args, kwargs))
 
-    def replay(self, tally: _Tally) -> None:
+    def replay(self, tally: Tally) -> None:
         for args, kwargs in self.calls:
             tally.add(*args, **kwargs)
 
@@ -385,7 +310,7 @@ def run(
     extractor = get_extractor(backend, weights=weights)
     n = n_scenes if n_scenes is not None else (N_SCENES_QUICK if quick else N_SCENES)
     start = time.perf_counter()
-    tally = _Tally()
+    tally = Tally()
     templates = {}
     for category in categories:
         _, templates[category] = run_category(category, extractor, n, seed=seed, tally=tally, echo=echo,
@@ -430,7 +355,7 @@ def run(
 
 
 def _breakdown(rows: list[dict], title: str, cell: Callable[[dict], str]) -> list[str]:
-    """Lines of a breakdown (:meth:`_Tally.group_rows`) of the coarse+fine, table-in rows: a blank
+    """Lines of a breakdown (:meth:`Tally.group_rows`) of the coarse+fine, table-in rows: a blank
     line and ``title``, then one line per (category, backend, template) with ``cell`` of each
     of its rows, in the order given; nothing when there are none."""
     cells: dict[tuple, list[str]] = {}

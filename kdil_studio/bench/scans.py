@@ -383,14 +383,15 @@ def run(extractor, quick: bool = False, seed: int = 0, n_poses: int | None = Non
     """Rows ``category =`` :func:`scan_category` for every scan (or those in ``folders``) under every
     one of ``renderings`` (see the module docstring; the template is made on pose 0 of the same
     rendering, the poses are the same under each), and per-scan info."""
-    from kdil_studio.bench.matching_accuracy import ORACLE, ROW_FIELDS, _Tally, match_all
+    from kdil_studio.bench.matching_accuracy import ORACLE, ROW_FIELDS, match_all
+    from kdil_studio.bench.tally import Tally
     from kdil_studio.matching.params import MatchParams
     from kdil_studio.template.sampling import sample_keypoints
     from kdil_studio.template.model import Provenance, template_from_cloud
 
     root = meshes_root(root)
     n = n_poses if n_poses is not None else (N_POSES_QUICK if quick else N_POSES)
-    tally, info = _Tally(), {}
+    tally, info = Tally(), {}
     params = MatchParams()
     backend = extractor.backend()
     shipped = shipped_scan_templates(backend)
