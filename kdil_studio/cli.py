@@ -476,11 +476,15 @@ def serve_cmd(
     root: Path = typer.Option(Path("sessions"), help="Folder holding the sessions."),
     allow_origin: list[str] = typer.Option([], help="An origin (http://host:port) whose pages may also connect; "
                                                     "repeatable (default: only the studio's own address)."),
+    ray: bool = RAY_OPTION,
+    ray_address: str = RAY_ADDRESS_OPTION,
 ) -> None:
     """Serve the studio (viser) on a session; every change is saved to session.json."""
+    from kdil_studio.fanout import ray_spec
     from kdil_studio.studio.app import serve
 
-    serve(session, host=host, port=port, root=root, block=True, allow_origins=tuple(allow_origin))
+    serve(session, host=host, port=port, root=root, block=True, allow_origins=tuple(allow_origin),
+          ray=ray_spec(ray, ray_address))
 
 
 @app.command("export-template")

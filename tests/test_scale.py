@@ -131,6 +131,26 @@ def test_dataset_matching_on_ray_equals_serial(local_ray, session_root, tmp_path
     assert [fm.positions.tolist() for fm in again] == [fm.positions.tolist() for fm in serial]
 
 
+def test_the_studios_match_all_on_ray_equals_serial(local_ray, session_root, tmp_path):
+    import shutil
+
+    from kdil_studio.session.store import open_or_create
+    from kdil_studio.studio.model import Studio
+
+    rows = {}
+    for side, spec in (("serial", None), ("ray", local_ray)):
+        shutil.copytree(session_root / "tiny", tmp_path / side / "tiny", ignore=shutil.ignore_patterns("matches"))
+        studio = Studio(open_or_create("tiny", tmp_path / side), ray=spec)
+        done: list[int] = []
+        out = studio.match_all("drawer", progress=lambda d, t: done.append(d))
+        assert done == [1, 2] and out["count"] == 2
+        rows[side] = [(r["dataset"], r["episode"], r["inliers"], r["result"].positions.tolist()) for r in out["rows"]]
+        # the cache the driver wrote is what a restarted server's table shows
+        again = Studio(open_or_create("tiny", tmp_path / side)).match_all("drawer", cached_only=True)
+        assert [r["result"].positions.tolist() for r in again["rows"]] == [r[3] for r in rows[side]]
+    assert rows["ray"] == rows["serial"]
+
+
 def test_data_parallel_losses_equal_single_process(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(TESTS.parent), "OMP_NUM_THREADS": "1"}
     script = str(TESTS / "_ddp_train.py")

@@ -74,7 +74,7 @@ def test_train_job_finishes_then_rollouts_record_every_episode(tmp_path, studio_
 
     with pytest.raises(InputError, match="runtime must be one of torch, onnx"):
         jobs.start_rollout("mug_oracle_s0", episodes=1, runtime="tensorrt")
-    with pytest.raises(InputError, match="re-match every must be >= 1"):
+    with pytest.raises(InputError, match=r"re-match every must be an integer in \[1, 100000\]"):
         jobs.start_rollout("mug_oracle_s0", episodes=1, rematch_every=0)
     closed = jobs.start_rollout("mug_oracle_s0", episodes=1, seed=9, time_limit=12, rematch_every=8)
     assert closed.argv[-2:] == ("--rematch-every", "8") and closed.output.endswith("seen_s9_rematch8.json")

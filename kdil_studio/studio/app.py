@@ -158,7 +158,7 @@ class _Headless:
 
 def serve(session: str, host: str = "127.0.0.1", port: int = 8080, root: Path = Path("sessions"),
           block: bool = True, extractor: Any = None, backend: dict[str, Any] | None = None,
-          allow_origins: tuple[str, ...] = ()) -> StudioServer:
+          allow_origins: tuple[str, ...] = (), ray: Any = None) -> StudioServer:
     """Open or create ``root/<session>/session.json`` and serve the studio on ``host:port``.
 
     Binds 127.0.0.1 unless ``host`` says otherwise (then a warning: the studio has no
@@ -170,13 +170,14 @@ def serve(session: str, host: str = "127.0.0.1", port: int = 8080, root: Path = 
         backend: the backend a *new* session records (``{"name", "weights", "device"}``).
         allow_origins: origins besides the server's own whose pages may connect
             (:mod:`kdil_studio.studio.guard`).
+        ray: "Match all" on Ray (a :class:`~kdil_studio.fanout.RaySpec`), or None.
     """
     if host not in ("127.0.0.1", "localhost", "::1"):
         warnings.warn(f"kdil-studio serves on {host}: anyone who can reach this address can edit the session",
                       stacklevel=2)
     check_options(host, port, allow_origins)  # before the session is opened or created
     store = open_or_create(session, Path(root), backend=backend)
-    studio = Studio(store, extractor=extractor)
+    studio = Studio(store, extractor=extractor, ray=ray)
     check_servable(studio)
     app = StudioServer(studio, host=host, port=port, allow_origins=allow_origins)
     if block:

@@ -176,13 +176,17 @@ class Studio:
         extractor: a feature extractor to use instead of building the session's backend
             (tests and benchmarks pass one).
         shared: the view whose shared state this one uses (see :meth:`view`).
+        ray: "Match all" matches the episodes the cache lacks one Ray task each
+            (:class:`~kdil_studio.fanout.RaySpec`; ``serve --ray``), or here (None).
     """
 
-    def __init__(self, store: SessionStore, extractor: Any = None, shared: Studio | None = None) -> None:
+    def __init__(self, store: SessionStore, extractor: Any = None, shared: Studio | None = None,
+                 ray: Any = None) -> None:
         self.store = store
         self.folder = store.folder
         root = shared._root if shared is not None else self
         self._root: Studio = root
+        self.ray = ray if shared is None else shared.ray
         if shared is None:
             self.history = History(path=self.folder / STATE_DIR / "history.jsonl")
             self._lock = threading.RLock()
@@ -971,6 +975,8 @@ class Studio:
         episode (:meth:`match_episodes`) through the session's matches cache, as training does.
 
         ``cached_only`` reports only what the cache already holds (a restarted server's table).
+        Otherwise the episodes the cache lacks are matched here, or one Ray task each when the
+        studio has a ``ray`` spec (:meth:`~kdil_studio.matching.dataset.DatasetMatcher.match_episodes`).
         Returns ``{"role", "template" (the file's KnowledgeTemplate), "sha256", "rows": [{"dataset",
         "episode", "frame", "ok", "inliers", "keypoints", "inferred", "failure", "result"}], "count", "failures"}``.
         """
@@ -978,23 +984,24 @@ class Studio:
         if not template_path(self.templates_dir, role).is_file():
             raise InputError(f"role {role!r} has no template yet (at least 3 keypoints); annotate it first")
         matcher = self.matcher([role])
-        rows = []
         jobs = self.match_episodes()
-        for n, (ds, rel, e) in enumerate(jobs):
-            if cached_only:
+        if cached_only:
+            found = []
+            for ds, rel, e in jobs:
                 hit = matcher.cached(role, rel, e, 0, _identity(ds, e))
-                if hit is None:
-                    continue
-                fm = FrameMatch(rel, e, 0, (role,), (hit,))
-            else:
-                fm = matcher.match_episode(ds, rel, e, 0)
+                if hit is not None:
+                    found.append(FrameMatch(rel, e, 0, (role,), (hit,)))
+                    if progress is not None:
+                        progress(len(found), len(jobs))
+        else:
+            found = matcher.match_episodes(jobs, 0, progress, ray=self.ray)
+        rows = []
+        for fm in found:
             (result,) = fm.results
-            rows.append({"dataset": rel, "episode": e, "frame": 0, "ok": result.ok,
+            rows.append({"dataset": fm.dataset, "episode": fm.episode, "frame": fm.frame, "ok": result.ok,
                          "inliers": int(result.inliers.sum()), "keypoints": len(result.status),
                          "inferred": sum(s.value == "inferred" for s in result.status), "failure": failure(result),
                          "result": result})
-            if progress is not None:
-                progress(n + 1, len(jobs))
         out = {"role": role, "template": matcher.templates[role], "sha256": matcher.hashes[role], "rows": rows, "count": len(rows), "failures": sum(r["failure"] is not None for r in rows)}
         if not cached_only:
             self._emit(Change.MATCH)
