@@ -184,7 +184,7 @@ def test_studio_in_a_real_browser(tmp_path, studio_data, extractor, two_episodes
             field = page.locator('xpath=//label[normalize-space()="Keypoint name"]/ancestor::div[.//input][1]//input')
             field.fill("rim")
             # the typed text reaches the server as its own update; on a loaded machine it can come
-            # after an Enter pressed at once, and Enter renames to what the server has (see note)
+            # after an Enter pressed at once, and Enter renames to what the server has
             wait_for(lambda: ui._typed == "rim", what="the typed name reaching the server")
             field.press("Enter")
             wait_for(lambda: st.draft("mug")["keypoints"][2]["name"] == "rim", what="Enter renames")
