@@ -772,12 +772,15 @@ def bench_closed_loop(
     rematch_every: int = typer.Option(8, min=1, help="Closed loop's re-match period, control steps."),
     time_limit: int = typer.Option(None, min=1, help="Max control steps per episode (default 1.5 x the mean demo)."),
     root: Path = typer.Option(Path("sessions"), help="Folder holding the bench policy sessions."),
+    ray: bool = RAY_OPTION,
+    ray_address: str = RAY_ADDRESS_OPTION,
 ) -> None:
     """Open vs closed loop, with and without a push of the object after the first chunk (goal: closed >= 17/20)."""
     import dataclasses
 
     from kdil_studio.bench.closed_loop import ClosedLoopConfig, format_table, quick_config, run
     from kdil_studio.errors import InputError
+    from kdil_studio.fanout import ray_spec
 
     cfg = quick_config() if quick else ClosedLoopConfig()
     changes: dict = {"rematch_every": rematch_every}
@@ -793,7 +796,7 @@ def bench_closed_loop(
     for name, value in (("trials", trials), ("time_limit", time_limit)):
         if value is not None:
             changes[name] = value
-    result = run(dataclasses.replace(cfg, **changes), root=root, echo=typer.echo)
+    result = run(dataclasses.replace(cfg, **changes), root=root, echo=typer.echo, ray=ray_spec(ray, ray_address))
     typer.echo(format_table(result))
     _write_json(json_path, result)
 

@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from kdil_studio.fanout import RaySpec
+
 PUSH_SEED = 7_777
 """The push of the episode seeded s draws from ``default_rng(s + PUSH_SEED)``."""
 ROLLOUT_SEED = 300_000
@@ -112,8 +114,12 @@ def policy_run(task: str, cfg: ClosedLoopConfig, root: Path, echo: Callable[[str
     return train_or_reuse(ensure_demos(session, task, n, echo), task, "fine", n, pcfg, echo)
 
 
-def run(cfg: ClosedLoopConfig, root: Path = Path("sessions"), echo: Callable[[str], None] = print) -> dict:
-    """Every (task, mode, perturbed) row (module docstring); ``{"config", "rows", "goal"}``."""
+def run(cfg: ClosedLoopConfig, root: Path = Path("sessions"), echo: Callable[[str], None] = print,
+        ray: RaySpec | None = None) -> dict:
+    """Every (task, mode, perturbed) row (module docstring); ``{"config", "rows", "goal"}``.
+
+    With ``ray`` each row's episodes are Ray tasks (:func:`kdil_studio.sim.rollouts.rollout_run`);
+    the rows equal the serial ones (an episode and its push depend only on their seeds)."""
     from kdil_studio.sim.rollouts import rollout_run
 
     rows = []
@@ -124,7 +130,7 @@ def run(cfg: ClosedLoopConfig, root: Path = Path("sessions"), echo: Callable[[st
                 name = f"closed-loop_{mode}_{'pushed' if perturbed else 'still'}_s{ROLLOUT_SEED}"
                 res = rollout_run(run_dir, episodes=cfg.trials, instances="seen", seed=ROLLOUT_SEED, record=False,
                                   time_limit=cfg.time_limit, rematch_every=rematch, result_name=name,
-                                  disturb=(lambda s: push_once(s, cfg)) if perturbed else None,
+                                  disturb=(lambda s: push_once(s, cfg)) if perturbed else None, ray=ray,
                                   progress=lambda stage, k, n, row: row and echo(
                                       f"  {task} {mode} {'pushed' if perturbed else 'still'} {k}/{n}: {row['reason']}"))
                 s = res["summary"]
