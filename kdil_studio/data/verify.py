@@ -99,19 +99,28 @@ def verify_dataset(path: str | Path, images: bool = True,
 
 
 def _layout_problems(dataset: EpisodeDataset) -> list[str]:
-    """Arrays the layout requires that are missing or have the wrong shape: ``state`` and
-    ``action`` (one width for both), and per rig camera ``<cam>/rgb`` (N, H, W, 3) and
-    ``<cam>/depth`` (N, H, W)."""
+    """Arrays the layout requires that are missing or have the wrong shape.
+
+    ``state`` and ``action`` are optional (static frames to annotate) but go together, with
+    one width; a rig camera may record no images (a dataset generated without rendering,
+    for oracle training) but one that records ``<cam>/rgb`` (N, H, W, 3) also records
+    ``<cam>/depth`` (N, H, W), and the other way round, at the camera's size."""
     arrays = {key: dataset._array(key).shape for key in dataset.keys}
-    out = [f"data/{key}: missing (every dataset records the robot's {key})" for key in ("state", "action")
-           if key not in arrays]
-    if "state" in arrays and "action" in arrays and arrays["state"][1:] != arrays["action"][1:]:
+    out = []
+    robot = [key for key in ("state", "action") if key in arrays]
+    if len(robot) == 1:
+        other = "action" if robot == ["state"] else "state"
+        out.append(f"data/{other}: missing (the dataset records data/{robot[0]}; the two go together)")
+    elif robot and arrays["state"][1:] != arrays["action"][1:]:
         out.append(f"data/state and data/action differ in width ({arrays['state'][1:]} vs {arrays['action'][1:]})")
     for cam in dataset.cameras:
-        for kind, shape in (("rgb", (cam.height, cam.width, 3)), ("depth", (cam.height, cam.width))):
+        images = {"rgb": (cam.height, cam.width, 3), "depth": (cam.height, cam.width)}
+        recorded = [kind for kind in images if f"{cam.name}/{kind}" in arrays]
+        for kind, shape in images.items():
             key = f"{cam.name}/{kind}"
             if key not in arrays:
-                out.append(f"data/{key}: missing (camera {cam.name} of the rig records {kind})")
+                if recorded:
+                    out.append(f"data/{key}: missing (camera {cam.name} records {recorded[0]})")
             elif arrays[key][1:] != shape:
                 out.append(f"data/{key}: frames of shape {arrays[key][1:]}, the camera's are {shape}")
     return out
