@@ -177,12 +177,13 @@ def _filter_messages(server: Any) -> None:
     """Let through only the client messages of the module docstring's item 3."""
     from viser import _messages as m
 
-    scene = {m.ScenePointerMessage, m.SceneNodeClickMessage, m.TransformControlsUpdateMessage,
-             m.TransformControlsDragStartMessage, m.TransformControlsDragEndMessage}
-    replies = {m.ViewerCameraMessage, m.GetRenderResponseMessage, m.LocalStorageGetItemResponseMessage}
-    forms = {m.GuiFormSubmitMessage, m.GuiFormDirtyMessage}  # Enter in a form: the studio's on_submit callbacks
+    allowed = {m.ScenePointerMessage, m.SceneNodeClickMessage, m.TransformControlsUpdateMessage,
+               m.TransformControlsDragStartMessage, m.TransformControlsDragEndMessage,
+               m.ViewerCameraMessage, m.GetRenderResponseMessage, m.LocalStorageGetItemResponseMessage,
+               m.GuiFormSubmitMessage, m.GuiFormDirtyMessage}  # scene events, replies, Enter in a form
+    # viser hands every client message to the server's handler and to the connection's: one rule for both
 
-    def install(handler: Any, gui: Any, allowed: set[type]) -> None:
+    def install(handler: Any, gui: Any) -> None:
         dispatch = handler._handle_incoming_message
 
         async def filtered(client_id: Any, message: Any) -> None:
@@ -194,10 +195,10 @@ def _filter_messages(server: Any) -> None:
 
         handler._handle_incoming_message = filtered
 
-    install(server._websock_server, server.gui, scene | forms)
+    install(server._websock_server, server.gui)
 
     def on_connect(client: Any) -> None:
-        install(client._websock_connection, client.gui, scene | replies | forms)
+        install(client._websock_connection, client.gui)
 
     server.on_client_connect(on_connect)
 
