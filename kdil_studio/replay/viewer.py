@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from kdil_studio.errors import FormatError, KdilError, NotFoundError, first_line
+from kdil_studio.replay.tether import tethered_popen
 
 HOST = "127.0.0.1"
 """Where the web viewer and its gRPC server bind."""
@@ -69,7 +70,8 @@ class Viewer:
     """A running viewer process."""
 
     process: subprocess.Popen
-    """The ``rerun`` process."""
+    """The ``rerun`` process's tether (:mod:`kdil_studio.replay.tether`): stopping it stops the
+    viewer, and the viewer stops when this process dies, even by SIGKILL."""
     url: str | None
     """The web viewer's address (it opens the recording); None for the native viewer."""
 
@@ -117,13 +119,13 @@ def open_viewer(path: str | Path, web: bool = False, port: int = 9090, browser: 
     """
     path = check_rrd(path)
     if not web and has_display():
-        return Viewer(subprocess.Popen([*rerun_command(), str(path)]), None)
+        return Viewer(tethered_popen([*rerun_command(), str(path)]), None)
     if not _is_free(port):
         raise KdilError(f"port {port} on {HOST} is in use; pick another with --port")
     grpc = _free_port()
     log = tempfile.TemporaryFile()
-    process = subprocess.Popen([*rerun_command(), "--serve-web", "--bind", HOST, "--web-viewer-port", str(port),
-                                "--port", str(grpc), str(path)], stdout=log, stderr=subprocess.STDOUT)
+    process = tethered_popen([*rerun_command(), "--serve-web", "--bind", HOST, "--web-viewer-port", str(port),
+                              "--port", str(grpc), str(path)], stdout=log, stderr=subprocess.STDOUT)
     viewer = Viewer(process, f"http://{HOST}:{port}/?url="
                              + urllib.parse.quote(f"rerun+http://{HOST}:{grpc}/proxy", safe=""))
     deadline = time.monotonic() + timeout
