@@ -10,6 +10,7 @@ go to disk (``os.fsync`` and ``tempfile.mkstemp`` of every atomic write); EFBIG 
 from __future__ import annotations
 
 import errno
+import json
 import os
 import resource
 import signal
@@ -92,3 +93,58 @@ def test_the_file_size_limit(command: str, pristine: Path, tmp_path: Path) -> No
     done = subprocess.run([sys.executable, "-m", "kdil_studio.cli", *args], cwd=world, capture_output=True,
                           text=True, timeout=300, preexec_fn=_limit(size), env=env)
     assert_refused(Outcome(done.returncode, done.stdout, done.stderr), before, world, "File too large")
+
+
+TRAIN = ("train", "d", "--obs", "oracle", "--tiny", "--steps", "20", "--run", "r", "--root", "sessions")
+"""A tiny policy trained on oracle keypoints of two drawer demonstrations (checkpoints every 10 steps)."""
+
+
+@pytest.fixture(scope="module")
+def drawer_world(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from kdil_studio.data.dataset import EpisodeDataset
+    from kdil_studio.sim.experts import run_expert_episode
+    from kdil_studio.sim.presets import create_preset_session
+
+    world = tmp_path_factory.mktemp("drawer")
+    create_preset_session("d", "drawer", world / "sessions")
+    demos = [run_expert_episode("drawer", seed=s, render=False) for s in range(2)]
+    ds = EpisodeDataset.create(world / "sessions" / "d" / "drawer_seen.zarr", demos[0].cameras)
+    for demo in demos:
+        ds.append(demo)
+    return world
+
+
+@pytest.mark.parametrize("code", ["ENOSPC", "EPERM"])
+def test_train_the_system_refuses_leaves_no_run(code: str, drawer_world: Path, tmp_path: Path,
+                                                 monkeypatch, one_torch_thread) -> None:
+    world = fresh(drawer_world, tmp_path)
+    before = tree_digest(world)
+    number = getattr(errno, code)
+    monkeypatch.setattr(*((tempfile, "mkstemp") if code == "EPERM" else (os, "fsync")), _fail(number))
+    assert_refused(kdil(*TRAIN, cwd=world), before, world, os.strerror(number))
+
+
+def test_train_stopped_by_a_full_disk_at_a_checkpoint_resumes(drawer_world: Path, tmp_path: Path) -> None:
+    """The disk fills while training (the file size limit stops the first checkpoint): one error line,
+    no temp file; what was written reads back, and ``--resume`` on a freed disk finishes the run."""
+    world = fresh(drawer_world, tmp_path)
+    env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1", "OMP_NUM_THREADS": "1"}
+    done = subprocess.run([sys.executable, "-m", "kdil_studio.cli", *TRAIN], cwd=world, capture_output=True,
+                          text=True, timeout=300, preexec_fn=_limit(64 * 1024), env=env)
+    assert "Traceback" not in done.stderr, done.stderr[-2000:]
+    lines = [ln for ln in done.stderr.splitlines() if ln.strip()]
+    assert done.returncode == 2 and lines[-1].startswith("error: ") and "File too large" in lines[-1], done.stderr
+    run = world / "sessions" / "d" / "runs" / "r"
+    assert not list(run.rglob("*.tmp")) and not (run / "checkpoints" / "latest.pt").exists()
+    json.loads((run / "run.json").read_text())
+    resumed = kdil(*TRAIN, "--resume", cwd=world)
+    assert resumed.code == 0, resumed.err[-2000:]
+    assert (run / "checkpoints" / "latest.pt").is_file()
+    whole = fresh(drawer_world, tmp_path / "uninterrupted")
+    assert kdil(*TRAIN, cwd=whole).code == 0
+
+    def losses(folder: Path) -> list[tuple[int, float]]:
+        rows = map(json.loads, (folder / "sessions" / "d" / "runs" / "r" / "metrics.jsonl").read_text().splitlines())
+        return [(r["step"], r["loss"]) for r in rows if "loss" in r]
+
+    assert losses(world) == losses(whole) and losses(world)[-1][0] == 20  # as if it had never stopped

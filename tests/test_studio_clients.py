@@ -124,3 +124,37 @@ def test_each_client_has_its_own_frame_and_a_moved_keypoint_is_followed(two_clie
     # One undo history for the session: three edits, three undos, then nothing to undo.
     assert [ua.view.undo() for _ in range(4)] == [True, True, True, False]
     assert len(app.studio.draft("mug")["keypoints"]) == 0
+
+
+def test_a_save_the_disk_refuses_is_reported_and_the_server_goes_on(two_clients, monkeypatch):
+    """A full disk while a browser renames a keypoint: that browser is told in one line (no
+    traceback), session.json is unchanged, and the next rename, with room again, lands."""
+    import errno
+    import os
+
+    app, (a, _), (ua, _) = two_clients
+    ua.view.sample(k=4, seed=0)
+    ua.wait_idle()
+    session = app.studio.folder / "session.json"
+    said = []
+    monkeypatch.setattr(ua, "notify", lambda title, body, color="red": said.append((title, body)))
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    a.update(ua.annotate.keypoint, "1: kp01")
+    wait_for(lambda: ua.view.selected == 1, what="keypoint 1 selected")
+    ua.wait_idle()
+    before = session.read_bytes()
+    with monkeypatch.context() as disk:
+        disk.setattr(os, "fsync", full)
+        a.update(ua.annotate.kp_name, "full")
+        a.update(ua.annotate.rename, True)
+        wait_for(lambda: said, what="the error notification")
+        ua.wait_idle()
+    assert said == [("could not save", "No space left on device (free some disk space)")], said
+    assert session.read_bytes() == before
+    assert [k["name"] for k in app.studio.draft("mug")["keypoints"]] == ["kp00", "kp01", "kp02", "kp03"]
+    a.update(ua.annotate.rename, True)  # the typed name is still there
+    wait_for(lambda: app.studio.draft("mug")["keypoints"][1]["name"] == "full", what="the rename with room again")
+    assert len(said) == 1

@@ -333,6 +333,11 @@ def test_export_template_function_for_the_cli(studio, tmp_path):
     out = export_template("s", "mug-v2", tmp_path / "out", root=studio.folder.parent)
     assert out == tmp_path / "out" / "mug-v2.json" and len(KnowledgeTemplate.load(out).keypoints) == 5
     assert export_template("s", "mug", tmp_path / "x.json", root=studio.folder.parent) == tmp_path / "x.json"
+    inside = export_template("s", "mug", studio.folder / "templates" / "v2", root=studio.folder.parent)
+    assert inside == studio.folder / "templates" / "v2" / "mug-v2.json"  # the session's templates/ folder is fine
+    for elsewhere in (studio.folder / "runs", studio.folder / "notes.json", studio.folder):
+        with pytest.raises(InputError, match="not in its templates/ folder"):
+            export_template("s", "mug", elsewhere, root=studio.folder.parent)
     with pytest.raises(InputError, match="2 keypoints|0 keypoints"):
         export_template("s", "coaster", tmp_path, root=studio.folder.parent)
     with pytest.raises(NotFoundError, match="no template"):

@@ -138,7 +138,8 @@ def train(episodes: list[PolicyEpisode], config: PolicyConfig, steps: int, seed:
         steps: total optimizer steps of the run (the cosine schedule spans them).
         seed: seeds model init, batches, augmentation and diffusion noise.
         run_dir: output folder (see module docstring).
-        resume: continue from ``run_dir/checkpoints/latest.pt`` (config and seed must match).
+        resume: continue from ``run_dir/checkpoints/latest.pt`` (config and seed must match);
+            a run stopped before its first checkpoint starts again from step 0.
         progress: ``progress(step, loss)`` after every step (may raise to interrupt; the
             checkpoint of that step, if due, is already written).
         stop_after: stop (with a checkpoint) once this many total steps are done, as an
@@ -197,7 +198,10 @@ def train(episodes: list[PolicyEpisode], config: PolicyConfig, steps: int, seed:
     random.seed(seed)
     step = 0
 
-    if resume:
+    if resume and not ckpt_path.exists():  # stopped before its first checkpoint: start again from step 0
+        if main:
+            _truncate_metrics(metrics_path, 0)
+    elif resume:
         ckpt = read_checkpoint(ckpt_path)
         policy.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])

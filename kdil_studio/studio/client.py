@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from kdil_studio.errors import KdilError
+from kdil_studio.errors import KdilError, os_error_message
 from kdil_studio.studio.events import Change, Click
 from kdil_studio.studio.panels.annotate import AnnotatePanel
 from kdil_studio.studio.panels.inspect import (KEYPOINT_COLOR, METHODS, SELECTED_COLOR, FINE_COLOR, InspectPanel,
@@ -118,6 +118,9 @@ class ClientUI:
             raise
         except KdilError as exc:
             self.notify("error", str(exc))
+        except OSError as exc:  # the machine's, not a bug: a full disk, no permission
+            print(f"studio: could not save: {os_error_message(exc)}", file=sys.stderr)
+            self.notify("could not save", os_error_message(exc))
         except Exception as exc:  # a bug: say so without a traceback in the page
             traceback.print_exc(file=sys.stderr)
             self.notify("internal error", f"{type(exc).__name__}: {exc} (details in the server log)")

@@ -1034,8 +1034,10 @@ class Studio:
 
 
 def _check_export_target(target: Path) -> None:
-    """Refuse an export path that would overwrite what is not a template: a session file, anything
-    inside a dataset (``*.zarr``), or an existing file that does not read as a knowledge template."""
+    """Refuse an export path that could damage a session or a dataset: a session file, anything
+    inside a dataset (``*.zarr``), anything inside a session folder (one holding ``session.json``)
+    but outside its ``templates/`` folder, or an existing file that does not read as a knowledge
+    template. Folders of the user's own, outside every session, are theirs to export into."""
     from kdil_studio.template.model import KnowledgeTemplate
 
     resolved = target.resolve()
@@ -1043,6 +1045,10 @@ def _check_export_target(target: Path) -> None:
         raise InputError(f"{target} is inside a dataset (a .zarr folder); export somewhere else")
     if resolved.name in (fmt.FILE_NAME, ".session.lock"):
         raise InputError(f"{target} is a session file; export somewhere else")
+    for folder in resolved.parents:
+        if (folder / fmt.FILE_NAME).is_file() and not resolved.is_relative_to(folder / DIR_NAME):
+            raise InputError(f"{target} is inside session {folder} but not in its {DIR_NAME}/ folder; "
+                             f"export into {folder / DIR_NAME / EXPORTS} or outside the session")
     if resolved.exists():
         if not resolved.is_file():
             raise InputError(f"{target} exists and is not a file")
