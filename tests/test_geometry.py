@@ -471,3 +471,27 @@ def test_lift_views_averages_every_pixels_features_per_voxel(monkeypatch):
         lift_views([View(rgb, depth, cam, 0, features=fmap), View(rgb, depth, cam, 1)], None, None)
     with pytest.raises(InputError, match="own camera_index"):
         lift_views([View(rgb, depth, cam, 0), View(rgb, depth, cam2, 0)], None, None)
+
+
+def test_voxel_groups_and_distinct_columns_equal_their_definitions():
+    """The packed-key voxel sort and the O(N) column ranks give what lexsort and np.unique give."""
+    from kdil_studio.geometry.cloud import _distinct, _voxel_groups
+
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-0.4, 0.9, (20000, 3)).astype(np.float32)
+    points[5000:6000] = points[:1000]  # ties: the earliest point is the voxel's first
+    first, inverse, counts = _voxel_groups(points, 0.01)
+    keys = np.floor(points / np.float32(0.01)).astype(np.int64)
+    order = np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))
+    start = np.r_[True, np.any(np.diff(keys[order], axis=0) != 0, axis=1)]
+    want = np.empty(len(points), np.int64)
+    want[order] = np.cumsum(start) - 1
+    np.testing.assert_array_equal(inverse, want)
+    np.testing.assert_array_equal(first, order[start])
+    np.testing.assert_array_equal(counts, np.bincount(want))
+    for values, size in ((rng.integers(0, 640, 5000).astype(np.int32), 640), (np.array([3, 3, -1]), 10),
+                         (np.array([0.5, 2.0, 0.5]), 4)):
+        got, want_values = _distinct(values, size), np.unique(values, return_inverse=True)
+        for a, b in zip(got, want_values):
+            np.testing.assert_array_equal(a, b)
+            assert a.dtype == b.dtype

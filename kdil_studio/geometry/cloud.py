@@ -82,6 +82,21 @@ def empty_cloud(dim: int | None) -> SemanticCloud:
     )
 
 
+CHUNK_FLOATS = 256 * 384
+"""Float32 values per row block of :func:`sample_feature_map`'s temporaries (384 KiB)."""
+
+
+def _distinct(values: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(values, return_inverse=True)``; in O(N) for integers in ``[0, size)``."""
+    if not np.issubdtype(values.dtype, np.integer) or len(values) == 0 \
+            or values.min() < 0 or values.max() >= size:
+        return np.unique(values, return_inverse=True)
+    present = np.zeros(size, dtype=bool)
+    present[values] = True
+    rank = np.cumsum(present) - 1
+    return np.flatnonzero(present).astype(values.dtype), rank[values]
+
+
 def sample_feature_map(fmap: np.ndarray, pixels: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
     """Bilinearly sample a feature map that covers the image uniformly, at given pixels only.
 
@@ -112,7 +127,7 @@ def sample_feature_map(fmap: np.ndarray, pixels: np.ndarray, image_size: tuple[i
     # so each output row costs two gathers instead of four. Per pixel the arithmetic is
     # the same whether or not columns are shared: row(y) = f[y, x0] (1 - a_x) + f[y, x1] a_x
     # (float32), out = row(y0) + (row(y1) - row(y0)) a_y.
-    columns, column_of = np.unique(pixels[:, 0], return_inverse=True)
+    columns, column_of = _distinct(pixels[:, 0], width)
     shared = h * len(columns) <= len(pixels)  # else (few or sub-pixel samples) x-interpolate per pixel
     if not shared:
         columns = pixels[:, 0]
@@ -126,9 +141,10 @@ def sample_feature_map(fmap: np.ndarray, pixels: np.ndarray, image_size: tuple[i
     ay = (yf - y0).astype(np.float32)[:, None]
     if shared:  # (h * U, D) float32 x-interpolated rows; at most N * D
         rows = (fmap[:, x0] * (1 - ax) + fmap[:, x1] * ax).reshape(h * len(columns), dim)
-    # Chunks of 256 pixels (384 KiB at D = 384) keep the temporaries in cache.
+    # Chunks of 384 KiB of float32 temporaries (256 pixels at D = 384, 3072 at D = 32) keep
+    # them in cache while the loop's per-chunk overhead stays small.
     out = np.empty((len(pixels), dim), dtype=np.float32)
-    chunk = 256
+    chunk = max(256, CHUNK_FLOATS // dim)
     for start in range(0, len(pixels), chunk):
         s = slice(start, start + chunk)
         if shared:
@@ -258,10 +274,19 @@ def _voxel_groups(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np
     is its earliest in input order.
     """
     keys = np.floor(points / np.float32(voxel_size)).astype(np.int64)
-    order = np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))  # stable: ties keep input order
-    sorted_keys = keys[order]
-    is_start = np.ones(len(order), dtype=bool)
-    is_start[1:] = np.any(sorted_keys[1:] != sorted_keys[:-1], axis=1)
+    keys -= keys.min(axis=0)
+    extent = keys.max(axis=0) + 1
+    if float(np.prod(extent.astype(np.float64))) < 2.0 ** 62:  # one int64 key per voxel, same order
+        packed = (keys[:, 0] * extent[1] + keys[:, 1]) * extent[2] + keys[:, 2]
+        order = np.argsort(packed, kind="stable")  # stable: ties keep input order
+        sorted_packed = packed[order]
+        is_start = np.ones(len(order), dtype=bool)
+        is_start[1:] = sorted_packed[1:] != sorted_packed[:-1]
+    else:
+        order = np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))
+        sorted_keys = keys[order]
+        is_start = np.ones(len(order), dtype=bool)
+        is_start[1:] = np.any(sorted_keys[1:] != sorted_keys[:-1], axis=1)
     inverse = np.empty(len(order), dtype=np.int64)
     inverse[order] = np.cumsum(is_start) - 1
     return order[is_start], inverse, np.bincount(inverse)
