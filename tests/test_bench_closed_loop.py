@@ -52,3 +52,35 @@ def test_quick_closed_loop_bench(tmp_path):
             assert r["rematch_every"] == 8 and r["observations"] >= 2 * 2
     assert set(result["goal"]["mug"]) == {"closed_pushed", "open_pushed_low", "no_loss_still"}
     assert "closed" in res.output and "pushed" in res.output
+
+
+def test_closed_loop_holds_the_keypoints_from_the_grasp_on():
+    """Re-matches are due every N steps while the gripper is open; once it has closed (below
+    GRASP_FRACTION of its first width) the keypoints are held to the end, even if it opens again."""
+    from kdil_studio.policy.rollout import GRASP_FRACTION, GRIPPER, EpisodePlanner
+
+    class Zero:
+        def predict_action(self, keypoints, state, progress, seed=0):
+            return np.zeros((20, 10), np.float32)
+
+    def state(width: float) -> np.ndarray:
+        s = np.zeros(10, np.float32)
+        s[GRIPPER] = width
+        return s
+
+    closed_loop = EpisodePlanner(Zero(), 100.0, rematch_every=8)
+    kp = np.zeros((4, 3), np.float32)
+    due = []
+    for step, width in ((0, 0.085), (8, 0.085), (16, 0.085 * GRASP_FRACTION + 1e-4), (24, 0.085 * GRASP_FRACTION - 1e-4),
+                        (32, 0.085), (40, 0.085)):
+        due.append(closed_loop.due(step, state(width)))
+        if due[-1]:
+            closed_loop.observe(step, kp)
+        closed_loop.plan(step, state(width))
+    assert due == [True, True, True, False, False, False]
+    assert closed_loop.held and closed_loop.rematch_at is None and closed_loop.observations == 3
+    open_loop = EpisodePlanner(Zero(), 100.0)
+    assert open_loop.due(0, state(0.085))
+    open_loop.observe(0, kp)
+    assert [open_loop.due(s, state(w)) for s, w in ((8, 0.085), (16, 0.02))] == [False, False]
+    assert not open_loop.held

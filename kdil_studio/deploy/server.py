@@ -221,7 +221,7 @@ class PolicyService:
 
     def _plan(self, ep: Episode, step: int, state: np.ndarray, frames: dict | None) -> dict[str, Any]:
         planner, timings, observed = ep.planner, {}, False
-        if planner.due(step) and frames is not None:
+        if planner.due(step, state) and frames is not None:
             obs = self.observer.observe(frames, ep.cameras, planner.keypoints)
             planner.observe(step, obs.keypoints)
             timings.update({f"observe_{k}": v for k, v in obs.timings_ms.items()})

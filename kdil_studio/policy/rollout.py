@@ -9,7 +9,11 @@ default).
 
 Closed loop (``rematch_every=N``): at the first re-plan at least N control steps after
 the last observation, the keypoints are observed again with ``track_fn(env, previous)``
-(a tracker that searches near the previous keypoints, :mod:`kdil_studio.matching.track`).
+(a tracker that searches near the previous keypoints, :mod:`kdil_studio.matching.track`),
+until the grasp: once the gripper has closed (:data:`GRASP_FRACTION`) the keypoints are held
+for the rest of the episode. The policy was trained on keypoints of the scene before it was
+touched; from the grasp on the object moves with the hand, and re-matched keypoints would
+follow it (docs/deploy.md has the measurement).
 :class:`EpisodePlanner` holds that schedule, the keypoints and the seed of each chunk; the
 policy server (:mod:`kdil_studio.deploy.server`) plans with the same class, so a remote
 episode gets the same chunks as an in-process one.
@@ -30,6 +34,12 @@ import numpy as np
 from kdil_studio.errors import InputError
 from kdil_studio.policy.config import PolicyConfig
 
+GRIPPER = 9
+"""Index of the gripper width (metres) in the (10,) robot state (``tcp_pos_rot6d_gripper``)."""
+GRASP_FRACTION = 0.9
+"""Closed loop holds its keypoints from the first re-plan whose gripper width is below this
+fraction of the width at the first plan (the demonstrations start open at 85 mm and close
+to 20-42 mm on the grasp)."""
 SEED_STRIDE = 100003
 """Re-plan i of an episode seeded ``seed`` draws its noise from ``seed * SEED_STRIDE + i``."""
 
@@ -110,7 +120,8 @@ class EpisodePlanner:
         mean_length: "total steps" of the progress feature.
         seed: the episode's seed (chunk i: ``seed * SEED_STRIDE + i``).
         rematch_every: re-observe at the first re-plan at least this many control steps after
-            the last observation; None: open loop (the first frame only).
+            the last observation, until the grasp (module docstring); None: open loop (the
+            first frame only).
     """
 
     def __init__(self, policy: ChunkPolicy, mean_length: float, seed: int = 0, rematch_every: int | None = None) -> None:
@@ -122,16 +133,27 @@ class EpisodePlanner:
         self.observed_at = 0
         self.replans = 0
         self.observations = 0
+        self.open_width: float | None = None
+        """Gripper width (m) at the first plan."""
+        self.held = False
+        """The gripper has closed: the keypoints are held for the rest of the episode."""
 
     @property
     def rematch_at(self) -> int | None:
-        """The control step from which the next plan observes again (None: open loop, or before the first)."""
-        if self.rematch_every is None or self.keypoints is None:
+        """The control step from which the next plan observes again (None: open loop, before
+        the first plan, or held since the grasp)."""
+        if self.rematch_every is None or self.keypoints is None or self.held:
             return None
         return self.observed_at + self.rematch_every
 
-    def due(self, step: int) -> bool:
-        """Whether a plan at ``step`` observes (the first plan, or a due re-match)."""
+    def due(self, step: int, state: np.ndarray) -> bool:
+        """Whether a plan at ``step`` with the (10,) robot ``state`` observes: the first plan,
+        or a due re-match before the grasp."""
+        width = float(np.asarray(state)[GRIPPER])
+        if self.open_width is None:
+            self.open_width = width
+        elif self.rematch_every is not None and width < GRASP_FRACTION * self.open_width:
+            self.held = True
         return self.keypoints is None or (self.rematch_at is not None and step >= self.rematch_at)
 
     def observe(self, step: int, keypoints: np.ndarray) -> None:
@@ -179,12 +201,12 @@ class LocalAgent:
         return self.planner.observations
 
     def act(self, step: int, env) -> tuple[np.ndarray, np.ndarray | None]:
-        seen = None
-        if self.planner.due(step):
+        seen, state = None, env.state()
+        if self.planner.due(step, state):
             previous = self.planner.keypoints
             self.planner.observe(step, self.obs_fn(env) if previous is None else self.track_fn(env, previous))
             seen = self.planner.keypoints
-        return self.planner.plan(step, env.state()), seen
+        return self.planner.plan(step, state), seen
 
 
 def rollout(env, policy: ChunkPolicy, obs_fn: Callable[[object], np.ndarray], mean_length: float,
