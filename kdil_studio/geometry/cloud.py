@@ -7,7 +7,7 @@ and the UI. Fields are parallel arrays over N points.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -338,10 +338,7 @@ def lift_views(views: Sequence[View], workspace: Box | None, voxel_size: float |
 
     The same cloud as ``voxel_downsample(fuse([lift(..., features=...) for each view]))``:
     each voxel's feature is the unit direction of the mean of the bilinear samples at
-    all its pixels (torch's ``index_add_`` sums them: deterministic on CPU and 5-10x
-    faster than ``np.add.at`` for (N, D) rows). The samples are taken and summed per
-    view in blocks of :data:`FEATURE_BLOCK` pixels, so memory is O(voxels × D), never
-    O(pixels × D) (a DINOv2 map has D = 384).
+    all its pixels (:func:`voxel_features`).
 
     Args:
         views: at least one view, distinct ``camera_index``; all with a feature map or
@@ -352,6 +349,17 @@ def lift_views(views: Sequence[View], workspace: Box | None, voxel_size: float |
     Returns:
         The cloud, features (N, D) float32 or None; unit features when voxelised.
     """
+    with_features = _check_views(views)
+    if voxel_size is None or not with_features:
+        cloud = fuse([lift(v.rgb, v.depth, v.camera, features=v.features, mask=v.mask, workspace=workspace,
+                           camera_index=v.camera_index) for v in views])
+        return cloud if voxel_size is None else voxel_downsample(cloud, voxel_size)
+    return voxel_features(lift_geometry(views, workspace, voxel_size), views)
+
+
+def _check_views(views: Sequence[View]) -> bool:
+    """Whether the views have feature maps; InputError unless there is at least one view,
+    each with its own camera index, and all or none have a map."""
     if not views:
         raise InputError("lift_views needs at least one view")
     if len({v.camera_index for v in views}) != len(views):
@@ -359,24 +367,63 @@ def lift_views(views: Sequence[View], workspace: Box | None, voxel_size: float |
     with_features = {v.features is not None for v in views}
     if len(with_features) != 1:
         raise InputError("either every view has a feature map or none has")
-    if voxel_size is None or with_features == {False}:
-        cloud = fuse([lift(v.rgb, v.depth, v.camera, features=v.features, mask=v.mask, workspace=workspace,
-                           camera_index=v.camera_index) for v in views])
-        return cloud if voxel_size is None else voxel_downsample(cloud, voxel_size)
+    return with_features == {True}
+
+
+@dataclass(frozen=True)
+class VoxelGeometry:
+    """The voxel cloud of several views before its features: what :func:`voxel_features` completes."""
+
+    pixels: SemanticCloud
+    """Every lifted pixel inside the workspace (fused, no features)."""
+    groups: tuple[np.ndarray, np.ndarray, np.ndarray]
+    """:func:`_voxel_groups` of ``pixels``."""
+    cloud: SemanticCloud
+    """One point per voxel (mean position and colour, first pixel), features None."""
+
+
+def lift_geometry(views: Sequence[View], workspace: Box | None, voxel_size: float) -> VoxelGeometry:
+    """Lift, fuse, crop and voxelise the views' depth, without sampling any feature."""
+    _check_views(views)
     if not voxel_size > 0:
         raise InputError(f"voxel_size must be > 0 metres, got {voxel_size}")
-    cloud = fuse([lift(v.rgb, v.depth, v.camera, mask=v.mask, workspace=workspace, camera_index=v.camera_index)
-                  for v in views])
-    if len(cloud) == 0:
-        return empty_cloud(views[0].features.shape[-1])
+    pixels = fuse([lift(v.rgb, v.depth, v.camera, mask=v.mask, workspace=workspace, camera_index=v.camera_index)
+                   for v in views])
+    if len(pixels) == 0:
+        none = np.zeros(0, dtype=np.int64)
+        return VoxelGeometry(pixels, (none, none, none), pixels)
+    groups = _voxel_groups(pixels.points, voxel_size)
+    return VoxelGeometry(pixels, groups, _merge_voxels(pixels, groups, None))
+
+
+def voxel_features(geometry: VoxelGeometry, views: Sequence[View], where: np.ndarray | None = None) -> SemanticCloud:
+    """``geometry``'s cloud with each voxel's feature: the unit direction of the mean of the
+    bilinear samples (:func:`sample_feature_map`) of the views' maps at all its pixels.
+
+    torch's ``index_add_`` sums the samples (deterministic on CPU and 5-10x faster than
+    ``np.add.at`` for (N, D) rows); they are taken and summed per view in blocks of
+    :data:`FEATURE_BLOCK` pixels, so memory is O(voxels x D), never O(pixels x D) (a DINOv2
+    map has D = 384).
+
+    Args:
+        geometry: :func:`lift_geometry` of ``views``.
+        views: the same views, each with a feature map.
+        where: (V,) bool voxels whose features are wanted, or None for all; the others get
+            zero rows (what the sampling of their pixels costs is saved).
+    """
+    dim = views[0].features.shape[-1]
+    if len(geometry.pixels) == 0:
+        return empty_cloud(dim)
     import torch
 
-    groups = _voxel_groups(cloud.points, voxel_size)
-    sums = torch.zeros((len(groups[0]), views[0].features.shape[-1]), dtype=torch.float32)
+    first, inverse, _ = geometry.groups
+    wanted = None if where is None else np.asarray(where, dtype=bool)[inverse]
+    sums = torch.zeros((len(first), dim), dtype=torch.float32)
     for v in views:
-        mine = np.flatnonzero(cloud.camera_index == v.camera_index)
+        mine = geometry.pixels.camera_index == v.camera_index
+        mine = np.flatnonzero(mine if wanted is None else mine & wanted)
         for start in range(0, len(mine), FEATURE_BLOCK):
             block = mine[start : start + FEATURE_BLOCK]
-            samples = sample_feature_map(v.features, cloud.pixels[block], (v.camera.width, v.camera.height))
-            sums.index_add_(0, torch.from_numpy(groups[1][block]), torch.from_numpy(samples))
-    return _merge_voxels(cloud, groups, unit_rows(sums.numpy()))
+            samples = sample_feature_map(v.features, geometry.pixels.pixels[block], (v.camera.width, v.camera.height))
+            sums.index_add_(0, torch.from_numpy(inverse[block]), torch.from_numpy(samples))
+    return replace(geometry.cloud, features=unit_rows(sums.numpy()), unit_features=True)

@@ -28,7 +28,7 @@ import numpy as np
 
 from kdil_studio.errors import FormatError, InputError
 from kdil_studio.geometry.camera import Camera
-from kdil_studio.geometry.cloud import Box, SemanticCloud, View, lift_views
+from kdil_studio.geometry.cloud import Box, SemanticCloud, View, lift_geometry, lift_views, voxel_features
 
 TABLE_MODES = ("auto", "segmentation", "plane", "keep")
 """How :meth:`SceneCloud.match_cloud` leaves out the table: ``auto`` by the segmentation when the
@@ -190,7 +190,7 @@ class SceneCloud:
 def scene_cloud(rgb: Sequence[np.ndarray], depth: Sequence[np.ndarray], cameras: Sequence[Camera],
                 config: CloudConfig, extractor: Extractor | None = None,
                 segmentation: Sequence[np.ndarray | None] | None = None, roles: Sequence[str] = (),
-                feature_maps: Sequence[np.ndarray] | None = None) -> SceneCloud:
+                feature_maps: Sequence[np.ndarray] | None = None, object_features: bool = False) -> SceneCloud:
     """The scene cloud of one frame of several cameras (module docstring).
 
     Args:
@@ -204,6 +204,10 @@ def scene_cloud(rgb: Sequence[np.ndarray], depth: Sequence[np.ndarray], cameras:
             labels when every fused camera has one and ``roles`` is given.
         roles: object names the segmentation indexes (e.g. a dataset episode's ``objects``).
         feature_maps: per camera precomputed (h, w, D) maps instead of ``extractor`` (a cache).
+        object_features: sample features only for the object points (labels >= 0), the
+            table's and background's rows staying zero, when the table mode leaves them out
+            of :meth:`SceneCloud.match_cloud`: the same match cloud at a fraction of the
+            sampling cost (matching needs no more; the studio's heatmaps do).
 
     Returns:
         The :class:`SceneCloud`; features None when neither ``extractor`` nor ``feature_maps`` is given.
@@ -241,9 +245,29 @@ def scene_cloud(rgb: Sequence[np.ndarray], depth: Sequence[np.ndarray], cameras:
             fmap = extractor.extract(np.asarray(rgb[i])).features
         views.append(View(np.asarray(rgb[i]), np.asarray(depth[i]), cameras[i], i, features=fmap))
     lap("features")
-    cloud = lift_views(views, config.workspace, config.voxel)
-    lap("cloud")
     segs = [None if segmentation is None else segmentation[i] for i in chosen]
+    if object_features and config.table != "keep" and config.voxel is not None and views[0].features is not None:
+        geometry = lift_geometry(views, config.workspace, config.voxel)
+        clock_cloud = time.perf_counter()
+        labels, out_roles, from_seg = _labels(geometry.cloud, chosen, segs, roles, config)
+        labels_ms = 1000 * (time.perf_counter() - clock_cloud)
+        cloud = voxel_features(geometry, views, labels >= 0)
+        lap("cloud")
+        timings["cloud"] -= labels_ms
+        timings["labels"] = labels_ms
+    else:
+        cloud = lift_views(views, config.workspace, config.voxel)
+        lap("cloud")
+        labels, out_roles, from_seg = _labels(cloud, chosen, segs, roles, config)
+        lap("labels")
+    return SceneCloud(cloud=cloud, labels=labels, roles=out_roles, from_segmentation=from_seg, table=config.table,
+                      cameras=tuple(cameras[i] for i in chosen), camera_indices=tuple(chosen), timings_ms=timings)
+
+
+def _labels(cloud: SemanticCloud, chosen: Sequence[int], segs: Sequence[np.ndarray | None], roles: Sequence[str],
+            config: CloudConfig) -> tuple[np.ndarray, tuple[str, ...], bool]:
+    """(N,) int16 object labels of ``cloud`` (-1 none), the roles they index, and whether they
+    came from the segmentation (of the ``chosen`` cameras' ``segs``) rather than the plane fit."""
     from_seg = bool(roles) and all(s is not None for s in segs)
     if config.table == "segmentation" and not from_seg:
         raise InputError("the cloud's table mode is 'segmentation' but the frame has no segmentation for every camera")
@@ -253,20 +277,15 @@ def scene_cloud(rgb: Sequence[np.ndarray], depth: Sequence[np.ndarray], cameras:
             sel = cloud.camera_index == i
             px = cloud.pixels[sel]
             labels[sel] = np.asarray(seg)[px[:, 1], px[:, 0]]
-        out_roles = tuple(roles)
-    else:
-        from_seg = False
-        labels = cluster_labels(cloud)
-        n_clusters = int(labels.max()) + 1 if len(labels) else 0
-        out_roles = tuple(roles) if len(roles) == n_clusters else tuple(f"cluster{j}" for j in range(n_clusters))
-    lap("labels")
-    return SceneCloud(cloud=cloud, labels=labels, roles=out_roles, from_segmentation=from_seg, table=config.table,
-                      cameras=tuple(cameras[i] for i in chosen), camera_indices=tuple(chosen), timings_ms=timings)
+        return labels, tuple(roles), True
+    labels = cluster_labels(cloud)
+    n_clusters = int(labels.max()) + 1 if len(labels) else 0
+    return labels, tuple(roles) if len(roles) == n_clusters else tuple(f"cluster{j}" for j in range(n_clusters)), False
 
 
 def frame_cloud(frame: Mapping[str, np.ndarray], cameras: Sequence[Camera], config: CloudConfig,
                 extractor: Extractor | None = None, roles: Sequence[str] = (),
-                features: FeatureCache | None = None, key: tuple = ()) -> SceneCloud:
+                features: FeatureCache | None = None, key: tuple = (), object_features: bool = False) -> SceneCloud:
     """:func:`scene_cloud` of a frame dict as datasets and the simulator store one:
     ``<cam>/rgb``, ``<cam>/depth`` and optional ``<cam>/segmentation`` per camera.
 
@@ -274,6 +293,7 @@ def frame_cloud(frame: Mapping[str, np.ndarray], cameras: Sequence[Camera], conf
         features: a cache to take the feature maps from, keyed ``(*key, <camera name>)``
             (instead of ``extractor``); the result's ``timings_ms["features"]`` includes the
             cache's extraction (near 0 on a hit).
+        object_features: see :func:`scene_cloud`.
     """
     fused = {i for i, c in enumerate(cameras) if not config.cameras or c.name in config.cameras}
     for i in sorted(fused):
@@ -292,7 +312,7 @@ def frame_cloud(frame: Mapping[str, np.ndarray], cameras: Sequence[Camera], conf
         maps = [features.get((*key, c.name), rgb[i]) if i in fused else empty for i, c in enumerate(cameras)]
     extract_ms = 1000 * (time.perf_counter() - clock)
     scene = scene_cloud(rgb, depth, cameras, config, extractor=None if maps is not None else extractor,
-                        segmentation=seg, roles=roles, feature_maps=maps)
+                        segmentation=seg, roles=roles, feature_maps=maps, object_features=object_features)
     scene.timings_ms["features"] = scene.timings_ms.get("features", 0.0) + extract_ms  # the cache's extraction too
     return scene
 

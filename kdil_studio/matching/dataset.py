@@ -142,12 +142,14 @@ class DatasetMatcher:
 
     def scene(self, frame: Mapping[str, np.ndarray], cameras: Sequence[Camera], roles: Sequence[str] = (),
               key: tuple | None = None) -> SceneCloud:
-        """The frame's scene cloud with this matcher's features (``key`` names the frame for the
-        feature cache; None: never reuse another frame's maps)."""
+        """The frame's scene cloud with this matcher's features on its object points, all it
+        matches in (``key`` names the frame for the feature cache; None: never reuse another
+        frame's maps)."""
         if key is None:
             self._calls += 1
             key = ("<frame>", self._calls)
-        return frame_cloud(frame, cameras, self.cloud, roles=roles, features=self.features, key=key)
+        return frame_cloud(frame, cameras, self.cloud, roles=roles, features=self.features, key=key,
+                           object_features=True)
 
     def match_scene(self, scene: SceneCloud, roles: Sequence[str] | None = None) -> list[MatchResult]:
         """``roles``' templates (default all) matched in the scene's object points."""
