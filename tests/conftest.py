@@ -15,3 +15,13 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+@pytest.fixture
+def rematch_to_the_end(monkeypatch):
+    """Closed loop re-matches at every due re-plan to the episode's end: the tests' tiny
+    policies close their grippers at once, which would hold the keypoints from the first
+    re-plan on (``policy.rollout.GRASP_FRACTION``; the hold has its own test)."""
+    from kdil_studio.policy import rollout
+
+    monkeypatch.setattr(rollout, "GRASP_FRACTION", 0.0)

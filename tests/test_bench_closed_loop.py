@@ -33,11 +33,8 @@ def test_the_push_moves_the_main_object_within_the_bounds():
         assert np.allclose(again, after, atol=2e-3)
 
 
-def test_quick_closed_loop_bench(tmp_path, monkeypatch):
+def test_quick_closed_loop_bench(tmp_path, rematch_to_the_end):
     from kdil_studio.cli import app
-    from kdil_studio.policy import rollout
-
-    monkeypatch.setattr(rollout, "GRASP_FRACTION", 0.0)  # the tiny policy closes its gripper at once: re-match to the end
 
     out = tmp_path / "cl.json"
     res = CliRunner().invoke(app, ["bench", "closed-loop", "--quick", "--root", str(tmp_path), "--json", str(out)])

@@ -257,13 +257,8 @@ def test_the_token_is_required(fine_run, service):
 
 
 @pytest.mark.parametrize("rematch_every", [None, 8])
-def test_a_remote_rollout_equals_the_in_process_one(fine_run, rematch_every, monkeypatch):
+def test_a_remote_rollout_equals_the_in_process_one(fine_run, rematch_every, rematch_to_the_end):
     from kdil_studio.deploy.client import PolicyClient
-    from kdil_studio.policy import rollout
-
-    # The tiny policy closes its gripper at once; re-match to the end so that closed loop
-    # observes at steps 0, 8 and 16 (the hold after the grasp has its own test).
-    monkeypatch.setattr(rollout, "GRASP_FRACTION", 0.0)
     from kdil_studio.deploy.server import PolicyService
     from kdil_studio.sim.rollouts import rollout_run
 

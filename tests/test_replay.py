@@ -184,7 +184,7 @@ def test_rollout_without_recording_and_with_record_every(session):
     assert _steps(session["dir"] / row["rrd"], "world/camera/front/rgb") == list(range(0, row["steps"], 2))
 
 
-def test_a_closed_loop_recording_shows_the_keypoints_over_time(session):
+def test_a_closed_loop_recording_shows_the_keypoints_over_time(session, rematch_to_the_end):
     res = rollout_run(session["run"], episodes=1, instances="seen", seed=22, time_limit=20, rematch_every=8,
                       write=False)
     row = res["episodes"][0]

@@ -80,7 +80,9 @@ def test_train_job_finishes_then_rollouts_record_every_episode(tmp_path, studio_
     assert closed.argv[-2:] == ("--rematch-every", "8") and closed.output.endswith("seen_s9_rematch8.json")
     closed = wait_job(jobs, closed.id)
     assert (closed.status, closed.returncode) == ("finished", 0), jobs.log_tail(closed)
-    assert jobs.rollout_progress(closed).rows[0]["observations"] == 2  # steps 0 and 8 of 12
+    # a closed-loop rollout: the first frame, and step 8 of 12 unless the tiny policy's gripper closed by then
+    assert json.loads((folder / closed.output).read_text())["rematch_every"] == 8
+    assert jobs.rollout_progress(closed).rows[0]["observations"] in (1, 2)
     roll = jobs.start_rollout("mug_oracle_s0", episodes=2, instances="seen", seed=5, time_limit=12)
     assert roll.argv[-4:] == ("--runtime", "torch", "--time-limit", "12")
     with pytest.raises(InputError, match="already running"):
