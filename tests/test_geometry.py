@@ -495,3 +495,33 @@ def test_voxel_groups_and_distinct_columns_equal_their_definitions():
         for a, b in zip(got, want_values):
             np.testing.assert_array_equal(a, b)
             assert a.dtype == b.dtype
+
+
+@pytest.mark.parametrize("labels", ["segmentation", "plane"])
+def test_object_features_give_the_same_match_cloud(labels):
+    """Features sampled only on object points (what matching reads) leave the match cloud bit for
+    bit as it is with every feature, on a rendered frame, with segmentation and plane labels."""
+    from kdil_studio.features.registry import get_extractor
+    from kdil_studio.geometry.scene import frame_cloud
+    from kdil_studio.sim.presets import CLOUD
+    from kdil_studio.sim.rollouts import env_frame
+    from kdil_studio.sim.world import SimEnv
+
+    env = SimEnv("mug", seed=0, render=True)
+    try:
+        frame, cameras, roles = env_frame(env), env.cameras, env.roles
+    finally:
+        env.close()
+    if labels == "plane":
+        frame = {k: v for k, v in frame.items() if not k.endswith("/segmentation")}
+    extractor = get_extractor()
+    every = frame_cloud(frame, cameras, CLOUD, extractor=extractor, roles=roles)
+    objects = frame_cloud(frame, cameras, CLOUD, extractor=extractor, roles=roles, object_features=True)
+    assert every.from_segmentation == objects.from_segmentation == (labels == "segmentation")
+    np.testing.assert_array_equal(every.labels, objects.labels)
+    a, b = every.match_cloud(), objects.match_cloud()
+    assert len(a) > 1000
+    for name in ("points", "colors", "features", "pixels", "camera_index"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    table = objects.labels < 0
+    assert not objects.cloud.features[table].any() and every.cloud.features[table].any()
