@@ -277,16 +277,13 @@ def _voxel_groups(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np
     keys -= keys.min(axis=0)
     extent = keys.max(axis=0) + 1
     if float(np.prod(extent.astype(np.float64))) < 2.0 ** 62:  # one int64 key per voxel, same order
-        packed = (keys[:, 0] * extent[1] + keys[:, 1]) * extent[2] + keys[:, 2]
-        order = np.argsort(packed, kind="stable")  # stable: ties keep input order
-        sorted_packed = packed[order]
-        is_start = np.ones(len(order), dtype=bool)
-        is_start[1:] = sorted_packed[1:] != sorted_packed[:-1]
+        keys = (keys[:, 0] * extent[1] + keys[:, 1]) * extent[2] + keys[:, 2]
+        order = np.argsort(keys, kind="stable")  # stable: ties keep input order
     else:
         order = np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))
-        sorted_keys = keys[order]
-        is_start = np.ones(len(order), dtype=bool)
-        is_start[1:] = np.any(sorted_keys[1:] != sorted_keys[:-1], axis=1)
+    sorted_keys = keys[order].reshape(len(order), -1)
+    is_start = np.ones(len(order), dtype=bool)
+    is_start[1:] = np.any(sorted_keys[1:] != sorted_keys[:-1], axis=1)
     inverse = np.empty(len(order), dtype=np.int64)
     inverse[order] = np.cumsum(is_start) - 1
     return order[is_start], inverse, np.bincount(inverse)

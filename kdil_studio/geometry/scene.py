@@ -219,10 +219,10 @@ def scene_cloud(rgb: Sequence[np.ndarray], depth: Sequence[np.ndarray], cameras:
     timings: dict[str, float] = {}
     clock = time.perf_counter()
 
-    def lap(name: str) -> None:
+    def lap(name: str) -> None:  # adds the time since the last lap to stage ``name``
         nonlocal clock
         now = time.perf_counter()
-        timings[name] = 1000 * (now - clock)
+        timings[name] = timings.get(name, 0.0) + 1000 * (now - clock)
         clock = now
 
     n = len(cameras)
@@ -248,13 +248,11 @@ def scene_cloud(rgb: Sequence[np.ndarray], depth: Sequence[np.ndarray], cameras:
     segs = [None if segmentation is None else segmentation[i] for i in chosen]
     if object_features and config.table != "keep" and config.voxel is not None and views[0].features is not None:
         geometry = lift_geometry(views, config.workspace, config.voxel)
-        clock_cloud = time.perf_counter()
+        lap("cloud")
         labels, out_roles, from_seg = _labels(geometry.cloud, chosen, segs, roles, config)
-        labels_ms = 1000 * (time.perf_counter() - clock_cloud)
+        lap("labels")
         cloud = voxel_features(geometry, views, labels >= 0)
         lap("cloud")
-        timings["cloud"] -= labels_ms
-        timings["labels"] = labels_ms
     else:
         cloud = lift_views(views, config.workspace, config.voxel)
         lap("cloud")
