@@ -511,6 +511,10 @@ def session_new(
     workspace: str = typer.Option(None, help="Crop box x0,y0,z0,x1,y1,z1 in metres, robot base frame."),
     voxel: float = typer.Option(None, min=1e-4, max=0.1, help="Voxel edge of the cloud, metres (default 0.004)."),
     cameras: str = typer.Option(None, help="Comma-separated cameras fused into the cloud (default: all)."),
+    pixel_stride: int = typer.Option(None, min=1, max=8, help="Lift every n-th pixel of every n-th row (default 1: "
+                                     "all; 2 lifts a quarter, docs/deploy.md)."),
+    feature_crop: int = typer.Option(None, min=0, max=1024, help="Matching extracts features only around the object "
+                                     "pixels, this margin in pixels (default: the whole image; docs/deploy.md)."),
     root: Path = ROOT_OPTION,
 ) -> None:
     """Create a session that declares its task (a simulator preset, or your own object roles)."""
@@ -529,8 +533,9 @@ def session_new(
         from kdil_studio.sim.presets import create_preset_session
 
         sess = create_preset_session(name, preset, root)
-        if workspace or voxel or cameras:
-            sess.store.update(lambda d: d.__setitem__("cloud", _cloud_option(d["cloud"], workspace, voxel, cameras)))
+        options = (workspace, voxel, cameras, pixel_stride, feature_crop)
+        if any(o is not None for o in options):
+            sess.store.update(lambda d: d.__setitem__("cloud", _cloud_option(d["cloud"], *options)))
     else:
         from kdil_studio.session.format import DEFAULT_CLOUD
         from kdil_studio.session.store import open_or_create
@@ -543,13 +548,15 @@ def session_new(
         spec = TaskSpec(task or (names[-1] if names else ""), tuple(Role(r, r in symmetric) for r in names))
         from kdil_studio.geometry.scene import CloudConfig
 
-        cloud = CloudConfig.from_dict(_cloud_option(DEFAULT_CLOUD, workspace, voxel, cameras), where="--workspace")
+        cloud = CloudConfig.from_dict(_cloud_option(DEFAULT_CLOUD, workspace, voxel, cameras, pixel_stride,
+                                                    feature_crop), where="--workspace")
         open_or_create(name, root, task=spec, cloud=cloud)
     typer.echo(f"created {session_folder(name, root)}")
     _show_session(name, root, as_json=False)
 
 
-def _cloud_option(cloud: dict, workspace: str | None, voxel: float | None, cameras: str | None) -> dict:
+def _cloud_option(cloud: dict, workspace: str | None, voxel: float | None, cameras: str | None,
+                  pixel_stride: int | None = None, feature_crop: int | None = None) -> dict:
     """``cloud`` (a CloudConfig dict) with the ``session new`` options applied."""
     from kdil_studio.errors import InputError
 
@@ -566,6 +573,10 @@ def _cloud_option(cloud: dict, workspace: str | None, voxel: float | None, camer
         out["voxel"] = voxel
     if cameras is not None:
         out["cameras"] = [c.strip() for c in cameras.split(",") if c.strip()]
+    if pixel_stride is not None:
+        out["pixel_stride"] = pixel_stride
+    if feature_crop is not None:
+        out["feature_crop"] = feature_crop
     return out
 
 

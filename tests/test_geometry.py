@@ -525,3 +525,103 @@ def test_object_features_give_the_same_match_cloud(labels):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
     table = objects.labels < 0
     assert not objects.cloud.features[table].any() and every.cloud.features[table].any()
+
+
+def test_a_pixel_stride_lifts_exactly_the_pixels_of_its_grid():
+    """``stride`` 2 gives the cloud a mask of the even rows and columns gives, point for point."""
+    rng = np.random.default_rng(3)
+    cam = Camera(name="c", width=64, height=48, fx=60.0, fy=60.0, cx=31.5, cy=23.5,
+                 T_base_cam=np.eye(4, dtype=np.float32))
+    depth = rng.integers(400, 900, (48, 64)).astype(np.uint16)
+    depth[rng.random((48, 64)) < 0.2] = 0
+    rgb = rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    grid = np.zeros((48, 64), bool)
+    grid[::2, ::2] = True
+    strided, masked = lift(rgb, depth, cam, stride=2), lift(rgb, depth, cam, mask=grid)
+    assert 0 < len(strided) < 48 * 64 / 4
+    for name in ("points", "colors", "pixels", "camera_index"):
+        np.testing.assert_array_equal(getattr(strided, name), getattr(masked, name))
+    assert np.all(strided.pixels % 2 == 0)
+    for bad in (0, 1.5, True):
+        with pytest.raises(InputError, match="stride"):
+            lift(rgb, depth, cam, stride=bad)
+
+
+def test_a_cloud_config_without_stride_or_crop_keeps_its_old_form_and_key():
+    """The two fields appear in ``to_dict`` only when set, so sessions, runs and match caches made
+    before them keep their keys; set, they round-trip; bad values are refused naming the field."""
+    import hashlib
+
+    from kdil_studio.geometry.scene import CloudConfig
+    from kdil_studio.sim.presets import CLOUD
+
+    old = {"workspace": {"lower": [0.25, -0.36, -0.01], "upper": [0.95, 0.36, 0.28]}, "voxel": 0.004,
+           "cameras": [], "table": "auto"}
+    assert CLOUD.to_dict() == old
+    assert CLOUD.key() == "cloud:" + hashlib.sha256(json.dumps(old, sort_keys=True).encode()).hexdigest()[:12]
+    fast = CloudConfig.from_dict({**old, "pixel_stride": 2, "feature_crop": 32})
+    assert (fast.pixel_stride, fast.feature_crop) == (2, 32)
+    assert CloudConfig.from_dict(fast.to_dict()).to_dict() == fast.to_dict() and fast.key() != CLOUD.key()
+    for field, value in (("pixel_stride", 0), ("pixel_stride", 9), ("pixel_stride", 2.0), ("pixel_stride", True),
+                         ("feature_crop", -1), ("feature_crop", 2000), ("feature_crop", "32")):
+        with pytest.raises(FormatError, match=field):
+            CloudConfig.from_dict({**old, field: value})
+
+
+class _BlockExtractor:
+    """Features of every 4 x 4 pixel block from its own colours (no context at all), so a window's
+    map is the whole image's map inside it; records the image sizes it is given."""
+
+    def __init__(self) -> None:
+        self.sizes: list[tuple[int, int]] = []
+
+    def extract(self, rgb: np.ndarray):
+        from types import SimpleNamespace
+
+        h, w = rgb.shape[0] // 4, rgb.shape[1] // 4
+        self.sizes.append((rgb.shape[1], rgb.shape[0]))
+        block = rgb[: 4 * h, : 4 * w].reshape(h, 4, w, 4, 3).astype(np.float32).mean(axis=(1, 3))
+        fmap = np.concatenate([block, 255.0 - block, np.full((h, w, 2), 40.0, np.float32)], axis=2)
+        return SimpleNamespace(features=(fmap / np.linalg.norm(fmap, axis=2, keepdims=True)).astype(np.float32))
+
+
+def test_feature_windows_give_the_match_cloud_of_whole_images_to_a_context_free_extractor():
+    """With ``feature_crop`` the features are extracted only on aligned windows around each
+    camera's object pixels (a fraction of the image); sampled there they land on the same
+    feature grid, so a backend without context gives the match cloud bit for bit; each window
+    holds its camera's object pixels with the margin to spare, inside the image."""
+    import dataclasses
+
+    from kdil_studio.geometry.cloud import View, lift_geometry
+    from kdil_studio.geometry.scene import CROP_ALIGN, feature_windows, frame_cloud
+    from kdil_studio.sim.presets import CLOUD
+    from kdil_studio.sim.rollouts import env_frame
+    from kdil_studio.sim.world import SimEnv
+
+    env = SimEnv("mug", seed=0, render=True)
+    try:
+        frame, cameras, roles = env_frame(env), env.cameras, env.roles
+    finally:
+        env.close()
+    whole, cropped = _BlockExtractor(), _BlockExtractor()
+    config = dataclasses.replace(CLOUD, feature_crop=8)
+    a = frame_cloud(frame, cameras, CLOUD, extractor=whole, roles=roles, object_features=True)
+    b = frame_cloud(frame, cameras, config, extractor=cropped, roles=roles, object_features=True)
+    assert whole.sizes == [(640, 480)] * 2
+    assert len(cropped.sizes) == 2 and all(w * h < 640 * 480 / 4 for w, h in cropped.sizes)
+    np.testing.assert_array_equal(a.labels, b.labels)
+    ma, mb = a.match_cloud(), b.match_cloud()
+    assert len(ma) > 1000
+    for name in ("points", "colors", "features", "pixels", "camera_index"):
+        np.testing.assert_array_equal(getattr(ma, name), getattr(mb, name))
+
+    views = [View(frame[f"{c.name}/rgb"], frame[f"{c.name}/depth"], c, i) for i, c in enumerate(cameras)]
+    geometry = lift_geometry(views, CLOUD.workspace, CLOUD.voxel)
+    wanted = b.labels >= 0
+    for i, (u0, v0, u1, v1) in enumerate(feature_windows(geometry, wanted, views, 8)):
+        px = geometry.pixels.pixels[wanted[geometry.groups[1]] & (geometry.pixels.camera_index == i)]
+        assert u0 % CROP_ALIGN == 0 and v0 % CROP_ALIGN == 0 and u1 % CROP_ALIGN == 0 and v1 % CROP_ALIGN == 0
+        assert 0 <= u0 <= px[:, 0].min() - 8 and px[:, 0].max() + 8 < u1 <= 640
+        assert 0 <= v0 <= px[:, 1].min() - 8 and px[:, 1].max() + 8 < v1 <= 480
+    nothing = np.zeros_like(wanted)
+    assert feature_windows(geometry, nothing, views, 8) == [(0, 0, CROP_ALIGN, CROP_ALIGN)] * 2

@@ -99,6 +99,8 @@ ARGS: dict[str, tuple[str, ...]] = {
     "session_new_voxel_negative": ("session", "new", "n", "--roles", "a", "--voxel", "-1", *S),
     "session_new_voxel_inf": ("session", "new", "n", "--roles", "a", "--voxel", "1e400", *S),
     "session_new_voxel_nan": ("session", "new", "n", "--roles", "a", "--voxel", "nan", *S),
+    "session_new_pixel_stride_0": ("session", "new", "n", "--roles", "a", "--pixel-stride", "0", *S),
+    "session_new_feature_crop_negative": ("session", "new", "n", "--roles", "a", "--feature-crop", "-5", *S),
     "session_new_workspace_short": ("session", "new", "n", "--roles", "a", "--workspace", "1,2,3", *S),
     "session_new_workspace_nan": ("session", "new", "n", "--roles", "a", "--workspace", "nan,0,0,1,1,1", *S),
     "session_new_workspace_huge": ("session", "new", "n", "--roles", "a", "--workspace", f"0,0,0,{HUGE},1,1", *S),

@@ -114,6 +114,11 @@ def test_session_new_and_show_on_the_command_line(tmp_path):
     one_line_error(kdil("session", "new", "x", "--roles", "a", "--workspace", "1,2,3", "--root", root), "6 numbers")
     one_line_error(kdil("session", "show", "nosuch", "--root", root), "no session")
     assert not (tmp_path / "x").exists()
+    fast = kdil("session", "new", "f", "--preset", "tool", "--pixel-stride", "3", "--feature-crop", "32", "--root", root)
+    assert fast.returncode == 0 and "pixel stride 3, features within 32 px of the objects" in fast.stdout
+    cloud = json.loads(kdil("session", "show", "f", "--json", "--root", root).stdout)["cloud"]
+    assert (cloud["pixel_stride"], cloud["feature_crop"], cloud["voxel"]) == (3, 32, 0.004)
+    assert "pixel_stride" not in json.loads(kdil("session", "show", "m", "--json", "--root", root).stdout)["cloud"]
 
 
 # --------------------------------------------------------------------------- your own task

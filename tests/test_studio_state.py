@@ -493,3 +493,15 @@ def test_the_first_view_opens_on_the_task_dataset_not_the_first_by_name(tmp_path
     studio.set_frame(dataset="a_drawer.zarr")
     studio.sample(k=3, seed=0)
     assert Studio(SessionStore(folder), extractor=extractor).key.dataset == "a_drawer.zarr"
+
+
+def test_with_a_feature_crop_the_studio_matches_in_the_cloud_training_matches_in(studio):
+    """A session whose cloud extracts features only around the objects (``feature_crop``): the
+    studio's Match gives what Match all (the matcher training uses) gives on that frame."""
+    studio.store.update(lambda d: d["cloud"].update(pixel_stride=2, feature_crop=16))
+    studio.sample(k=6, seed=2)
+    shown = studio.run_match()
+    trained = studio.match_all()["rows"][0]["result"]
+    assert shown.ok and trained.ok
+    np.testing.assert_array_equal(shown.positions, trained.positions)
+    np.testing.assert_array_equal(shown.feature_distance, trained.feature_distance)

@@ -1,7 +1,8 @@
 """Frame in -> chunk out: what ``bench latency`` times beside the chunk alone (issue 41).
 
 One closed-loop step of a served policy: a new RGB-D frame of every camera (the run's
-simulator renders two 640 x 480 cameras) goes through the run's observer — features,
+simulator renders two 640 x 480 cameras) goes through the run's observer (its own cloud config: a
+``pixel_stride`` and ``feature_crop`` the session set are timed with it) — features,
 lift into the scene cloud, labels, matching with the tracking prior (the task's main
 object was pushed 8 cm and turned 30 degrees since the previous frame, whose keypoints are
 the prior; the drawer's cabinet is fixed and stays) — then the action chunk. The same frames are also timed through the full fit (no
@@ -28,7 +29,8 @@ def frame_latency(run_dir: str | Path, repeats: int = 10, runtime: str = "torch"
     """Median ms per stage of the tracked and the full path (module docstring) with ``runtime``
     chunks, over ``repeats`` worlds of the run's simulator, after one untimed repeat.
 
-    Returns ``{"runtime", "repeats", "cameras": [(name, width, height)], "pushed", "tracked": {"median_ms":
+    Returns ``{"runtime", "repeats", "cameras": [(name, width, height)], "cloud": {"pixel_stride",
+    "feature_crop"}, "pushed", "tracked": {"median_ms":
     {stage: ms}}, "full": {...}, "goal_ms", "met"}`` (``met``: the tracked total within the goal).
 
     Raises:
@@ -75,7 +77,9 @@ def frame_latency(run_dir: str | Path, repeats: int = 10, runtime: str = "torch"
                 row[stage].append(obs.timings_ms.get(stage, 0.0))
             row["chunk"].append(1000 * (end - clock))
             row["total"].append(1000 * (end - start))
+    cloud = observer.matcher.cloud
     out = {"runtime": runtime, "repeats": repeats, "cameras": [(c.name, c.width, c.height) for c in cameras],
+           "cloud": {"pixel_stride": cloud.pixel_stride, "feature_crop": cloud.feature_crop},
            "pushed": bool(pushed), "goal_ms": GOAL_MS}
     for path, row in times.items():
         out[path] = {"median_ms": {s: float(np.median(v)) for s, v in row.items()}}
@@ -85,7 +89,10 @@ def frame_latency(run_dir: str | Path, repeats: int = 10, runtime: str = "torch"
 
 def format_frame_latency(result: dict) -> str:
     cams = " + ".join(f"{n} {w}x{h}" for n, w, h in result["cameras"])
-    lines = [f"frame in -> chunk out ({cams}, {result['runtime']} chunk, median of {result['repeats']}):"]
+    cloud = result["cloud"]
+    crop = "whole images" if cloud["feature_crop"] is None else f"features within {cloud['feature_crop']} px of the objects"
+    lines = [f"frame in -> chunk out ({cams}, pixel stride {cloud['pixel_stride']}, {crop}, {result['runtime']} chunk, "
+             f"median of {result['repeats']}):"]
     for path in ("tracked", "full"):
         m = result[path]["median_ms"]
         stages = ", ".join(f"{s} {m[s]:.1f}" for s in STAGES[:-1])

@@ -168,12 +168,14 @@ def lift(
     mask: np.ndarray | None = None,
     workspace: Box | None = None,
     camera_index: int = 0,
+    stride: int = 1,
 ) -> SemanticCloud:
     """Lift one RGB-D frame (+ a feature map) into a cloud in the robot base frame.
 
-    A pixel becomes a point when its depth is valid (see :meth:`Camera.depth_metres`),
-    ``mask`` is True there, and the point lies inside ``workspace``. Features are
-    sampled (:func:`sample_feature_map`) at the surviving pixels only.
+    A pixel becomes a point when it lies on the ``stride`` grid (row and column multiples
+    of ``stride``), its depth is valid (see :meth:`Camera.depth_metres`), ``mask`` is
+    True there, and the point lies inside ``workspace``. Features are sampled
+    (:func:`sample_feature_map`) at the surviving pixels only.
 
     Args:
         rgb: (H, W, 3) uint8.
@@ -183,10 +185,14 @@ def lift(
         mask: (H, W) bool, or None for all pixels.
         workspace: keep only points inside this box, or None for all.
         camera_index: stored in :attr:`SemanticCloud.camera_index` for every point.
+        stride: lift every ``stride``-th pixel of every ``stride``-th row (1: all);
+            ``stride``² times fewer points to unproject, crop and voxelise.
 
     Returns:
         The cloud; points in row-major pixel order, features (N, D) float32 or None.
     """
+    if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+        raise InputError(f"stride must be an integer >= 1, got {stride!r}")
     z = camera.depth_metres(depth)
     shape = (camera.height, camera.width)
     rgb = np.asarray(rgb)
@@ -198,7 +204,11 @@ def lift(
         if mask.shape != shape or mask.dtype != np.bool_:
             raise InputError(f"mask must be ({shape[0]}, {shape[1]}) bool, got {mask.shape} {mask.dtype}")
         valid &= mask
+    if stride > 1:
+        valid = valid[::stride, ::stride]
     v, u = np.nonzero(valid)
+    if stride > 1:
+        v, u = v * stride, u * stride
     pixels = np.stack([u, v], axis=1).astype(np.int32)
     points = camera.unproject(pixels, z[v, u])
     if workspace is not None:
@@ -313,6 +323,10 @@ FEATURE_BLOCK = 16384
 """Pixels whose features :func:`lift_views` samples at once (16384 x 384 float32 = 25 MB)."""
 
 
+Window = tuple[int, int, int, int]
+"""``(u0, v0, u1, v1)``: the image pixels with u0 <= u < u1 and v0 <= v < v1."""
+
+
 @dataclass(frozen=True)
 class View:
     """One camera's RGB-D frame (+ its feature map) for :func:`lift_views`."""
@@ -325,12 +339,16 @@ class View:
     camera_index: int
     """Stored in :attr:`SemanticCloud.camera_index` for this view's points."""
     features: np.ndarray | None = None
-    """(h, w, D) feature map covering the image, or None."""
+    """(h, w, D) feature map covering :attr:`window` (the whole image when None), or None."""
     mask: np.ndarray | None = None
     """(H, W) bool pixels to lift, or None for all."""
+    window: Window | None = None
+    """The pixels ``features`` covers, or None for the whole image; only :func:`voxel_features`
+    reads a windowed map (its pixels outside the window must not be sampled)."""
 
 
-def lift_views(views: Sequence[View], workspace: Box | None, voxel_size: float | None) -> SemanticCloud:
+def lift_views(views: Sequence[View], workspace: Box | None, voxel_size: float | None,
+               stride: int = 1) -> SemanticCloud:
     """The scene cloud of several views: lift, fuse, crop, voxel-downsample.
 
     The same cloud as ``voxel_downsample(fuse([lift(..., features=...) for each view]))``:
@@ -342,16 +360,19 @@ def lift_views(views: Sequence[View], workspace: Box | None, voxel_size: float |
             all without.
         workspace: crop box, base frame, or None.
         voxel_size: voxel edge, metres, or None to keep every pixel.
+        stride: :func:`lift`'s pixel stride.
 
     Returns:
         The cloud, features (N, D) float32 or None; unit features when voxelised.
     """
     with_features = _check_views(views)
+    if any(v.window is not None for v in views):
+        raise InputError("lift_views samples whole-image feature maps; a windowed map goes through voxel_features")
     if voxel_size is None or not with_features:
         cloud = fuse([lift(v.rgb, v.depth, v.camera, features=v.features, mask=v.mask, workspace=workspace,
-                           camera_index=v.camera_index) for v in views])
+                           camera_index=v.camera_index, stride=stride) for v in views])
         return cloud if voxel_size is None else voxel_downsample(cloud, voxel_size)
-    return voxel_features(lift_geometry(views, workspace, voxel_size), views)
+    return voxel_features(lift_geometry(views, workspace, voxel_size, stride), views)
 
 
 def _check_views(views: Sequence[View]) -> bool:
@@ -379,13 +400,14 @@ class VoxelGeometry:
     """One point per voxel (mean position and colour, first pixel), features None."""
 
 
-def lift_geometry(views: Sequence[View], workspace: Box | None, voxel_size: float) -> VoxelGeometry:
-    """Lift, fuse, crop and voxelise the views' depth, without sampling any feature."""
+def lift_geometry(views: Sequence[View], workspace: Box | None, voxel_size: float, stride: int = 1) -> VoxelGeometry:
+    """Lift (every ``stride``-th pixel, :func:`lift`), fuse, crop and voxelise the views'
+    depth, without sampling any feature."""
     _check_views(views)
     if not voxel_size > 0:
         raise InputError(f"voxel_size must be > 0 metres, got {voxel_size}")
-    pixels = fuse([lift(v.rgb, v.depth, v.camera, mask=v.mask, workspace=workspace, camera_index=v.camera_index)
-                   for v in views])
+    pixels = fuse([lift(v.rgb, v.depth, v.camera, mask=v.mask, workspace=workspace, camera_index=v.camera_index,
+                        stride=stride) for v in views])
     if len(pixels) == 0:
         none = np.zeros(0, dtype=np.int64)
         return VoxelGeometry(pixels, (none, none, none), pixels)
@@ -404,7 +426,8 @@ def voxel_features(geometry: VoxelGeometry, views: Sequence[View], where: np.nda
 
     Args:
         geometry: :func:`lift_geometry` of ``views``.
-        views: the same views, each with a feature map.
+        views: the same views, each with a feature map; a map with a :attr:`View.window`
+            covers that window only, and every wanted pixel of its view must lie inside it.
         where: (V,) bool voxels whose features are wanted, or None for all; the others get
             zero rows (what the sampling of their pixels costs is saved).
     """
@@ -419,8 +442,16 @@ def voxel_features(geometry: VoxelGeometry, views: Sequence[View], where: np.nda
     for v in views:
         mine = geometry.pixels.camera_index == v.camera_index
         mine = np.flatnonzero(mine if wanted is None else mine & wanted)
+        u0, v0, u1, v1 = (0, 0, v.camera.width, v.camera.height) if v.window is None else v.window
+        if len(mine):
+            px = geometry.pixels.pixels[mine]
+            if px[:, 0].min() < u0 or px[:, 0].max() >= u1 or px[:, 1].min() < v0 or px[:, 1].max() >= v1:
+                raise InputError(f"camera {v.camera.name!r}: a wanted pixel lies outside its feature window {v.window}")
         for start in range(0, len(mine), FEATURE_BLOCK):
             block = mine[start : start + FEATURE_BLOCK]
-            samples = sample_feature_map(v.features, geometry.pixels.pixels[block], (v.camera.width, v.camera.height))
+            px = geometry.pixels.pixels[block]
+            if v.window is not None:
+                px = px - np.array([u0, v0], dtype=px.dtype)
+            samples = sample_feature_map(v.features, px, (u1 - u0, v1 - v0))
             sums.index_add_(0, torch.from_numpy(inverse[block]), torch.from_numpy(samples))
     return replace(geometry.cloud, features=unit_rows(sums.numpy()), unit_features=True)

@@ -20,15 +20,24 @@ import json
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
 
 from kdil_studio.errors import FormatError, InputError
 from kdil_studio.geometry.camera import Camera
-from kdil_studio.geometry.cloud import Box, SemanticCloud, View, lift_geometry, lift_views, voxel_features
+from kdil_studio.geometry.cloud import (
+    Box,
+    SemanticCloud,
+    View,
+    VoxelGeometry,
+    Window,
+    lift_geometry,
+    lift_views,
+    voxel_features,
+)
 
 TABLE_MODES = ("auto", "segmentation", "plane", "keep")
 """How :meth:`SceneCloud.match_cloud` leaves out the table: ``auto`` by the segmentation when the
@@ -36,6 +45,13 @@ frame has one, else by the plane fit; ``segmentation`` / ``plane`` always that w
 when the frame has no segmentation); ``keep`` matches in the whole cloud."""
 MAX_VOXEL_M = 0.1
 """Largest voxel edge accepted, metres (a coarser cloud has no object left to match)."""
+MAX_PIXEL_STRIDE = 8
+"""Largest :attr:`CloudConfig.pixel_stride` accepted."""
+MAX_FEATURE_CROP = 1024
+"""Largest :attr:`CloudConfig.feature_crop` margin accepted, pixels."""
+CROP_ALIGN = 32
+"""Feature windows start and end on multiples of this many pixels (kdil-dense's input multiple,
+so a window's map lies on the whole image's feature grid)."""
 
 
 @dataclass(frozen=True)
@@ -50,6 +66,15 @@ class CloudConfig:
     """Names of the cameras fused, in no particular order; empty: every camera of the frame."""
     table: str = "auto"
     """One of :data:`TABLE_MODES`."""
+    pixel_stride: int = 1
+    """Lift every n-th pixel of every n-th row (1: all, up to :data:`MAX_PIXEL_STRIDE`). 2 lifts a
+    quarter of the pixels: at 4 mm voxels and 640 x 480 cameras within about 1.2 m, most voxels
+    still get a pixel, and lifting costs about a quarter."""
+    feature_crop: int | None = None
+    """None: features of the whole image. A margin in pixels: matching clouds
+    (``object_features``) extract features only on each camera's window around its object
+    pixels grown by this margin (aligned to :data:`CROP_ALIGN`); the network sees less
+    context there, so the features differ a little from the whole image's."""
 
     def __post_init__(self) -> None:
         lo = np.asarray(self.workspace.lower, np.float32).reshape(-1)
@@ -68,19 +93,35 @@ class CloudConfig:
         object.__setattr__(self, "cameras", tuple(self.cameras))
         if self.table not in TABLE_MODES:
             raise InputError(f"cloud table: expected one of {', '.join(TABLE_MODES)}, got {self.table!r}")
+        if not _is_int(self.pixel_stride) or not 1 <= self.pixel_stride <= MAX_PIXEL_STRIDE:
+            raise InputError(f"cloud pixel_stride: expected an integer in [1, {MAX_PIXEL_STRIDE}], "
+                             f"got {str(self.pixel_stride)[:20]}")
+        if self.feature_crop is not None and (not _is_int(self.feature_crop)
+                                              or not 0 <= self.feature_crop <= MAX_FEATURE_CROP):
+            raise InputError(f"cloud feature_crop: expected null or a margin in [0, {MAX_FEATURE_CROP}] pixels, "
+                             f"got {str(self.feature_crop)[:20]}")
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-able form, coordinates rounded to the micrometre; :meth:`from_dict` reads it back to this config."""
-        return {"workspace": {"lower": [round(float(x), 6) for x in self.workspace.lower],
-                              "upper": [round(float(x), 6) for x in self.workspace.upper]},
-                "voxel": round(self.voxel, 6), "cameras": list(self.cameras), "table": self.table}
+        """JSON-able form, coordinates rounded to the micrometre; :meth:`from_dict` reads it back to this config.
+
+        ``pixel_stride`` and ``feature_crop`` appear only when not their defaults, so a config
+        that uses neither has the form (and :meth:`key`, and match-cache keys) it had before
+        they existed."""
+        out = {"workspace": {"lower": [round(float(x), 6) for x in self.workspace.lower],
+                             "upper": [round(float(x), 6) for x in self.workspace.upper]},
+               "voxel": round(self.voxel, 6), "cameras": list(self.cameras), "table": self.table}
+        if self.pixel_stride != 1:
+            out["pixel_stride"] = self.pixel_stride
+        if self.feature_crop is not None:
+            out["feature_crop"] = self.feature_crop
+        return out
 
     @staticmethod
     def from_dict(data: Any, where: str = "cloud") -> CloudConfig:
         """A config from :meth:`to_dict`'s form; :class:`FormatError` names the bad field under ``where``."""
         if not isinstance(data, dict):
             raise FormatError(f"{where}: expected an object with workspace, voxel, cameras, table")
-        extra = sorted(set(data) - {"workspace", "voxel", "cameras", "table"})
+        extra = sorted(set(data) - {"workspace", "voxel", "cameras", "table", "pixel_stride", "feature_crop"})
         if extra:
             raise FormatError(f"{where}.{extra[0]}: unknown field")
         ws = data.get("workspace")
@@ -95,7 +136,8 @@ class CloudConfig:
             raise FormatError(f"{where}.cameras: expected a list of camera names")
         try:
             return CloudConfig(Box(np.asarray(ws["lower"], np.float32), np.asarray(ws["upper"], np.float32)),
-                               data.get("voxel"), tuple(cams), data.get("table", "auto"))
+                               data.get("voxel"), tuple(cams), data.get("table", "auto"),
+                               data.get("pixel_stride", 1), data.get("feature_crop"))
         except InputError as exc:
             raise FormatError(f"{where}: {exc}") from None
 
@@ -103,6 +145,11 @@ class CloudConfig:
         """A short hash of :meth:`to_dict`: what a cache of matches depends on (``cloud:<12 hex>``)."""
         text = json.dumps(self.to_dict(), sort_keys=True)
         return "cloud:" + hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def _is_int(v: Any) -> bool:
+    """A JSON integer (no bool)."""
+    return isinstance(v, int) and not isinstance(v, bool)
 
 
 def _is_number(v: Any) -> bool:
@@ -187,10 +234,15 @@ class SceneCloud:
         return cloud
 
 
+FeatureSource = Callable[[int, "Window | None"], np.ndarray]
+"""``(camera index, window)`` -> the (h, w, D) feature map of that camera's image inside
+``window`` (None: the whole image); what :func:`scene_cloud` takes instead of an extractor (a cache)."""
+
+
 def scene_cloud(rgb: Sequence[np.ndarray], depth: Sequence[np.ndarray], cameras: Sequence[Camera],
                 config: CloudConfig, extractor: Extractor | None = None,
                 segmentation: Sequence[np.ndarray | None] | None = None, roles: Sequence[str] = (),
-                feature_maps: Sequence[np.ndarray] | None = None, object_features: bool = False) -> SceneCloud:
+                maps: FeatureSource | None = None, object_features: bool = False) -> SceneCloud:
     """The scene cloud of one frame of several cameras (module docstring).
 
     Args:
@@ -198,19 +250,21 @@ def scene_cloud(rgb: Sequence[np.ndarray], depth: Sequence[np.ndarray], cameras:
         depth: per camera (H, W) uint16 millimetres (0 = invalid) or float metres.
         cameras: intrinsics and ``T_base_cam`` of each image; only those named by
             ``config.cameras`` (all when empty) are fused.
-        config: workspace, voxel, cameras and table mode.
-        extractor: the feature backend; each fused camera's image is extracted once.
+        config: workspace, voxel, cameras, table mode, pixel stride and feature crop.
+        extractor: the feature backend; each fused camera's image (or window) is extracted once.
         segmentation: per camera (H, W) int16 object index (-1 none) or None; used for the
             labels when every fused camera has one and ``roles`` is given.
         roles: object names the segmentation indexes (e.g. a dataset episode's ``objects``).
-        feature_maps: per camera precomputed (h, w, D) maps instead of ``extractor`` (a cache).
+        maps: where the feature maps come from instead of ``extractor`` (a cache).
         object_features: sample features only for the object points (labels >= 0), the
             table's and background's rows staying zero, when the table mode leaves them out
             of :meth:`SceneCloud.match_cloud`: the same match cloud at a fraction of the
-            sampling cost (matching needs no more; the studio's heatmaps do).
+            sampling cost (matching needs no more; the studio's heatmaps do). The geometry
+            and labels come first, so with ``config.feature_crop`` the features are extracted
+            only on the windows around the object pixels (:func:`feature_windows`).
 
     Returns:
-        The :class:`SceneCloud`; features None when neither ``extractor`` nor ``feature_maps`` is given.
+        The :class:`SceneCloud`; features None when neither ``extractor`` nor ``maps`` is given.
 
     Raises:
         InputError: lists of different lengths, no camera selected, a named camera missing, or
@@ -226,9 +280,8 @@ def scene_cloud(rgb: Sequence[np.ndarray], depth: Sequence[np.ndarray], cameras:
         clock = now
 
     n = len(cameras)
-    if len(rgb) != n or len(depth) != n or (segmentation is not None and len(segmentation) != n) \
-            or (feature_maps is not None and len(feature_maps) != n):
-        raise InputError(f"scene_cloud: {n} cameras need {n} RGB images, depths (and segmentations or feature maps)")
+    if len(rgb) != n or len(depth) != n or (segmentation is not None and len(segmentation) != n):
+        raise InputError(f"scene_cloud: {n} cameras need {n} RGB images, depths (and segmentations)")
     names = [c.name for c in cameras]
     missing = [c for c in config.cameras if c not in names]
     if missing:
@@ -236,30 +289,67 @@ def scene_cloud(rgb: Sequence[np.ndarray], depth: Sequence[np.ndarray], cameras:
     chosen = [i for i, c in enumerate(cameras) if not config.cameras or c.name in config.cameras]
     if not chosen:
         raise InputError(f"no camera selected; cameras: {', '.join(names)}")
-    views = []
-    for i in chosen:
-        fmap = None
-        if feature_maps is not None:
-            fmap = feature_maps[i]
-        elif extractor is not None:
-            fmap = extractor.extract(np.asarray(rgb[i])).features
-        views.append(View(np.asarray(rgb[i]), np.asarray(depth[i]), cameras[i], i, features=fmap))
-    lap("features")
+    if maps is None and extractor is not None:
+        def maps(i: int, window: Window | None) -> np.ndarray:
+            return extractor.extract(crop_image(rgb[i], window)).features
+    views = [View(np.asarray(rgb[i]), np.asarray(depth[i]), cameras[i], i) for i in chosen]
     segs = [None if segmentation is None else segmentation[i] for i in chosen]
-    if object_features and config.table != "keep" and config.voxel is not None and views[0].features is not None:
-        geometry = lift_geometry(views, config.workspace, config.voxel)
+    if object_features and config.table != "keep" and maps is not None:
+        geometry = lift_geometry(views, config.workspace, config.voxel, config.pixel_stride)
         lap("cloud")
         labels, out_roles, from_seg = _labels(geometry.cloud, chosen, segs, roles, config)
         lap("labels")
-        cloud = voxel_features(geometry, views, labels >= 0)
+        wanted = labels >= 0
+        windows = [None] * len(views) if config.feature_crop is None else \
+            feature_windows(geometry, wanted, views, config.feature_crop)
+        views = [replace(v, features=maps(v.camera_index, w), window=w) for v, w in zip(views, windows)]
+        lap("features")
+        cloud = voxel_features(geometry, views, wanted)
         lap("cloud")
     else:
-        cloud = lift_views(views, config.workspace, config.voxel)
+        if maps is not None:
+            views = [replace(v, features=maps(v.camera_index, None)) for v in views]
+        lap("features")
+        cloud = lift_views(views, config.workspace, config.voxel, config.pixel_stride)
         lap("cloud")
         labels, out_roles, from_seg = _labels(cloud, chosen, segs, roles, config)
         lap("labels")
     return SceneCloud(cloud=cloud, labels=labels, roles=out_roles, from_segmentation=from_seg, table=config.table,
                       cameras=tuple(cameras[i] for i in chosen), camera_indices=tuple(chosen), timings_ms=timings)
+
+
+def crop_image(image: np.ndarray, window: Window | None) -> np.ndarray:
+    """The (v1 - v0, u1 - u0, ...) pixels of ``image`` inside ``window`` (all of it when None)."""
+    image = np.asarray(image)
+    if window is None:
+        return image
+    u0, v0, u1, v1 = window
+    return np.ascontiguousarray(image[v0:v1, u0:u1])
+
+
+def feature_windows(geometry: VoxelGeometry, wanted: np.ndarray, views: Sequence[View], margin: int) -> list[Window]:
+    """Per view, the smallest window holding its pixels of the ``wanted`` (V,) voxels grown by
+    ``margin`` pixels on every side, its corners moved out to multiples of :data:`CROP_ALIGN`
+    and clipped to the image; a view with no such pixel gets the image's top-left
+    ``CROP_ALIGN`` square (its map is never sampled)."""
+    if len(geometry.pixels) == 0:
+        pixel_wanted = np.zeros(0, dtype=bool)
+    else:
+        pixel_wanted = np.asarray(wanted, dtype=bool)[geometry.groups[1]]
+    out: list[Window] = []
+    for v in views:
+        width, height = v.camera.width, v.camera.height
+        px = geometry.pixels.pixels[pixel_wanted & (geometry.pixels.camera_index == v.camera_index)]
+        if len(px) == 0:
+            out.append((0, 0, min(width, CROP_ALIGN), min(height, CROP_ALIGN)))
+            continue
+        lo = px.min(axis=0).astype(np.int64) - margin
+        hi = px.max(axis=0).astype(np.int64) + 1 + margin
+        u0, v0 = (int(max(0, x)) // CROP_ALIGN * CROP_ALIGN for x in lo)
+        u1 = min(width, -(-int(hi[0]) // CROP_ALIGN) * CROP_ALIGN)
+        v1 = min(height, -(-int(hi[1]) // CROP_ALIGN) * CROP_ALIGN)
+        out.append((u0, v0, u1, v1))
+    return out
 
 
 def _labels(cloud: SemanticCloud, chosen: Sequence[int], segs: Sequence[np.ndarray | None], roles: Sequence[str],
@@ -288,9 +378,9 @@ def frame_cloud(frame: Mapping[str, np.ndarray], cameras: Sequence[Camera], conf
     ``<cam>/rgb``, ``<cam>/depth`` and optional ``<cam>/segmentation`` per camera.
 
     Args:
-        features: a cache to take the feature maps from, keyed ``(*key, <camera name>)``
-            (instead of ``extractor``); the result's ``timings_ms["features"]`` includes the
-            cache's extraction (near 0 on a hit).
+        features: a cache to take the feature maps from, keyed ``(*key, <camera name>,
+            <window>)`` (instead of ``extractor``); the result's ``timings_ms["features"]``
+            is the cache's extraction (near 0 on a hit).
         object_features: see :func:`scene_cloud`.
     """
     fused = {i for i, c in enumerate(cameras) if not config.cameras or c.name in config.cameras}
@@ -304,15 +394,12 @@ def frame_cloud(frame: Mapping[str, np.ndarray], cameras: Sequence[Camera], conf
     rgb = [frame[f"{c.name}/rgb"] if i in fused else empty for i, c in enumerate(cameras)]
     depth = [frame[f"{c.name}/depth"] if i in fused else empty for i, c in enumerate(cameras)]
     seg = [frame.get(f"{c.name}/segmentation") for c in cameras]
-    maps = None
-    clock = time.perf_counter()
+    source = None
     if features is not None:
-        maps = [features.get((*key, c.name), rgb[i]) if i in fused else empty for i, c in enumerate(cameras)]
-    extract_ms = 1000 * (time.perf_counter() - clock)
-    scene = scene_cloud(rgb, depth, cameras, config, extractor=None if maps is not None else extractor,
-                        segmentation=seg, roles=roles, feature_maps=maps, object_features=object_features)
-    scene.timings_ms["features"] = scene.timings_ms.get("features", 0.0) + extract_ms  # the cache's extraction too
-    return scene
+        def source(i: int, window: Window | None) -> np.ndarray:
+            return features.get((*key, cameras[i].name, window), crop_image(rgb[i], window))
+    return scene_cloud(rgb, depth, cameras, config, extractor=None if source is not None else extractor,
+                       segmentation=seg, roles=roles, maps=source, object_features=object_features)
 
 
 def cluster_labels(cloud: SemanticCloud, plane_distance: float = 0.006, eps: float = 0.012,

@@ -55,7 +55,10 @@ def describe_session(s: dict[str, Any]) -> str:
         lines.append(f"task: {task['name']}: {roles}; simulator: {task['simulator'] or 'none (offline evaluation)'}")
     ws = s["cloud"]["workspace"]
     lines.append(f"cloud: workspace {ws['lower']} .. {ws['upper']} m, voxel {1000 * s['cloud']['voxel']:g} mm, "
-                 f"cameras {', '.join(s['cloud']['cameras']) or 'all'}, table {s['cloud']['table']}")
+                 f"cameras {', '.join(s['cloud']['cameras']) or 'all'}, table {s['cloud']['table']}"
+                 + (f", pixel stride {s['cloud']['pixel_stride']}" if "pixel_stride" in s["cloud"] else "")
+                 + (f", features within {s['cloud']['feature_crop']} px of the objects"
+                    if "feature_crop" in s["cloud"] else ""))
     for role, t in s["templates"].items():
         if t["file"] is None:
             lines.append(f"template {role}: none yet (annotate it in the studio)")

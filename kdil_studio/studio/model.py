@@ -876,10 +876,23 @@ class Studio:
 
         template = self.template(role)
         scene = self.scene()
-        result = match(template, scene.scene.match_cloud(), method=method, seed=seed,
+        result = match(template, self._match_cloud(scene), method=method, seed=seed,
                        backend=FeatureBackend(**self.backend_dict()))
         self._show(result, scene.key, template)
         return result
+
+    def _match_cloud(self, scene: FrameScene) -> Any:
+        """The cloud training matches in on ``scene``'s frame: the shown cloud's object points
+        (the same bit for bit), or with ``cloud.feature_crop`` set the frame's own matching
+        cloud, whose features come from the windows around the objects."""
+        cloud = self.cloud
+        if cloud.feature_crop is None:
+            return scene.scene.match_cloud()
+        key = scene.key
+        ep = self.dataset(key.dataset).episode(key.episode)
+        return frame_cloud(ep.frame(key.frame), ep.cameras, cloud, roles=ep.meta.get("objects", ()),
+                           features=self.features, key=(key.dataset, key.episode, key.frame),
+                           object_features=True).match_cloud()
 
     def _show(self, result: Any, key: FrameKey, template: Any) -> None:
         with self._lock:
