@@ -67,9 +67,10 @@ class CloudConfig:
     table: str = "auto"
     """One of :data:`TABLE_MODES`."""
     pixel_stride: int = 1
-    """Lift every n-th pixel of every n-th row (1: all, up to :data:`MAX_PIXEL_STRIDE`). 2 lifts a
-    quarter of the pixels: at 4 mm voxels and 640 x 480 cameras within about 1.2 m, most voxels
-    still get a pixel, and lifting costs about a quarter."""
+    """Lift every n-th pixel of every n-th row (1: all, up to :data:`MAX_PIXEL_STRIDE`): n² times
+    fewer pixels to lift and voxelise. Surfaces stay covered while n pixel footprints fit in a
+    voxel edge (the simulated rig's 640 x 480 cameras: 1.6 mm pixels at 1 m, so n = 2 covers
+    every 4 mm voxel there and n = 3 thins the cloud to about (4 / 4.8)² of its voxels)."""
     feature_crop: int | None = None
     """None: features of the whole image. A margin in pixels: matching clouds
     (``object_features``) extract features only on each camera's window around its object

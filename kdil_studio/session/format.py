@@ -11,7 +11,8 @@ One JSON object, written atomically on every change (:mod:`kdil_studio.session.s
                                                   # in the folder belongs to the session as well)
      "backend": {"name": "kdil-dense", "weights": null | "path", "device": "cpu"},
      "cloud": {"workspace": {"lower": [x, y, z], "upper": [x, y, z]}, "voxel": 0.004,
-               "cameras": ["front", "side"] | [], "table": "auto"},     # CloudConfig
+               "cameras": ["front", "side"] | [], "table": "auto",
+               "pixel_stride": 2, "feature_crop": 32},                # CloudConfig; the last two optional
      "current": {"dataset": "mug_seen.zarr", "episode": 0, "frame": 0, "object": "mug"},
      "templates": {"<role>": {"name": "mug", "source": null | {"dataset", "episode", "frame", "created"}
                                                         | {"template": "shipped:mug.json", "created"},
