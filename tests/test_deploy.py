@@ -312,7 +312,8 @@ def test_frame_in_chunk_out_latency_reports_every_stage(fine_run):
         assert m["total"] >= m["features"] + m["cloud"] + m["match"] + m["chunk"]
         assert m["features"] > 5  # the extractor's two 640x480 images, not only the cache lookup
     assert res["met"] == (res["tracked"]["median_ms"]["total"] <= res["goal_ms"])
-    assert "frame in -> chunk out" in format_frame_latency(res)
+    assert res["cloud"] == {"pixel_stride": 1, "feature_crop": None}  # the run's own cloud is what is timed
+    assert "frame in -> chunk out (front 640x480 + side 640x480, pixel stride 1, whole images" in format_frame_latency(res)
 
 
 def test_a_run_copied_without_its_datasets_needs_the_cameras_in_reset(fine_run, tmp_path):
