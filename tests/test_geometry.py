@@ -625,3 +625,18 @@ def test_feature_windows_give_the_match_cloud_of_whole_images_to_a_context_free_
         assert 0 <= v0 <= px[:, 1].min() - 8 and px[:, 1].max() + 8 < v1 <= 480
     nothing = np.zeros_like(wanted)
     assert feature_windows(geometry, nothing, views, 8) == [(0, 0, CROP_ALIGN, CROP_ALIGN)] * 2
+
+
+def test_the_table_plane_is_the_same_every_time_and_only_the_table():
+    """The seeded RANSAC plane: the same inliers on every call (open3d's parallel RANSAC gave one
+    of two planes under load), exactly the table's points, not the box standing on it."""
+    from kdil_studio.geometry.scene import table_plane
+
+    rng = np.random.default_rng(1)
+    table = np.c_[rng.uniform(0.2, 0.9, (20000, 2)), rng.normal(0.0, 0.001, 20000)]
+    box = np.c_[rng.uniform(0.4, 0.5, (3000, 2)), rng.uniform(0.02, 0.1, 3000)]
+    points = np.concatenate([table, box]).astype(np.float32)
+    first = table_plane(points, 0.006)
+    assert all(np.array_equal(first, table_plane(points, 0.006)) for _ in range(5))
+    assert first[:20000].all() and not first[20000:].any()
+    assert not np.array_equal(first, table_plane(points, 0.0005, seed=1))  # the threshold is used

@@ -403,23 +403,51 @@ def frame_cloud(frame: Mapping[str, np.ndarray], cameras: Sequence[Camera], conf
                        segmentation=seg, roles=roles, maps=source, object_features=object_features)
 
 
+PLANE_SAMPLE = 4096
+"""Points each RANSAC plane hypothesis is scored on (:func:`table_plane`)."""
+
+
+def table_plane(points: np.ndarray, distance: float, iterations: int = 200, seed: int = 0) -> np.ndarray:
+    """(N,) bool: the points within ``distance`` metres of the dominant plane of the (N, 3)
+    ``points``: RANSAC over ``iterations`` seeded triples, each scored on the same seeded sample
+    of at most :data:`PLANE_SAMPLE` points (the plane with the most inliers there, the first of
+    equals), then refitted by least squares to its inliers among all points.
+
+    Deterministic for a seed. open3d's ``segment_plane`` is not: its iterations run on parallel
+    threads that share one random generator, so under CPU load it returned one of two planes
+    for the same mug frame and seed (730 of 73 505 labels differing)."""
+    points = np.asarray(points, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    a, b, c = (points[rng.integers(0, len(points), iterations)] for _ in range(3))
+    normals = np.cross(b - a, c - a)
+    length = np.linalg.norm(normals, axis=1)
+    ok = length > 1e-12
+    normals[ok] /= length[ok, None]
+    offsets = -np.einsum("ij,ij->i", normals, a)
+    sample = points[rng.choice(len(points), min(len(points), PLANE_SAMPLE), replace=False)]
+    counts = (np.abs(sample @ normals.T + offsets) <= distance).sum(axis=0)
+    counts[~ok] = -1
+    best = int(np.argmax(counts))
+    inliers = np.abs(points @ normals[best] + offsets[best]) <= distance
+    centre = points[inliers].mean(axis=0)
+    normal = np.linalg.svd(points[inliers] - centre, full_matrices=False)[2][-1]
+    return np.abs((points - centre) @ normal) <= distance
+
+
 def cluster_labels(cloud: SemanticCloud, plane_distance: float = 0.006, eps: float = 0.012,
                    min_points: int = 20) -> np.ndarray:
-    """(N,) int16 object labels without a segmentation: remove the table plane (RANSAC,
-    open3d, fixed seed), cluster the rest (DBSCAN); clusters ordered by size, largest first;
-    -1 = none (the plane and points in no cluster)."""
+    """(N,) int16 object labels without a segmentation: remove the table plane
+    (:func:`table_plane`, seed 0), cluster the rest (open3d's DBSCAN); clusters ordered by
+    size, largest first; -1 = none (the plane and points in no cluster)."""
     import open3d as o3d
 
     labels = np.full(len(cloud), -1, dtype=np.int16)
     if len(cloud) < 10:
         return labels
-    o3d.utility.random.seed(0)
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.points.astype(np.float64)))
-    _, inliers = pcd.segment_plane(distance_threshold=plane_distance, ransac_n=3, num_iterations=200)
-    rest = np.setdiff1d(np.arange(len(cloud)), np.asarray(inliers, dtype=np.int64))
+    rest = np.flatnonzero(~table_plane(cloud.points, plane_distance))
     if len(rest) == 0:
         return labels
-    sub = pcd.select_by_index(rest.tolist())
+    sub = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.points[rest].astype(np.float64)))
     found = np.asarray(sub.cluster_dbscan(eps=eps, min_points=min_points))
     ids, counts = np.unique(found[found >= 0], return_counts=True)
     for rank, cluster in enumerate(ids[np.argsort(-counts)]):

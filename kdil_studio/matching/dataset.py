@@ -40,7 +40,9 @@ from kdil_studio.matching.pipeline import METHODS, VERSION, KeypointStatus, Matc
 from kdil_studio.template.model import KnowledgeTemplate
 
 CACHE_FORMAT = "kdil-match"
-CACHE_VERSION = 1
+CACHE_VERSION = 2
+"""2: plane labels come from :func:`kdil_studio.geometry.scene.table_plane` (deterministic); version 1
+entries, whose frames without a segmentation were labelled by open3d's parallel RANSAC, are recomputed."""
 MANY_INFERRED = 1.0 / 3.0
 """A match counts as a failure when more than this fraction of its keypoints are inferred."""
 
