@@ -443,15 +443,11 @@ def voxel_features(geometry: VoxelGeometry, views: Sequence[View], where: np.nda
         mine = geometry.pixels.camera_index == v.camera_index
         mine = np.flatnonzero(mine if wanted is None else mine & wanted)
         u0, v0, u1, v1 = (0, 0, v.camera.width, v.camera.height) if v.window is None else v.window
-        if len(mine):
-            px = geometry.pixels.pixels[mine]
-            if px[:, 0].min() < u0 or px[:, 0].max() >= u1 or px[:, 1].min() < v0 or px[:, 1].max() >= v1:
-                raise InputError(f"camera {v.camera.name!r}: a wanted pixel lies outside its feature window {v.window}")
+        px = geometry.pixels.pixels[mine] - np.array([u0, v0], dtype=np.int32)  # in the map's window
+        if len(px) and (px.min() < 0 or px[:, 0].max() >= u1 - u0 or px[:, 1].max() >= v1 - v0):
+            raise InputError(f"camera {v.camera.name!r}: a wanted pixel lies outside its feature window {v.window}")
         for start in range(0, len(mine), FEATURE_BLOCK):
-            block = mine[start : start + FEATURE_BLOCK]
-            px = geometry.pixels.pixels[block]
-            if v.window is not None:
-                px = px - np.array([u0, v0], dtype=px.dtype)
-            samples = sample_feature_map(v.features, px, (u1 - u0, v1 - v0))
-            sums.index_add_(0, torch.from_numpy(inverse[block]), torch.from_numpy(samples))
+            block = slice(start, start + FEATURE_BLOCK)
+            samples = sample_feature_map(v.features, px[block], (u1 - u0, v1 - v0))
+            sums.index_add_(0, torch.from_numpy(inverse[mine[block]]), torch.from_numpy(samples))
     return replace(geometry.cloud, features=unit_rows(sums.numpy()), unit_features=True)

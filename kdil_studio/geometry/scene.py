@@ -333,10 +333,7 @@ def feature_windows(geometry: VoxelGeometry, wanted: np.ndarray, views: Sequence
     ``margin`` pixels on every side, its corners moved out to multiples of :data:`CROP_ALIGN`
     and clipped to the image; a view with no such pixel gets the image's top-left
     ``CROP_ALIGN`` square (its map is never sampled)."""
-    if len(geometry.pixels) == 0:
-        pixel_wanted = np.zeros(0, dtype=bool)
-    else:
-        pixel_wanted = np.asarray(wanted, dtype=bool)[geometry.groups[1]]
+    pixel_wanted = np.asarray(wanted, dtype=bool)[geometry.groups[1]]
     out: list[Window] = []
     for v in views:
         width, height = v.camera.width, v.camera.height

@@ -47,7 +47,7 @@ def main() -> None:
                                                                                feature_crop=c[1]), extractor)
                      for c in CONFIGS}
         ref = observers[CONFIGS[0]]
-        per = {c: {"dist": [], "times": []} for c in CONFIGS}
+        per = {c: {"dist": [], "error": [], "times": []} for c in CONFIGS}
         for seed in range(args.seeds + 1):
             env = SimEnv(task, seed=seed, render=True)
             try:
@@ -64,8 +64,7 @@ def main() -> None:
                 if seed == 0:
                     continue  # warm-up
                 per[c]["dist"].append(float(np.median(np.linalg.norm(o.keypoints - base, axis=1))))
-                per[c]["error"] = per[c].get("error", []) + [float(np.median(np.linalg.norm(o.keypoints - truth,
-                                                                                           axis=1)))]
+                per[c]["error"].append(float(np.median(np.linalg.norm(o.keypoints - truth, axis=1))))
                 per[c]["times"].append(o.timings_ms)
         for c in CONFIGS:
             d, e, t = np.array(per[c]["dist"]) * 1000, np.array(per[c]["error"]) * 1000, per[c]["times"]
