@@ -305,12 +305,15 @@ def features_train(
     raycast_fraction: float = typer.Option(
         0.0, min=0.0, max=1.0,
         help="Share of scenes ray-cast in a random appearance (TrainConfig.raycast_fraction; not the shipped weights)."),
+    normals: bool = typer.Option(
+        False, help="Surface normals from depth as input channels (TrainConfig.normals; not the shipped weights)."),
 ) -> None:
     """Train kdil-dense on renders of freshly randomised instances (reproduces the shipped weights)."""
     from kdil_studio.sim.feature_train import TrainConfig, train
 
     train(out, seed=seed, minutes=minutes, progress=typer.echo,  # its last line: "wrote OUT (hash)"
-          config=TrainConfig(same_part_targets=same_part_targets, raycast_fraction=raycast_fraction))
+          config=TrainConfig(same_part_targets=same_part_targets, raycast_fraction=raycast_fraction,
+                             normals=normals))
 
 
 @features_app.command("list")

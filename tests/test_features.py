@@ -257,8 +257,53 @@ def test_colormap_endpoints_and_clipping() -> None:
 def test_bench_table_reports_both_backends() -> None:
     result = {"threads": 2, "repeats": 5,
               "kdil-dense": {"input": [640, 480], "ms_per_frame": 31.25, "network_ms": 28.5, "goal_ms": 40.0,
-                             "params": 733388, "dim": 32, "stride": 4},
+                             "with_normals_ms": 41.5, "normals_ms": 6.0, "params": 733388, "dim": 32, "stride": 4},
               "dinov2-vits14": {"input": [448, 448], "ms_per_frame": 812.0, "params": 21629184, "dim": 384,
                                 "stride": 14}}
     table = format_table(result)
-    assert "640x480      31.2" in table and "448x448     812.0" in table and "goal <= 40 ms: met" in table
+    assert "640x480      31.2" in table and "448x448     812.0" in table
+    assert "+depth      41.5   (normals alone 6.0 ms)" in table and "goal <= 40 ms: met, with normals NOT met" in table
+
+
+def test_normals_weights_take_rgb_and_normals_and_say_so(tmp_path: Path) -> None:
+    """A kdil-dense checkpoint with ``normals`` takes six input channels and needs the view's
+    normals; the normals change the features; RGB-only weights refuse normals."""
+    torch.manual_seed(4)
+    net = DenseNet(DenseConfig(dim=16, normals=True))
+    with torch.no_grad():
+        net.train()(torch.rand(2, 6, 64, 64))  # nontrivial running statistics
+    path = tmp_path / "normals.pt"
+    save_weights(net, path, training={})
+    extractor = get_extractor("kdil-dense", weights=path)
+    assert extractor.uses_normals
+    up = np.zeros((H // 2, W // 2, 3), np.float32)
+    up[..., 2] = -1.0
+    tilted = np.zeros_like(up)
+    tilted[..., 1:] = (-0.6, -0.8)
+    a, b = extractor.extract(image(), normals=up), extractor.extract(image(), normals=tilted)
+    assert a.features.shape == (24, 32, 16) and np.abs(norms(a.features) - 1).max() < 1e-5
+    assert np.abs(a.features - b.features).max() > 0.05
+    # the same as the unfused network on the resized input (normals upsampled bilinearly)
+    rgb = F.interpolate(torch.from_numpy(image()).permute(2, 0, 1)[None].float() / 255, size=(96, 128),
+                        mode="bilinear", align_corners=False, antialias=True)
+    normals = F.interpolate(torch.from_numpy(up).permute(2, 0, 1)[None], size=(96, 128), mode="bilinear",
+                            align_corners=False)
+    with torch.no_grad():
+        expected = net.eval()(torch.cat([rgb, normals], 1))[0].permute(1, 2, 0).numpy()
+    assert np.abs(a.features - expected).max() < 1e-4
+    batch = extractor.extract(np.stack([image(), image(seed=1)]), normals=np.stack([up, tilted]))
+    assert np.abs(batch.features[1] - extractor.extract(image(seed=1), normals=tilted).features).max() < 1e-5
+    with pytest.raises(InputError, match="take surface normals"):
+        extractor.extract(image())
+    with pytest.raises(InputError, match="per view for 2"):
+        extractor.extract(np.stack([image(), image()]), normals=up)
+    rgb_only = dense.DenseExtractor(DenseNet(DenseConfig()), "sha256:test")
+    assert not rgb_only.uses_normals
+    with pytest.raises(InputError, match="RGB only"):
+        rgb_only.extract(image(), normals=up)
+
+
+def test_shipped_weights_are_rgb_only() -> None:
+    """Checkpoints from before ``DenseConfig.normals`` (no such field) load as RGB-only."""
+    net, _, _ = load_weights(dense.SHIPPED_WEIGHTS)
+    assert net.config.normals is False and net.config.in_channels == 3

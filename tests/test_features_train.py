@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 
 from kdil_studio.errors import InputError
-from kdil_studio.features.dense import SHIPPED_WEIGHTS, DenseNet, load_weights
+from kdil_studio.features.dense import SHIPPED_WEIGHTS, DenseConfig, DenseNet, load_weights
 from kdil_studio.sim.feature_train import (
     TrainConfig,
     _augment,
@@ -123,7 +123,7 @@ def test_loss_prefers_true_correspondences(views):
     """Features equal to the ground-truth coordinates score a lower loss than random ones."""
     cfg = TrainConfig(train_crop=128, store_crop=256, pairs_per_step=3)
     rng = np.random.default_rng(0)
-    x, labels = _sample_batch(views, cfg, rng)
+    x, _, labels = _sample_batch(views, cfg, rng)
     assert x.shape == (6, 3, 128, 128)
     coords = np.concatenate([lab[2] for lab in labels])  # (6, 32, 32, 3) metric, inf off-object
     gt = torch.from_numpy(np.nan_to_num(coords, posinf=0.0)).permute(0, 3, 1, 2) * 20.0
@@ -178,6 +178,8 @@ def test_shipped_weights_record_their_training():
 class _ColorNet(torch.nn.Module):
     """Features = the unit direction of each 4x4 block's mean colour about mid grey."""
 
+    config = DenseConfig()
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return F.normalize(F.avg_pool2d(x - 0.5, STRIDE), dim=1)
 
@@ -202,7 +204,10 @@ def _two_views(decoy: bool) -> ViewSet:
     xyz = np.stack([cols * 0.01, rows * 0.01, np.zeros_like(rows)], -1).astype(np.float32)
     cells = np.array([[3, 3], [4, 5]])  # (row, col) of the two keypoints
     pixels = (cells[:, ::-1] * STRIDE + 2).astype(np.float32)
-    return ViewSet("mug", rgb, part, np.zeros((2, n, n, 3), np.float32), np.stack([xyz, xyz]), np.array([0, 1]),
+    depth = np.full((2, n * STRIDE, n * STRIDE), 0.5, np.float32)
+    intrinsics = np.array([[500.0, 500.0, 16.0, 16.0]] * 2, np.float32)
+    return ViewSet("mug", rgb, part, np.zeros((2, n, n, 3), np.float32), np.stack([xyz, xyz]), depth, intrinsics,
+                   np.array([0, 1]),
                    np.stack([xyz[cells[:, 0], cells[:, 1]]] * 2), np.stack([pixels] * 2), np.ones((2, 2), bool),
                    ["a", "b"])
 
@@ -233,3 +238,29 @@ def test_raycast_fraction_renders_the_same_labels_in_other_appearances(tmp_path)
                       queries=16, candidates=256, val_scenes=1, val_views=1, raycast_fraction=0.5)
     record = train(tmp_path / "rc.pt", seed=3, steps=2, progress=lambda _: None, config=cfg)
     assert record["steps_done"] == 2 and record["config"]["raycast_fraction"] == 0.5
+
+
+def test_normals_training_feeds_noisy_depth_normals_and_writes_weights_that_need_them(tmp_path):
+    """``TrainConfig.normals``: a batch carries its crops' normals from noisy depth at half
+    resolution (defined on the object and the table, drawn from the batch's generator), and
+    the trained checkpoint's extractor takes them."""
+    from kdil_studio.features.dense import load
+    from kdil_studio.geometry.normals import STEP
+
+    cfg = TrainConfig(scenes_per_category=2, views_per_scene=2, store_crop=128, train_crop=96, pairs_per_step=2,
+                      queries=16, candidates=256, val_scenes=1, val_views=1, normals=True)
+    data = render_training_data(replace(cfg, seed=3), lambda _: None)
+    x, normals, labels = _sample_batch(data[0], cfg, np.random.default_rng(0))
+    assert normals.shape == (4, 3, 96 // STEP, 96 // STEP)
+    length = normals.norm(dim=1)
+    assert float(((length - 1).abs() < 1e-4).float().mean()) > 0.6 and float(length.max()) < 1 + 1e-4
+    object_cells = torch.from_numpy(np.concatenate([lab[1] for lab in labels]) >= 0)  # (4, 24, 24) stride 4
+    assert float((length[:, 1::2, 1::2] > 0.5)[object_cells].float().mean()) > 0.8
+    _, again, _ = _sample_batch(data[0], cfg, np.random.default_rng(0))
+    assert torch.equal(normals, again)  # the noise comes from the batch's generator: runs repeat
+    record = train(tmp_path / "n.pt", seed=3, steps=2, progress=lambda _: None, config=cfg, data=data)
+    assert record["config"]["normals"] is True
+    extractor = load(weights=tmp_path / "n.pt")
+    assert extractor.uses_normals
+    with pytest.raises(InputError, match="take surface normals"):
+        extractor.extract(np.zeros((96, 96, 3), np.uint8))

@@ -572,6 +572,8 @@ class _BlockExtractor:
     """Features of every 4 x 4 pixel block from its own colours (no context at all), so a window's
     map is the whole image's map inside it; records the image sizes it is given."""
 
+    uses_normals = False
+
     def __init__(self) -> None:
         self.sizes: list[tuple[int, int]] = []
 
@@ -640,3 +642,57 @@ def test_the_table_plane_is_the_same_every_time_and_only_the_table():
     assert all(np.array_equal(first, table_plane(points, 0.006)) for _ in range(5))
     assert first[:20000].all() and not first[20000:].any()
     assert not np.array_equal(first, table_plane(points, 0.0005, seed=1))  # the threshold is used
+
+
+class _NormalsRecorder(_BlockExtractor):
+    """A :class:`_BlockExtractor` that takes normals and records them."""
+
+    uses_normals = True
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.normals: list[np.ndarray] = []
+
+    def extract(self, rgb: np.ndarray, normals: np.ndarray | None = None):
+        self.normals.append(normals)
+        return super().extract(rgb)
+
+
+def test_an_extractor_that_takes_normals_gets_its_window_s_normals_from_the_depth():
+    """Scene clouds give a normals-taking backend each view's normals from its depth
+    (:func:`depth_normals`); a feature window's normals, computed on the window with the
+    principal point moved, are the whole image's inside it, away from the window's border;
+    the feature cache passes them too."""
+    import dataclasses
+
+    from kdil_studio.geometry.cloud import View, lift_geometry
+    from kdil_studio.geometry.normals import RADIUS, STEP, depth_normals
+    from kdil_studio.geometry.scene import FeatureCache, feature_windows, frame_cloud
+    from kdil_studio.sim.presets import CLOUD
+    from kdil_studio.sim.rollouts import env_frame
+    from kdil_studio.sim.world import SimEnv
+
+    env = SimEnv("mug", seed=0, render=True)
+    try:
+        frame, cameras, roles = env_frame(env), env.cameras, env.roles
+    finally:
+        env.close()
+    cropped = _NormalsRecorder()
+    result = frame_cloud(frame, cameras, dataclasses.replace(CLOUD, feature_crop=8), extractor=cropped, roles=roles,
+                         object_features=True)
+    for (w, h), normals, cam in zip(cropped.sizes, cropped.normals, cameras):
+        assert normals.shape == (h // STEP, w // STEP, 3)
+        assert (np.linalg.norm(normals, axis=-1) > 0.99).mean() > 0.5  # the object and the table
+    whole = [depth_normals(np.nan_to_num(c.depth_metres(frame[f"{c.name}/depth"])), (c.fx, c.fy, c.cx, c.cy))
+             for c in cameras]
+    cached = _NormalsRecorder()
+    frame_cloud(frame, cameras, CLOUD, roles=roles, features=FeatureCache(cached), key=("f",))
+    for got, expected in zip(cached.normals, whole):
+        np.testing.assert_allclose(got, expected, atol=1e-6)
+    # a window's interior (two differences in from its border) has the whole image's normals there
+    views = [View(frame[f"{c.name}/rgb"], frame[f"{c.name}/depth"], c, i) for i, c in enumerate(cameras)]
+    windows = feature_windows(lift_geometry(views, CLOUD.workspace, CLOUD.voxel), result.labels >= 0, views, 8)
+    inner = slice(2 * RADIUS, -2 * RADIUS)
+    for (u0, v0, u1, v1), got, expected in zip(windows, cropped.normals, whole):
+        region = expected[v0 // STEP:v1 // STEP, u0 // STEP:u1 // STEP]
+        np.testing.assert_allclose(got[inner, inner], region[inner, inner], atol=1e-4)

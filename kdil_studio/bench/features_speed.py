@@ -7,7 +7,8 @@ default, so the numbers are those of a plain ``kdil-studio`` process on this mac
 
 - ``kdil-dense``: :class:`~kdil_studio.features.dense.DenseExtractor` on a 640x480
   uint8 frame, end to end (uint8 -> tensor, network, unit features as numpy), and the
-  network alone.
+  network alone; then ``DenseConfig(normals=True)`` end to end from a 640x480 depth image
+  (:func:`~kdil_studio.geometry.normals.depth_normals`, then the six-channel network).
 - ``dinov2-vits14``: transformers' ``Dinov2Model`` with the ViT-S/14 config (hidden 384,
   12 layers, 6 heads) on one 448x448 input (32x32 patches), forward only.
 """
@@ -24,6 +25,7 @@ import torch
 from kdil_studio.bench.host import StealMeter, describe_steal, torch_threads
 from kdil_studio.errors import NotFoundError
 from kdil_studio.features.dense import DenseConfig, DenseExtractor, DenseNet, fused_for_inference
+from kdil_studio.geometry.normals import depth_normals
 
 FRAME = (640, 480)
 """(W, H) of the kdil-dense frame, pixels."""
@@ -69,9 +71,15 @@ def _run(repeats: int) -> dict[str, Any]:
     frame = np.random.default_rng(0).integers(0, 256, size=(FRAME[1], FRAME[0], 3), dtype=np.uint8)
     frame_tensor = torch.rand(1, 3, FRAME[1], FRAME[0]).contiguous(memory_format=torch.channels_last)
     fast_net = fused_for_inference(net).to(memory_format=torch.channels_last)
+    with_normals = DenseExtractor(DenseNet(DenseConfig(normals=True)).eval(), "sha256:random-init")
+    depth = np.random.default_rng(1).uniform(0.5, 0.7, size=(FRAME[1], FRAME[0])).astype(np.float32)
+    intrinsics = (600.0, 600.0, FRAME[0] / 2 - 0.5, FRAME[1] / 2 - 0.5)
     with torch.inference_mode():
         dense_extract = _median_ms(lambda: extractor.extract(frame), repeats)
         dense_net = _median_ms(lambda: fast_net(frame_tensor), repeats)
+        normals_extract = _median_ms(
+            lambda: with_normals.extract(frame, normals=depth_normals(depth, intrinsics)), repeats)
+        normals_only = _median_ms(lambda: depth_normals(depth, intrinsics), repeats)
     try:
         from transformers import Dinov2Config, Dinov2Model
     except ImportError as exc:
@@ -87,6 +95,8 @@ def _run(repeats: int) -> dict[str, Any]:
             "input": list(FRAME),
             "ms_per_frame": dense_extract,
             "network_ms": dense_net,
+            "with_normals_ms": normals_extract,
+            "normals_ms": normals_only,
             "goal_ms": DENSE_GOAL_MS,
             "params": _params(net),
             "dim": net.config.dim,
@@ -105,16 +115,21 @@ def _run(repeats: int) -> dict[str, Any]:
 def format_table(result: dict[str, Any]) -> str:
     """A fixed-width text table of :func:`run`'s result."""
     dense, vit = result["kdil-dense"], result["dinov2-vits14"]
-    verdict = "met" if dense["ms_per_frame"] <= dense["goal_ms"] else "NOT met"
+    def verdict(ms: float) -> str:
+        return "met" if ms <= dense["goal_ms"] else "NOT met"
+
     rows = [
         f"feature extraction, median of {result['repeats']} ({result['threads']} torch threads)",
         f"{'backend':<16}{'input':>10}{'ms/frame':>10}{'params':>11}{'D':>5}{'stride':>8}",
         f"{'kdil-dense':<16}{'x'.join(map(str, dense['input'])):>10}{dense['ms_per_frame']:>10.1f}"
         f"{dense['params']:>11,}{dense['dim']:>5}{dense['stride']:>8}",
         f"{'  network only':<16}{'':>10}{dense['network_ms']:>10.1f}",
+        f"{'  with normals':<16}{'+depth':>10}{dense['with_normals_ms']:>10.1f}   (normals alone "
+        f"{dense['normals_ms']:.1f} ms)",
         f"{'dinov2-vits14':<16}{'x'.join(map(str, vit['input'])):>10}{vit['ms_per_frame']:>10.1f}"
         f"{vit['params']:>11,}{vit['dim']:>5}{vit['stride']:>8}",
-        f"kdil-dense goal <= {dense['goal_ms']:.0f} ms: {verdict}",
+        f"kdil-dense goal <= {dense['goal_ms']:.0f} ms: {verdict(dense['ms_per_frame'])}, with normals "
+        f"{verdict(dense['with_normals_ms'])}",
         describe_steal(result.get("steal_percent")),
     ]
     return "\n".join(rows)

@@ -34,6 +34,7 @@ from scipy.spatial import cKDTree
 from kdil_studio.errors import InputError
 from kdil_studio.features.base import FeatureExtractor
 from kdil_studio.geometry.cloud import Box, SemanticCloud, View, lift_views
+from kdil_studio.geometry.normals import depth_normals
 from kdil_studio.sim.cameras import add_depth_noise
 from kdil_studio.sim.objects.base import quat_about_z
 from kdil_studio.sim.world import SimEnv
@@ -185,15 +186,18 @@ def render_scene(
     mujoco.mj_forward(env.model, env.data)
     views = env.render_views()
     names = [c.name for c in env.cameras]
+    depths = [add_depth_noise(views[n].depth_m, rng, enabled=depth_noise) for n in names]
     fmap = None
     if extractor is not None:
-        fmap = extractor.extract(np.stack([views[n].rgb for n in names])).features
+        rgb = np.stack([views[n].rgb for n in names])
+        normals = None if not extractor.uses_normals else np.stack(
+            [depth_normals(c.depth_metres(z), (c.fx, c.fy, c.cx, c.cy)) for z, c in zip(depths, env.cameras)])
+        fmap = extractor.extract(rgb, normals=normals).features
     inputs, raw = [], {}
     for i, (name, cam) in enumerate(zip(names, env.cameras)):
         v = views[name]
         raw[i] = (v.depth_m, v.geom_id, cam)
-        inputs.append(View(v.rgb, add_depth_noise(v.depth_m, rng, enabled=depth_noise), cam, i,
-                           features=None if fmap is None else fmap[i]))
+        inputs.append(View(v.rgb, depths[i], cam, i, features=None if fmap is None else fmap[i]))
     cloud = lift_views(inputs, workspace, voxel)
     n = len(cloud)
     geom = np.full(n, -1, dtype=np.int32)

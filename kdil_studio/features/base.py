@@ -70,16 +70,20 @@ class FeatureExtractor(Protocol):
     """Nominal output stride: input pixels per feature cell of the network (4, 14)."""
     device: str
     """Torch device the network runs on, ``"cpu"`` or ``"cuda[:k]"``."""
+    uses_normals: bool
+    """Whether :meth:`extract` takes the view's surface normals as well as its RGB."""
 
     def backend(self) -> FeatureBackend:
         """The (name, dim, weights_hash) a knowledge template records."""
         ...
 
-    def extract(self, rgb: np.ndarray) -> FeatureMap:
+    def extract(self, rgb: np.ndarray, normals: np.ndarray | None = None) -> FeatureMap:
         """Features of (H, W, 3) uint8 RGB, or of a (B, H, W, 3) uint8 batch.
 
-        Returns a :class:`FeatureMap` with (h, w, D) or (B, h, w, D) float32 unit
-        features covering the image uniformly.
+        ``normals``: (h, w, 3) or (B, h, w, 3) float32 camera-frame unit normals of the
+        same views at any resolution (:func:`kdil_studio.geometry.normals.depth_normals`), given exactly when
+        :attr:`uses_normals`. Returns a :class:`FeatureMap` with (h, w, D) or (B, h, w, D)
+        float32 unit features covering the image uniformly.
         """
         ...
 

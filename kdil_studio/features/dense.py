@@ -69,6 +69,14 @@ class DenseConfig:
     """RGB mean subtracted from [0, 1] input."""
     std: tuple[float, float, float] = field(default=IMAGENET_STD)
     """RGB standard deviation dividing [0, 1] input."""
+    normals: bool = False
+    """Take the view's surface normals (:mod:`kdil_studio.geometry.normals`, from the depth
+    image) as three input channels after RGB, so shape is seen as well as colour."""
+
+    @property
+    def in_channels(self) -> int:
+        """Input channels: RGB, and the three normal components when :attr:`normals`."""
+        return 6 if self.normals else 3
 
     def __post_init__(self) -> None:
         if not 16 <= self.dim <= 64:
@@ -92,12 +100,12 @@ INPUT_MULTIPLE = 32
 
 
 class Normalize(nn.Module):
-    """(B, 3, H, W) -> (x - mean) / std per RGB channel; mean and std are not saved weights."""
+    """(B, C, H, W) -> (x - mean) / std per channel; mean and std are not saved weights."""
 
-    def __init__(self, mean: tuple[float, float, float], std: tuple[float, float, float]) -> None:
+    def __init__(self, mean: tuple[float, ...], std: tuple[float, ...]) -> None:
         super().__init__()
-        self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("mean", torch.tensor(mean).view(1, -1, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(std).view(1, -1, 1, 1), persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return (x - self.mean) / self.std
@@ -124,7 +132,7 @@ class NormalizedInputConv(nn.Module):
         self.register_buffer("unfolded_weight", conv.weight.detach().clone())
         bias = conv.bias.detach() if conv.bias is not None else torch.zeros(conv.out_channels)
         self.register_buffer("bias", bias.clone().view(1, -1, 1, 1))
-        self.register_buffer("shift", normalize.mean / normalize.std)  # (1, 3, 1, 1)
+        self.register_buffer("shift", normalize.mean / normalize.std)  # (1, C, 1, 1)
         self._offsets: dict[tuple[int, int, torch.device], torch.Tensor] = {}
 
     def _offset(self, height: int, width: int) -> torch.Tensor:
@@ -167,18 +175,21 @@ class BasicBlock(nn.Module):
 
 
 class DenseNet(nn.Module):
-    """(B, 3, H, W) float32 RGB in [0, 1] -> (B, D, H/4, W/4) float32 unit features.
+    """(B, C, H, W) float32 -> (B, D, H/4, W/4) float32 unit features.
 
-    H and W must be multiples of 32. Input normalisation is part of the network, so
-    training and extraction cannot disagree about it.
+    The C = :attr:`DenseConfig.in_channels` input channels are RGB in [0, 1], then with
+    ``config.normals`` the unit camera-frame normals (0 where undefined), unscaled. H and
+    W must be multiples of 32. Input normalisation is part of the network, so training
+    and extraction cannot disagree about it.
     """
 
     def __init__(self, config: DenseConfig = DenseConfig()) -> None:
         super().__init__()
         self.config = config
         c4, c8, c16, c32 = config.widths
-        self.normalize = Normalize(config.mean, config.std)
-        self.stem = nn.Sequential(conv_bn(3, c4 // 2, stride=2), conv_bn(c4 // 2, c4, stride=2))
+        extra = config.in_channels - 3
+        self.normalize = Normalize(config.mean + (0.0,) * extra, config.std + (1.0,) * extra)
+        self.stem = nn.Sequential(conv_bn(config.in_channels, c4 // 2, stride=2), conv_bn(c4 // 2, c4, stride=2))
         stages, c_in = [], c4
         for i, (c_out, n) in enumerate(zip(config.widths, config.blocks)):
             first = BasicBlock(c_in, c_out, stride=1 if i == 0 else 2)
@@ -189,10 +200,11 @@ class DenseNet(nn.Module):
         self.smooth = nn.ModuleList(conv_bn(config.head_width, config.head_width) for _ in config.widths[1:])
         self.project = nn.Conv2d(config.head_width, config.dim, 1)
 
-    def forward(self, rgb: torch.Tensor) -> torch.Tensor:
-        if rgb.ndim != 4 or rgb.shape[1] != 3 or rgb.shape[2] % INPUT_MULTIPLE or rgb.shape[3] % INPUT_MULTIPLE:
-            raise InputError(f"DenseNet input must be (B, 3, H, W) with H, W multiples of 32, got {tuple(rgb.shape)}")
-        x = self.stem(self.normalize(rgb))
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        c = self.config.in_channels
+        if x.ndim != 4 or x.shape[1] != c or x.shape[2] % INPUT_MULTIPLE or x.shape[3] % INPUT_MULTIPLE:
+            raise InputError(f"DenseNet input must be (B, {c}, H, W) with H, W multiples of 32, got {tuple(x.shape)}")
+        x = self.stem(self.normalize(x))
         levels = []
         for stage in self.stages:
             x = stage(x)
@@ -301,25 +313,59 @@ class DenseExtractor:
         self.device = check_device(device)
         self.net = fused_for_inference(net).to(device, memory_format=torch.channels_last)
         self.dim = net.config.dim
+        self.uses_normals = net.config.normals
         self.weights_hash = weights_hash
 
     def backend(self) -> FeatureBackend:
         """(name, dim, weights_hash) for knowledge templates."""
         return FeatureBackend(self.name, self.dim, self.weights_hash)
 
-    def extract(self, rgb: np.ndarray) -> FeatureMap:
-        """(H, W, 3) or (B, H, W, 3) uint8 RGB -> (h, w, 32) or (B, h, w, 32) unit features."""
+    def extract(self, rgb: np.ndarray, normals: np.ndarray | None = None) -> FeatureMap:
+        """(H, W, 3) or (B, H, W, 3) uint8 RGB -> (h, w, 32) or (B, h, w, 32) unit features.
+
+        ``normals``: the (h, w, 3) or (B, h, w, 3) float32 camera-frame normals of the same
+        view(s) at any resolution (:func:`kdil_studio.geometry.normals.depth_normals`),
+        required exactly when :attr:`uses_normals`.
+        """
         batch, batched = as_batch(rgb)
+        if self.uses_normals != (normals is not None):
+            raise InputError("these kdil-dense weights take surface normals: pass normals= (depth_normals of the "
+                             "view's depth)" if self.uses_normals else "these kdil-dense weights take RGB only")
         height, width = batch.shape[1:3]
         size = tuple(max(INPUT_MULTIPLE, round(s / INPUT_MULTIPLE) * INPUT_MULTIPLE) for s in (width, height))
         with torch.inference_mode():
-            features = unit_channels_last(self.net(image_tensor(batch, size, self.device)))
+            x = image_tensor(batch, size, self.device)
+            if normals is not None:
+                x = torch.cat([x, normals_tensor(normals, len(batch), size, self.device)], 1)
+            features = unit_channels_last(self.net(x.contiguous(memory_format=torch.channels_last)))
         h, w = features.shape[1:3]
         return FeatureMap(
             features=features if batched else features[0],
             stride=(width / w, height / h),
             image_size=(width, height),
         )
+
+
+def normals_tensor(normals: np.ndarray | torch.Tensor, batch: int, size: tuple[int, int], device: str) -> torch.Tensor:
+    """(B, 3, H', W') float32 on ``device``: the normals of a batch of ``batch`` views, as
+    (h, w, 3) or (B, h, w, 3) numpy channels last or a (B, 3, h, w) tensor at any
+    resolution (:func:`~kdil_studio.geometry.normals.depth_normals` gives half the image's),
+    resized (bilinear) to the network input ``size`` = (W', H').
+
+    Raises InputError when they are not normals of ``batch`` views.
+    """
+    if isinstance(normals, torch.Tensor):
+        x = normals.float()
+    else:
+        n = np.asarray(normals, dtype=np.float32)
+        n = n[None] if n.ndim == 3 else n
+        x = torch.from_numpy(np.ascontiguousarray(n)).permute(0, 3, 1, 2) if n.ndim == 4 else None
+    if x is None or x.ndim != 4 or x.shape[:2] != (batch, 3):
+        raise InputError(f"normals must be (h, w, 3) per view for {batch} view(s), got {tuple(np.shape(normals))}")
+    x = x.to(device)
+    if (x.shape[3], x.shape[2]) != tuple(size):
+        x = F.interpolate(x, size=(size[1], size[0]), mode="bilinear", align_corners=False)
+    return x
 
 
 def load(device: str = "cpu", weights: Path | None = None) -> DenseExtractor:

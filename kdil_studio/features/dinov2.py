@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from kdil_studio.errors import NotFoundError, first_line
+from kdil_studio.errors import InputError, NotFoundError, first_line
 from kdil_studio.features.base import (
     IMAGENET_MEAN,
     IMAGENET_STD,
@@ -99,6 +99,7 @@ class Dinov2Extractor:
 
     name = NAME
     stride = PATCH
+    uses_normals = False
 
     def __init__(self, model: Any, weights_hash: str, device: str = "cpu") -> None:
         self.device = check_device(device)
@@ -112,8 +113,13 @@ class Dinov2Extractor:
         """(name, dim, weights_hash) for knowledge templates."""
         return FeatureBackend(self.name, self.dim, self.weights_hash)
 
-    def extract(self, rgb: np.ndarray) -> FeatureMap:
-        """(H, W, 3) or (B, H, W, 3) uint8 RGB -> (h, w, D) or (B, h, w, D) unit patch features."""
+    def extract(self, rgb: np.ndarray, normals: np.ndarray | None = None) -> FeatureMap:
+        """(H, W, 3) or (B, H, W, 3) uint8 RGB -> (h, w, D) or (B, h, w, D) unit patch features.
+
+        DINOv2 sees colour only: ``normals`` must be None.
+        """
+        if normals is not None:
+            raise InputError("DINOv2 takes RGB only; pass no normals")
         batch, batched = as_batch(rgb)
         height, width = batch.shape[1:3]
         size = patch_grid(width, height)

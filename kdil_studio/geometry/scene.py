@@ -28,6 +28,7 @@ import numpy as np
 
 from kdil_studio.errors import FormatError, InputError
 from kdil_studio.geometry.camera import Camera
+from kdil_studio.geometry.normals import depth_normals
 from kdil_studio.geometry.cloud import (
     Box,
     SemanticCloud,
@@ -161,15 +162,35 @@ def _is_number(v: Any) -> bool:
 class Extractor(Protocol):
     """What :func:`scene_cloud` needs of a feature backend (:mod:`kdil_studio.features.base`)."""
 
-    def extract(self, rgb: np.ndarray) -> Any:
+    uses_normals: bool
+    """Whether ``extract`` takes the view's surface normals."""
+
+    def extract(self, rgb: np.ndarray, normals: np.ndarray | None = None) -> Any:
         """An object whose ``features`` is the (h, w, D) map of ``rgb`` (H, W, 3) uint8."""
+
+
+def extract_view(extractor: Extractor, rgb: np.ndarray, depth: np.ndarray, camera: Camera,
+                 window: Window | None) -> np.ndarray:
+    """(h, w, D) feature map of one camera's image inside ``window`` (None: all of it).
+
+    For an extractor that :attr:`~Extractor.uses_normals`, the normals come from the
+    window's depth (:func:`~kdil_studio.geometry.normals.depth_normals`, principal point
+    moved by the window's corner); ``depth`` is (H, W) uint16 millimetres or float metres.
+    """
+    image = crop_image(rgb, window)
+    if not extractor.uses_normals:
+        return extractor.extract(image).features
+    u0, v0 = (0, 0) if window is None else window[:2]
+    z = crop_image(np.nan_to_num(camera.depth_metres(depth), nan=0.0), window)
+    normals = depth_normals(z, (camera.fx, camera.fy, camera.cx - u0, camera.cy - v0))
+    return extractor.extract(image, normals=normals).features
 
 
 class FeatureCache:
     """Feature maps of one extractor by a caller's key (e.g. dataset, episode, frame, camera), LRU in memory.
 
     Args:
-        extractor: the backend; its ``extract`` is called once per new key.
+        extractor: the backend; :func:`extract_view` is called once per new key.
         capacity: maps kept.
     """
 
@@ -179,13 +200,14 @@ class FeatureCache:
         self._maps: OrderedDict[tuple, np.ndarray] = OrderedDict()
         self._lock = threading.Lock()
 
-    def get(self, key: tuple, rgb: np.ndarray) -> np.ndarray:
-        """(h, w, D) float32 feature map of ``rgb`` (H, W, 3) uint8, computed once per ``key``."""
+    def get(self, key: tuple, rgb: np.ndarray, depth: np.ndarray, camera: Camera, window: Window | None) -> np.ndarray:
+        """(h, w, D) float32 feature map of one camera's image inside ``window``
+        (:func:`extract_view`), computed once per ``key``."""
         with self._lock:
             if key in self._maps:
                 self._maps.move_to_end(key)
                 return self._maps[key]
-        fmap = self.extractor.extract(rgb).features
+        fmap = extract_view(self.extractor, rgb, depth, camera, window)
         with self._lock:
             self._maps[key] = fmap
             while len(self._maps) > self.capacity:
@@ -292,7 +314,7 @@ def scene_cloud(rgb: Sequence[np.ndarray], depth: Sequence[np.ndarray], cameras:
         raise InputError(f"no camera selected; cameras: {', '.join(names)}")
     if maps is None and extractor is not None:
         def maps(i: int, window: Window | None) -> np.ndarray:
-            return extractor.extract(crop_image(rgb[i], window)).features
+            return extract_view(extractor, rgb[i], depth[i], cameras[i], window)
     views = [View(np.asarray(rgb[i]), np.asarray(depth[i]), cameras[i], i) for i in chosen]
     segs = [None if segmentation is None else segmentation[i] for i in chosen]
     if object_features and config.table != "keep" and maps is not None:
@@ -395,7 +417,7 @@ def frame_cloud(frame: Mapping[str, np.ndarray], cameras: Sequence[Camera], conf
     source = None
     if features is not None:
         def source(i: int, window: Window | None) -> np.ndarray:
-            return features.get((*key, cameras[i].name, window), crop_image(rgb[i], window))
+            return features.get((*key, cameras[i].name, window), rgb[i], depth[i], cameras[i], window)
     return scene_cloud(rgb, depth, cameras, config, extractor=None if source is not None else extractor,
                        segmentation=seg, roles=roles, maps=source, object_features=object_features)
 

@@ -70,6 +70,10 @@ class ViewSet:
     """(N, S_h/4, S_w/4, 3) float32 normalised within-part coordinates (0 off the object)."""
     xyz: np.ndarray
     """(N, S_h/4, S_w/4, 3) float32 base-frame surface point per cell, NaN where nothing was hit."""
+    depth: np.ndarray
+    """(N, S_h, S_w) float32 exact depth of the crops, metres (0 = nothing hit)."""
+    intrinsics: np.ndarray
+    """(N, 4) float32 (fx, fy, cx, cy) of each crop, pixels (principal point relative to the crop)."""
     instance: np.ndarray
     """(N,) int64 scene (= instance) index of each view."""
     keypoints: np.ndarray
@@ -89,11 +93,15 @@ class ViewSet:
         offsets = np.cumsum([0] + [int(s.instance.max()) + 1 for s in sets[:-1]])
         return ViewSet(
             first.category,
-            *(np.concatenate([getattr(s, f) for s in sets]) for f in ("rgb", "part", "coords", "xyz")),
+            *(np.concatenate([getattr(s, f) for s in sets]) for f in _VIEW_KEYS),
             np.concatenate([s.instance + o for s, o in zip(sets, offsets)]),
-            *(np.concatenate([getattr(s, f) for s in sets]) for f in ("keypoints", "kp_pixels", "kp_visible")),
+            *(np.concatenate([getattr(s, f) for s in sets]) for f in _KEYPOINT_KEYS),
             first.keypoint_names,
         )
+
+
+_VIEW_KEYS = ("rgb", "part", "coords", "xyz", "depth", "intrinsics")
+_KEYPOINT_KEYS = ("keypoints", "kp_pixels", "kp_visible")
 
 
 def _random_color(rng: np.random.Generator) -> list[float]:
@@ -260,7 +268,7 @@ def render_scene(category: str, rng: np.random.Generator, n_views: int,
         views = renderer.render(data)
     finally:
         renderer.close()
-    out = {k: [] for k in ("rgb", "part", "coords", "xyz", "keypoints", "kp_pixels", "kp_visible")}
+    out = {k: [] for k in (*_VIEW_KEYS, *_KEYPOINT_KEYS)}
     n_parts = len(instance.part_names)
     for cam in cameras:
         view = views[cam.name]
@@ -302,6 +310,8 @@ def render_scene(category: str, rng: np.random.Generator, n_views: int,
         out["part"].append(part)
         out["coords"].append(coords)
         out["xyz"].append(xyz)
+        out["depth"].append(view.depth_m[y0:y0 + h, x0:x0 + w].astype(np.float32))
+        out["intrinsics"].append(np.array([cam.fx, cam.fy, cam.cx - x0, cam.cy - y0], np.float32))
         out["keypoints"].append(kp_world.astype(np.float32))
         out["kp_pixels"].append(np.stack([u - x0, v - y0], 1).astype(np.float32))
         out["kp_visible"].append(visible)
@@ -330,13 +340,11 @@ def render_views(category: str, n_scenes: int, views_per_scene: int, seed: int,
         scenes.append(render_scene(category, np.random.default_rng(ss), views_per_scene, crop, raycast_fraction))
         if progress is not None:
             progress(i + 1)
-    keys = ("rgb", "part", "coords", "xyz")
-    kp_keys = ("keypoints", "kp_pixels", "kp_visible")
     return ViewSet(
         category,
-        *(np.concatenate([s[k] for s in scenes]) for k in keys),
+        *(np.concatenate([s[k] for s in scenes]) for k in _VIEW_KEYS),
         np.repeat(np.arange(n_scenes), views_per_scene),
-        *(np.concatenate([s[k] for s in scenes]) for k in kp_keys),
+        *(np.concatenate([s[k] for s in scenes]) for k in _KEYPOINT_KEYS),
         scenes[0]["keypoint_names"],
     )
 

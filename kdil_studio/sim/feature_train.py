@@ -42,7 +42,9 @@ import torch
 import torch.nn.functional as F
 
 from kdil_studio.errors import InputError
-from kdil_studio.features.dense import DenseConfig, DenseNet, save_weights
+from kdil_studio.features.dense import DenseConfig, DenseNet, normals_tensor, save_weights
+from kdil_studio.geometry.normals import normals_from_depth
+from kdil_studio.sim.cameras import add_depth_noise
 from kdil_studio.sim.feature_data import CATEGORIES, STRIDE, ViewSet, metric_coords, render_views
 
 
@@ -80,7 +82,12 @@ class TrainConfig:
     raycast_fraction: float = 0.0
     """Share of the training scenes rendered by the ray caster in a random appearance
     (:func:`kdil_studio.sim.feature_data.render_scene`): appearance randomisation beyond
-    MuJoCo's lighting. 0 for the shipped weights; no full training with it has been run."""
+    MuJoCo's lighting. 0 for the shipped weights; 0.5 traded objects against each other
+    (docs/appearance.md, section 5c)."""
+    normals: bool = False
+    """Give the network the views' surface normals as input (:attr:`DenseConfig.normals`),
+    computed from the crops' depth with the rig's sensor noise added
+    (:func:`kdil_studio.sim.cameras.add_depth_noise`). Off for the shipped weights."""
     same_part_targets: bool = False
     """Restrict each query's targets to cells of its own part (:func:`_targets`). Off for the
     shipped weights, whose targets put 6 % (mug, drawer) to 36 % (tool) of their weight on
@@ -95,6 +102,13 @@ def _crop_labels(vs: ViewSet, i: int, x0: int, y0: int, size: int):
     c0, r0, n = x0 // STRIDE, y0 // STRIDE, size // STRIDE
     return (vs.rgb[i, y0:y0 + size, x0:x0 + size], vs.part[i, r0:r0 + n, c0:c0 + n],
             vs.coords[i, r0:r0 + n, c0:c0 + n])
+
+
+def _noisy_normals(depth: np.ndarray, intrinsics: np.ndarray, rng: np.random.Generator) -> torch.Tensor:
+    """(B, 3, h, w) normals (:func:`~kdil_studio.geometry.normals.normals_from_depth`) of
+    (B, H, W) exact depths in metres with the rig's sensor noise added, (B, 4) intrinsics."""
+    noisy = np.stack([add_depth_noise(z, rng) for z in depth]).astype(np.float32) / 1000.0
+    return normals_from_depth(torch.from_numpy(noisy), torch.from_numpy(np.asarray(intrinsics, np.float32)))
 
 
 def _augment(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
@@ -138,8 +152,9 @@ def _augment(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
 
 
 def _sample_batch(sets: dict[str, ViewSet], cfg: TrainConfig, rng: np.random.Generator):
-    """Images (2P, 3, S, S), and per pair: category, part (2, n, n), metric coords (2, n, n, 3)."""
-    images, labels = [], []
+    """Images (2P, 3, S, S), their normals (2P, 3, S/2, S/2) with ``cfg.normals`` (else None),
+    and per pair: category, part (2, n, n), metric coords (2, n, n, 3)."""
+    images, depths, intrinsics, labels = [], [], [], []
     size = cfg.train_crop
     for _ in range(cfg.pairs_per_step):
         cat = CATEGORIES[int(rng.integers(len(CATEGORIES)))]
@@ -163,11 +178,14 @@ def _sample_batch(sets: dict[str, ViewSet], cfg: TrainConfig, rng: np.random.Gen
             y0 = int(rng.integers(0, (h - size) // STRIDE + 1)) * STRIDE
             rgb, part, coords = _crop_labels(vs, i, x0, y0, size)
             images.append(rgb)
+            depths.append(vs.depth[i, y0:y0 + size, x0:x0 + size])
+            intrinsics.append(vs.intrinsics[i] - np.array([0, 0, x0, y0], np.float32))
             pair_parts.append(part)
             pair_coords.append(metric_coords(cat, part, coords))
         labels.append((cat, np.stack(pair_parts), np.stack(pair_coords)))
     x = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float() / 255.0
-    return x, labels
+    normals = _noisy_normals(np.stack(depths), np.stack(intrinsics), rng) if cfg.normals else None
+    return x, normals, labels
 
 
 def _targets(cq: torch.Tensor, call: torch.Tensor, pq: torch.Tensor, pall: torch.Tensor,
@@ -245,12 +263,17 @@ def _pair_loss(feats: torch.Tensor, labels, cfg: TrainConfig, rng: np.random.Gen
     return cross / n_cross.clamp_min(1) + cfg.within_weight * within / n_within.clamp_min(1)
 
 
-def _features(net: DenseNet, rgb: np.ndarray) -> np.ndarray:
-    """(N, H, W, 3) uint8 -> (N, h, w, D) float32 features, eval mode, one at a time."""
+def _features(net: DenseNet, vs: ViewSet) -> np.ndarray:
+    """(N, h, w, D) float32 features of the views, eval mode, one at a time; with
+    ``net.config.normals`` from noisy normals (noise seeded 0, so validation repeats)."""
     out = []
+    rng = np.random.default_rng(0)
     with torch.inference_mode():
-        for img in rgb:
+        for i, img in enumerate(vs.rgb):
             x = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)[None].float() / 255.0
+            if net.config.normals:
+                n = _noisy_normals(vs.depth[i:i + 1], vs.intrinsics[i:i + 1], rng)
+                x = torch.cat([x, normals_tensor(n, 1, (x.shape[3], x.shape[2]), "cpu")], 1)
             out.append(net(x)[0].permute(1, 2, 0).numpy())
     return np.stack(out)
 
@@ -272,7 +295,7 @@ def keypoint_transfer_error(net: DenseNet, vs: ViewSet) -> dict[str, float]:
     """
     was_training = net.training
     net.eval()
-    feats = _features(net, vs.rgb)
+    feats = _features(net, vs)
     net.train(was_training)
     n, h, w, d = feats.shape
     errors, object_errors, off_object = [], [], []
@@ -354,7 +377,7 @@ def train(out: Path, seed: int | None = None, minutes: float | None = None, step
         train_sets, val_sets = data if data is not None else render_training_data(cfg, log)
         t_data = time.time() - t_start
         torch.manual_seed(cfg.seed)
-        net = DenseNet(DenseConfig(dim=cfg.dim))
+        net = DenseNet(DenseConfig(dim=cfg.dim, normals=cfg.normals))
         log(f"kdil-dense: {sum(p.numel() for p in net.parameters())} parameters")
         untrained = {c: keypoint_transfer_error(net, v) for c, v in val_sets.items()}
         log("untrained keypoint transfer error: " + ", ".join(f"{c} {r['mean_cm']:.2f} cm" for c, r in untrained.items()))
@@ -368,8 +391,11 @@ def train(out: Path, seed: int | None = None, minutes: float | None = None, step
         losses, step = [], 0
         budget = None if minutes is None else minutes * 60 - (time.time() - t_start) - 60  # leave 1 min to validate
         for step in range(1, cfg.steps + 1):
-            x, labels = _sample_batch(train_sets, cfg, rng)
-            feats = net(_augment(x, gen))
+            x, normals, labels = _sample_batch(train_sets, cfg, rng)
+            x = _augment(x, gen)
+            if normals is not None:
+                x = torch.cat([x, normals_tensor(normals, len(x), (x.shape[3], x.shape[2]), "cpu")], 1)
+            feats = net(x)
             loss = _pair_loss(feats, labels, cfg, rng)
             opt.zero_grad(set_to_none=True)
             loss.backward()
