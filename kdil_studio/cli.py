@@ -303,10 +303,10 @@ def features_train(
     same_part_targets: bool = typer.Option(
         False, help="Targets on the query's own part only (TrainConfig.same_part_targets; not the shipped weights)."),
     raycast_fraction: float = typer.Option(
-        0.0, min=0.0, max=1.0,
-        help="Share of scenes ray-cast in a random appearance (TrainConfig.raycast_fraction; not the shipped weights)."),
+        0.25, min=0.0, max=1.0,
+        help="Share of scenes ray-cast in a random appearance (TrainConfig.raycast_fraction; the shipped weights' 0.25)."),
     normals: bool = typer.Option(
-        False, help="Surface normals from depth as input channels (TrainConfig.normals; not the shipped weights)."),
+        True, help="Surface normals from depth as input channels (TrainConfig.normals; on for the shipped weights)."),
 ) -> None:
     """Train kdil-dense on renders of freshly randomised instances (reproduces the shipped weights)."""
     from kdil_studio.sim.feature_train import TrainConfig, train

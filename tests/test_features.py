@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import hashlib
+import io
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -303,7 +305,16 @@ def test_normals_weights_take_rgb_and_normals_and_say_so(tmp_path: Path) -> None
         rgb_only.extract(image(), normals=up)
 
 
-def test_shipped_weights_are_rgb_only() -> None:
-    """Checkpoints from before ``DenseConfig.normals`` (no such field) load as RGB-only."""
-    net, _, _ = load_weights(dense.SHIPPED_WEIGHTS)
-    assert net.config.normals is False and net.config.in_channels == 3
+def test_checkpoints_from_before_normals_load_as_rgb_only(tmp_path: Path) -> None:
+    """A checkpoint whose config has no ``normals`` field (written before it existed) loads as
+    RGB-only; the shipped weights take normals."""
+    net = DenseNet(DenseConfig(dim=16))
+    config = {k: v for k, v in asdict(net.config).items() if k != "normals"}
+    buffer = io.BytesIO()
+    torch.save({"format": dense.FORMAT, "config": config, "training": {}, "state_dict": net.state_dict()}, buffer)
+    path = tmp_path / "old.pt"
+    path.write_bytes(buffer.getvalue())
+    (tmp_path / "old.pt.sha256").write_text(hashlib.sha256(buffer.getvalue()).hexdigest() + "  old.pt\n")
+    loaded, _, _ = load_weights(path)
+    assert loaded.config.normals is False and loaded.config.in_channels == 3
+    assert load_weights(dense.SHIPPED_WEIGHTS)[0].config.normals

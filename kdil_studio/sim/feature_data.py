@@ -230,7 +230,7 @@ def render_scene(category: str, rng: np.random.Generator, n_views: int,
     Returns a dict of the :class:`ViewSet` arrays (without ``instance``) for these views.
     ``crop`` (w, h) multiples of 32, or None for the full 640x480 frame. With
     ``raycast_fraction`` > 0 that share of the scenes (drawn from ``rng``; at 0 nothing is
-    drawn, so the shipped weights' data is unchanged) is rendered by
+    drawn, so RGB-only MuJoCo data stays as it was) is rendered by
     :class:`~kdil_studio.sim.raycast.RaycastRenderer` in a random appearance of
     :data:`~kdil_studio.sim.raycast.APPEARANCES` (random procedural seed) instead of MuJoCo.
     """

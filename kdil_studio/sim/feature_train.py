@@ -53,12 +53,14 @@ class TrainConfig:
     """Everything that determines the trained weights (saved in the checkpoint)."""
 
     seed: int = 2
-    """The shipped weights' seed. Of seeds 0, 1 and 2 it has the lowest validation error
-    among object cells, mug / tool / drawer 1.90 / 3.28 / 7.04 cm (seed 0: 2.06 / 3.62 /
-    7.62, seed 1: 1.76 / 3.67 / 7.53); whole frame 8.9 / 16.7 / 16.9 cm."""
+    """The shipped weights' seed. Of seeds 0, 1 and 2 the RGB-only weights of seed 2 had the
+    lowest validation error among object cells, mug / tool / drawer 1.90 / 3.28 / 7.04 cm (seed
+    0: 2.06 / 3.62 / 7.62, seed 1: 1.76 / 3.67 / 7.53); whole frame 8.9 / 16.7 / 16.9 cm. The
+    shipped weights (seed 2 with :attr:`normals` and :attr:`raycast_fraction` 0.25): object
+    cells 1.76 / 2.74 / 5.51 cm, whole frame 3.7 / 3.5 / 14.3 cm."""
     steps: int = 8000
-    """On 2 threads of this 2-core CPU: 0.30-0.33 s a step, 43-47 min with the data (the
-    shipped weights: 207 s rendering, 40 min training)."""
+    """On 2 threads of this 2-core CPU: 0.30-0.35 s a step, 43-50 min with the data (RGB-only
+    seed 2: 207 s rendering, 40 min training)."""
     scenes_per_category: int = 200
     views_per_scene: int = 3
     store_crop: int = 256
@@ -79,15 +81,17 @@ class TrainConfig:
     threads: int = 2
     """torch threads; the result is deterministic for a given thread count."""
     dim: int = 32
-    raycast_fraction: float = 0.0
+    raycast_fraction: float = 0.25
     """Share of the training scenes rendered by the ray caster in a random appearance
     (:func:`kdil_studio.sim.feature_data.render_scene`): appearance randomisation beyond
-    MuJoCo's lighting. 0 for the shipped weights; 0.5 traded objects against each other
-    (docs/appearance.md, section 5c)."""
-    normals: bool = False
+    MuJoCo's lighting. 0.25 for the shipped weights, with :attr:`normals`; RGB-only at 0.5 it
+    traded objects against each other (docs/appearance.md, sections 5c and 5d)."""
+    normals: bool = True
     """Give the network the views' surface normals as input (:attr:`DenseConfig.normals`),
     computed from the crops' depth with the rig's sensor noise added
-    (:func:`kdil_studio.sim.cameras.add_depth_noise`). Off for the shipped weights."""
+    (:func:`kdil_studio.sim.cameras.add_depth_noise`). On for the shipped weights: with them
+    26 of the 30 scan rows of ``bench matching --renderer all`` meet 1.5 cm / 90 %, against 9
+    of 30 RGB-only (docs/appearance.md, section 5d)."""
     same_part_targets: bool = False
     """Restrict each query's targets to cells of its own part (:func:`_targets`). Off for the
     shipped weights, whose targets put 6 % (mug, drawer) to 36 % (tool) of their weight on
