@@ -204,6 +204,7 @@ def test_your_own_roles_annotated_in_the_studio_train_and_evaluate_offline(tmp_p
 def test_a_version_1_session_trains_as_version_1_did(tmp_path, studio_data):
     from kdil_studio.features.registry import get_extractor
     from kdil_studio.geometry.cloud import View, lift_views
+    from kdil_studio.geometry.scene import extract_view
     from kdil_studio.matching.pipeline import match
     from kdil_studio.bench.scenes import VOXEL_M, WORKSPACE
     from kdil_studio.template.packaged import load_shipped, shipped_path
@@ -230,7 +231,8 @@ def test_a_version_1_session_trains_as_version_1_did(tmp_path, studio_data):
     frame = ds.episode(0).frame(0)
     ext = get_extractor()
     views = [View(frame[f"{c.name}/rgb"], frame[f"{c.name}/depth"], c, i,
-                  features=ext.extract(frame[f"{c.name}/rgb"]).features) for i, c in enumerate(ds.cameras)]
+                  features=extract_view(ext, frame[f"{c.name}/rgb"], frame[f"{c.name}/depth"], c, None))
+             for i, c in enumerate(ds.cameras)]
     cloud = lift_views(views, WORKSPACE, VOXEL_M)
     labels = np.full(len(cloud), -1)
     for i, c in enumerate(ds.cameras):

@@ -22,7 +22,8 @@ def test_neighbourhood_is_the_box_of_the_keypoints_grown_by_the_radius():
 
 @pytest.fixture(scope="module")
 def pushed():
-    """A mug scene before and after the mug is moved 8 cm and turned 30 degrees."""
+    """A mug scene before and after the mug is moved 8 cm and turned 30 degrees, and the coaster's
+    true (x, y), metres, base frame (it does not move)."""
     from kdil_studio.features.registry import get_extractor
     from kdil_studio.policy.observe import Observer
     from kdil_studio.sim.presets import CLOUD
@@ -35,7 +36,7 @@ def pushed():
         observer = Observer.create(env.roles, "fine", SHIPPED_DIR, CLOUD, get_extractor())
         before = env_frame(env)
         mug_xy = env.body_pose("mug")[:2, 3].copy()
-        coaster_xy = env.body_pose("coaster")[:2, 3]
+        coaster_xy = env.body_pose("coaster")[:2, 3].copy()
         away = (mug_xy - coaster_xy) / np.linalg.norm(mug_xy - coaster_xy)  # away from the coaster
         pose0 = env.body_pose("mug")
         env.move_object("mug", 0.08 * away, np.radians(30))
@@ -45,11 +46,11 @@ def pushed():
         cameras = env.cameras
     finally:
         env.close()
-    return observer, before, after, cameras, moved, motion
+    return observer, before, after, cameras, moved, motion, coaster_xy
 
 
 def test_a_moved_mug_is_re_found_by_tracking(pushed):
-    observer, before, after, cameras, moved, motion = pushed
+    observer, before, after, cameras, moved, motion, coaster_xy = pushed
     assert 0.075 < moved < 0.085  # the push moved the mug's body as asked
     first = observer.observe(before, cameras)
     assert first.modes == () and first.timings_ms["features"] > 0 and first.timings_ms["match"] > 0
@@ -64,12 +65,14 @@ def test_a_moved_mug_is_re_found_by_tracking(pushed):
     tracked = observer.observe(after, cameras, previous=first.keypoints)
     assert tracked.modes == (TrackMode.TRACKED, TrackMode.TRACKED)
     assert np.median(np.linalg.norm(tracked.keypoints[mug] - want, axis=1)) < 0.015
-    # the coaster did not move; it is yaw-symmetric (its keypoints may turn about its axis), so its centre is compared
-    assert np.linalg.norm(tracked.keypoints[:n_coaster].mean(0) - first.keypoints[:n_coaster].mean(0)) < 0.01
+    # the coaster did not move; it is yaw-symmetric (its keypoints may turn about its axis), so the centre of
+    # its keypoints is compared with where it stands (the first frame's full fit may be off by a centimetre:
+    # tracking starts from it and must not drift away from the coaster)
+    assert np.linalg.norm(tracked.keypoints[:n_coaster, :2].mean(0) - coaster_xy) < 0.01
 
 
 def test_a_lost_prior_falls_back_to_the_full_fit(pushed):
-    observer, before, after, cameras, _, _ = pushed
+    observer, before, after, cameras, _, _, _ = pushed
     n = len(observer.templates[0].keypoints)
     near = observer.observe(after, cameras, previous=observer.observe(before, cameras).keypoints)
     wrong = near.keypoints + np.array([0.0, 1.0, 0.0], np.float32)  # a prior a metre off: no object point near it
