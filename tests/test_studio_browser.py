@@ -148,8 +148,17 @@ def test_studio_in_a_real_browser(tmp_path, studio_data, extractor, two_episodes
             candidates = [i for i in np.flatnonzero(scene.object_mask("mug"))[::5]
                           if pick(pts, EYE, pts[i] - EYE) == i]
             ui.scene.click_mode.value = "select object"
-            click_points(page, client, pts[candidates[len(candidates) // 2]][None])
-            wait_for(lambda: st.role == "mug", what="the mug picked by a click")
+            # The session's first click can come before the browser has the click listener the mode
+            # switch sends it, or while SwiftShader is still drawing; selecting is idempotent, so a lost
+            # click is clicked again (twice at most) rather than waited for.
+            for attempt in range(3):
+                click_points(page, client, pts[candidates[len(candidates) // 2]][None])
+                try:
+                    wait_for(lambda: st.role == "mug", timeout=20.0, what="the mug picked by a click")
+                    break
+                except AssertionError:
+                    if attempt == 2:
+                        raise
             ui.wait_idle()
             time.sleep(1.0)
             shot(page, "02-pick-object")
