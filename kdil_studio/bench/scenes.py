@@ -34,7 +34,7 @@ from scipy.spatial import cKDTree
 from kdil_studio.errors import InputError
 from kdil_studio.features.base import FeatureExtractor
 from kdil_studio.geometry.cloud import Box, SemanticCloud, View, lift_views
-from kdil_studio.geometry.normals import depth_normals
+from kdil_studio.geometry.scene import view_normals
 from kdil_studio.sim.cameras import add_depth_noise
 from kdil_studio.sim.objects.base import quat_about_z
 from kdil_studio.sim.world import SimEnv
@@ -191,7 +191,7 @@ def render_scene(
     if extractor is not None:
         rgb = np.stack([views[n].rgb for n in names])
         normals = None if not extractor.uses_normals else np.stack(
-            [depth_normals(c.depth_metres(z), (c.fx, c.fy, c.cx, c.cy)) for z, c in zip(depths, env.cameras)])
+            [view_normals(z, c) for z, c in zip(depths, env.cameras)])
         fmap = extractor.extract(rgb, normals=normals).features
     inputs, raw = [], {}
     for i, (name, cam) in enumerate(zip(names, env.cameras)):

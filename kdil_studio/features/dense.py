@@ -336,7 +336,7 @@ class DenseExtractor:
         with torch.inference_mode():
             x = image_tensor(batch, size, self.device)
             if normals is not None:
-                x = torch.cat([x, normals_tensor(normals, len(batch), size, self.device)], 1)
+                x = with_normals(x, normals)
             features = unit_channels_last(self.net(x.contiguous(memory_format=torch.channels_last)))
         h, w = features.shape[1:3]
         return FeatureMap(
@@ -346,26 +346,27 @@ class DenseExtractor:
         )
 
 
-def normals_tensor(normals: np.ndarray | torch.Tensor, batch: int, size: tuple[int, int], device: str) -> torch.Tensor:
-    """(B, 3, H', W') float32 on ``device``: the normals of a batch of ``batch`` views, as
-    (h, w, 3) or (B, h, w, 3) numpy channels last or a (B, 3, h, w) tensor at any
-    resolution (:func:`~kdil_studio.geometry.normals.depth_normals` gives half the image's),
-    resized (bilinear) to the network input ``size`` = (W', H').
+def with_normals(x: torch.Tensor, normals: np.ndarray | torch.Tensor) -> torch.Tensor:
+    """(B, 6, H, W): the (B, 3, H, W) RGB input ``x`` with the views' normals appended, given as
+    (h, w, 3) or (B, h, w, 3) numpy channels last or a (B, 3, h, w) tensor at any resolution
+    (:func:`~kdil_studio.geometry.normals.depth_normals` gives half the image's), resized
+    (bilinear) to H x W on ``x``'s device.
 
-    Raises InputError when they are not normals of ``batch`` views.
+    Raises InputError when they are not normals of B views.
     """
+    batch = x.shape[0]
     if isinstance(normals, torch.Tensor):
-        x = normals.float()
+        n = normals.float()
     else:
-        n = np.asarray(normals, dtype=np.float32)
-        n = n[None] if n.ndim == 3 else n
-        x = torch.from_numpy(np.ascontiguousarray(n)).permute(0, 3, 1, 2) if n.ndim == 4 else None
-    if x is None or x.ndim != 4 or x.shape[:2] != (batch, 3):
+        a = np.asarray(normals, dtype=np.float32)
+        a = a[None] if a.ndim == 3 else a
+        n = torch.from_numpy(np.ascontiguousarray(a)).permute(0, 3, 1, 2) if a.ndim == 4 else None
+    if n is None or n.ndim != 4 or n.shape[:2] != (batch, 3):
         raise InputError(f"normals must be (h, w, 3) per view for {batch} view(s), got {tuple(np.shape(normals))}")
-    x = x.to(device)
-    if (x.shape[3], x.shape[2]) != tuple(size):
-        x = F.interpolate(x, size=(size[1], size[0]), mode="bilinear", align_corners=False)
-    return x
+    n = n.to(x.device)
+    if n.shape[2:] != x.shape[2:]:
+        n = F.interpolate(n, size=tuple(x.shape[2:]), mode="bilinear", align_corners=False)
+    return torch.cat([x, n], 1)
 
 
 def load(device: str = "cpu", weights: Path | None = None) -> DenseExtractor:

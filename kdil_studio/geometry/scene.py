@@ -28,7 +28,6 @@ import numpy as np
 
 from kdil_studio.errors import FormatError, InputError
 from kdil_studio.geometry.camera import Camera
-from kdil_studio.geometry.normals import depth_normals
 from kdil_studio.geometry.cloud import (
     Box,
     SemanticCloud,
@@ -39,6 +38,7 @@ from kdil_studio.geometry.cloud import (
     lift_views,
     voxel_features,
 )
+from kdil_studio.geometry.normals import depth_normals
 
 TABLE_MODES = ("auto", "segmentation", "plane", "keep")
 """How :meth:`SceneCloud.match_cloud` leaves out the table: ``auto`` by the segmentation when the
@@ -180,10 +180,16 @@ def extract_view(extractor: Extractor, rgb: np.ndarray, depth: np.ndarray, camer
     image = crop_image(rgb, window)
     if not extractor.uses_normals:
         return extractor.extract(image).features
+    return extractor.extract(image, normals=view_normals(depth, camera, window)).features
+
+
+def view_normals(depth: np.ndarray, camera: Camera, window: Window | None = None) -> np.ndarray:
+    """(h, w, 3) float32 camera-frame normals of one camera's (H, W) depth (uint16 millimetres or
+    float metres) inside ``window`` (:func:`~kdil_studio.geometry.normals.depth_normals` of the
+    window's depth, the principal point moved by its corner)."""
     u0, v0 = (0, 0) if window is None else window[:2]
-    z = crop_image(np.nan_to_num(camera.depth_metres(depth), nan=0.0), window)
-    normals = depth_normals(z, (camera.fx, camera.fy, camera.cx - u0, camera.cy - v0))
-    return extractor.extract(image, normals=normals).features
+    z = crop_image(camera.depth_metres(depth), window)
+    return depth_normals(z, (camera.fx, camera.fy, camera.cx - u0, camera.cy - v0))
 
 
 class FeatureCache:
