@@ -79,7 +79,7 @@ def ordered_map(fn: Callable[[T], R], items: Sequence[T], ray: RaySpec | None = 
     Raises:
         FanOutError: Ray is not installed or not reachable, or an item's worker died more
             than ``ray.max_retries`` times.
-        Whatever ``fn`` raises (a KdilError as itself); the items not yet done are cancelled.
+        Whatever ``fn`` raises (a KdilError as itself); the items not yet begun are not run.
     """
     total = len(items)
     if progress is not None:
@@ -157,26 +157,38 @@ def _ray_map(fn: Callable[[T], R], items: Sequence[T], spec: RaySpec,
             if progress is not None:
                 progress(n + 1, len(items))
     finally:
-        for ref in refs:
-            if ref is not None:
-                ray.cancel(ref, force=True)
-        ray.kill(ledger)
+        # The items not yet done stop here: a task that has not begun sees the ledger stopped and
+        # skips its item; one that is running finishes it and its result is dropped. No
+        # ray.cancel: it races a task's completion and aborts the driver (Ray 2.61, "Tried to
+        # complete task that was not pending", ray-project/ray#54846). The ledger goes with the
+        # last task holding it.
+        ledger.stop.remote()
 
 
-def _attempt(fn: Callable[[T], R], item: T, index: int, ledger: Any) -> tuple[int, R]:
-    """One Ray task: (this attempt's number, ``fn(item)``); the ledger counts attempts per item."""
+def _attempt(fn: Callable[[T], R], item: T, index: int, ledger: Any) -> tuple[int, R | None]:
+    """One Ray task: (this attempt's number, ``fn(item)``), or (0, None) without calling ``fn``
+    once the map has stopped; the ledger counts attempts per item."""
     import ray
 
     attempts = ray.get(ledger.begin.remote(index))
-    return attempts, fn(item)
+    return (attempts, fn(item)) if attempts else (0, None)
 
 
 class _Ledger:
-    """A Ray actor counting the attempts of each item (a retried task keeps no state of its own)."""
+    """A Ray actor counting the attempts of each item (a retried task keeps no state of its own),
+    and the map's stop: once stopped, :meth:`begin` answers 0."""
 
     def __init__(self) -> None:
         self.attempts: dict[int, int] = {}
+        self.stopped = False
 
     def begin(self, index: int) -> int:
+        """This attempt's number (1 for the first) of item ``index``, or 0 once stopped."""
+        if self.stopped:
+            return 0
         self.attempts[index] = self.attempts.get(index, 0) + 1
         return self.attempts[index]
+
+    def stop(self) -> None:
+        """No item begins after this."""
+        self.stopped = True

@@ -196,3 +196,42 @@ def test_task_errors_reach_the_driver_as_themselves(local_ray, tmp_path):
     # a worker that dies on every attempt: a one-line FanOutError once the retries are spent
     with pytest.raises(FanOutError, match=r"item 1: its worker died, 1 attempt\(s\) spent"):
         list(ordered_map(DieOnce(Refuse(), 1, str(tmp_path / "never")), [0, 1], RaySpec(max_retries=0)))
+
+
+@dataclass(frozen=True)
+class SlowMark:
+    """Marks each item it begins in ``folder``, refuses item 0 at once, takes 1 s over the others."""
+
+    folder: str
+
+    def __call__(self, x: int) -> int:
+        import time
+
+        from kdil_studio.errors import InputError
+
+        Path(self.folder, str(x)).touch()
+        if x == 0:
+            raise InputError("item 0 is refused")
+        time.sleep(1.0)
+        return x
+
+
+def test_an_error_leaves_the_items_not_yet_begun_unrun(local_ray, tmp_path):
+    import time
+
+    from kdil_studio.errors import InputError
+
+    with pytest.raises(InputError, match="item 0 is refused"):
+        list(ordered_map(SlowMark(str(tmp_path)), list(range(12)), local_ray))
+    time.sleep(3.0)  # what was already running finishes; nothing new begins
+    begun = sorted(int(p.name) for p in tmp_path.iterdir())
+    assert 0 in begun and len(begun) <= 4, begun  # 2 CPUs: item 0 and the few that began beside it
+    assert list(ordered_map(Refuse(), [3, 4], local_ray)) == [9, 16]  # the driver and Ray carry on
+
+
+def test_maps_stopped_early_over_and_over_leave_the_driver_alive(local_ray):
+    env = {**os.environ, "PYTHONPATH": str(TESTS.parent)}
+    address = ray.get_runtime_context().gcs_address
+    done = subprocess.run([sys.executable, str(TESTS / "_ray_stops.py"), address, "30"], env=env, timeout=300,
+                          capture_output=True, text=True)
+    assert done.returncode == 0 and done.stdout.strip() == "survived", done.stderr[-2000:]
