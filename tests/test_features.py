@@ -20,7 +20,7 @@ from kdil_studio.features.dense import (
     DenseConfig,
     DenseNet,
     Normalize,
-    NormalizedInputConv,
+    FusedInputConv,
     fused_for_inference,
     load_weights,
     save_weights,
@@ -144,23 +144,35 @@ def test_fused_network_matches_batchnorm_network() -> None:
         # two sizes and a batch: the folded input normalisation keeps one border offset per size
         for x in (torch.rand(1, 3, 64, 96), torch.rand(2, 3, 96, 64), torch.rand(1, 3, 64, 96)):
             assert (net.eval()(x) - fused(x)).abs().max() < 1e-5
-    assert len(fused.stem[0][0]._offsets) == 2
+    assert len(fused.normalize._offsets) == 2
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fused.modules())
 
 
-def test_normalized_input_conv_is_exact_at_the_padded_border() -> None:
+def test_fused_input_conv_is_exact_at_the_padded_border() -> None:
+    """The folded normalisation and the normals' half-resolution convolution give the first
+    convolution of the normalised, upsampled input everywhere, its first and last rows and
+    columns included."""
     torch.manual_seed(3)
-    conv = torch.nn.Conv2d(3, 5, 5, stride=2, padding=2)
     normalize = Normalize((0.4, 0.5, 0.6), (0.2, 0.25, 0.3))
+    rgb_conv = torch.nn.Conv2d(3, 5, 3, stride=2, padding=1)
     x = torch.rand(2, 3, 33, 20)
     with torch.no_grad():
-        folded = NormalizedInputConv(conv, normalize)(x)
-        assert (folded - conv(normalize(x))).abs().max() < 1e-5
+        folded = FusedInputConv(rgb_conv, normalize)
+        assert (folded(x) - rgb_conv(normalize(x))).abs().max() < 1e-5
         # the offset is not one constant: the border differs from the inside
-        offset = NormalizedInputConv(conv, normalize)._offset(33, 20)
+        offset = folded._offset(33, 20)
         assert (offset[0, :, 0, 0] - offset[0, :, 5, 5]).abs().max() > 1e-3
+        conv = torch.nn.Conv2d(6, 5, 3, stride=2, padding=1)
+        x, normals = torch.rand(2, 3, 34, 20), torch.rand(2, 3, 17, 10) * 2 - 1
+        expected = conv(normalize(x, normals))
+        got = FusedInputConv(conv, normalize)(x, normals)
+        assert got.shape == expected.shape == (2, 5, 17, 10)
+        assert (got - expected).abs().max() < 1e-5
+        assert (got - FusedInputConv(conv, normalize)(x, torch.zeros_like(normals))).abs().max() > 0.1
     with pytest.raises(InputError, match="zero-padded"):
-        NormalizedInputConv(torch.nn.Conv2d(3, 5, 3, padding=1, padding_mode="reflect"), normalize)
+        FusedInputConv(torch.nn.Conv2d(3, 5, 3, stride=2, padding=1, padding_mode="reflect"), normalize)
+    with pytest.raises(InputError, match="stride 2"):
+        FusedInputConv(torch.nn.Conv2d(3, 5, 5, stride=2, padding=2), normalize)
 
 
 def test_dense_weights_round_trip_and_hash_check(tmp_path: Path) -> None:
@@ -273,7 +285,7 @@ def test_normals_weights_take_rgb_and_normals_and_say_so(tmp_path: Path) -> None
     torch.manual_seed(4)
     net = DenseNet(DenseConfig(dim=16, normals=True))
     with torch.no_grad():
-        net.train()(torch.rand(2, 6, 64, 64))  # nontrivial running statistics
+        net.train()(torch.rand(2, 3, 64, 64), torch.rand(2, 3, 32, 32) * 2 - 1)  # nontrivial running statistics
     path = tmp_path / "normals.pt"
     save_weights(net, path, training={})
     extractor = get_extractor("kdil-dense", weights=path)
@@ -285,14 +297,17 @@ def test_normals_weights_take_rgb_and_normals_and_say_so(tmp_path: Path) -> None
     a, b = extractor.extract(image(), normals=up), extractor.extract(image(), normals=tilted)
     assert a.features.shape == (24, 32, 16) and np.abs(norms(a.features) - 1).max() < 1e-5
     assert np.abs(a.features - b.features).max() > 0.05
-    # the same as the unfused network on the resized input (normals upsampled bilinearly)
+    # the same as the unfused network on the resized input, the normals resized to half of it
+    varied = np.random.default_rng(5).uniform(-1, 1, up.shape).astype(np.float32)
     rgb = F.interpolate(torch.from_numpy(image()).permute(2, 0, 1)[None].float() / 255, size=(96, 128),
                         mode="bilinear", align_corners=False, antialias=True)
-    normals = F.interpolate(torch.from_numpy(up).permute(2, 0, 1)[None], size=(96, 128), mode="bilinear",
-                            align_corners=False)
+    half = F.interpolate(torch.from_numpy(varied).permute(2, 0, 1)[None], size=(48, 64), mode="bilinear",
+                         align_corners=False)
     with torch.no_grad():
-        expected = net.eval()(torch.cat([rgb, normals], 1))[0].permute(1, 2, 0).numpy()
-    assert np.abs(a.features - expected).max() < 1e-4
+        expected = net.eval()(rgb, half)[0].permute(1, 2, 0).numpy()
+    assert np.abs(extractor.extract(image(), normals=varied).features - expected).max() < 1e-4
+    with pytest.raises(InputError, match=r"normals \(1, 3, 48, 64\)"):
+        net(rgb, half[..., :32])
     batch = extractor.extract(np.stack([image(), image(seed=1)]), normals=np.stack([up, tilted]))
     assert np.abs(batch.features[1] - extractor.extract(image(seed=1), normals=tilted).features).max() < 1e-5
     with pytest.raises(InputError, match="take surface normals"):

@@ -180,7 +180,7 @@ class _ColorNet(torch.nn.Module):
 
     config = DenseConfig()
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, normals: None = None) -> torch.Tensor:
         return F.normalize(F.avg_pool2d(x - 0.5, STRIDE), dim=1)
 
 

@@ -2,13 +2,15 @@
 
 Both networks are randomly initialised (seeded): weights do not change the cost, and
 nothing needs to be trained or downloaded. Each case is warmed up, then timed
-``repeats`` times; the median is reported. torch's thread count is left at its
+``repeats`` times; the median is reported. The kdil-dense cases are timed in turn, one
+call of each per round, so a slow spell of a shared host slows all of them alike. torch's thread count is left at its
 default, so the numbers are those of a plain ``kdil-studio`` process on this machine.
 
 - ``kdil-dense``: :class:`~kdil_studio.features.dense.DenseExtractor` on a 640x480
   uint8 frame, end to end (uint8 -> tensor, network, unit features as numpy), and the
   network alone; then ``DenseConfig(normals=True)`` end to end from a 640x480 depth image
-  (:func:`~kdil_studio.geometry.normals.depth_normals`, then the six-channel network).
+  (:func:`~kdil_studio.geometry.normals.depth_normals`, then the network with the normals),
+  and the normals alone.
 - ``dinov2-vits14``: transformers' ``Dinov2Model`` with the ViT-S/14 config (hidden 384,
   12 layers, 6 heads) on one 448x448 input (32x32 patches), forward only.
 """
@@ -38,14 +40,21 @@ WARMUP = 2
 
 
 def _median_ms(fn: Callable[[], object], repeats: int) -> float:
-    for _ in range(WARMUP):
-        fn()
-    times = []
+    return _interleaved_medians_ms({"": fn}, repeats)[""]
+
+
+def _interleaved_medians_ms(cases: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
+    """Median ms of each case over ``repeats`` rounds, each round one call of every case in turn."""
+    for fn in cases.values():
+        for _ in range(WARMUP):
+            fn()
+    times: dict[str, list[float]] = {name: [] for name in cases}
     for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times) * 1e3)
+        for name, fn in cases.items():
+            start = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - start)
+    return {name: float(np.median(t) * 1e3) for name, t in times.items()}
 
 
 def _params(module: torch.nn.Module) -> int:
@@ -75,11 +84,12 @@ def _run(repeats: int) -> dict[str, Any]:
     depth = np.random.default_rng(1).uniform(0.5, 0.7, size=(FRAME[1], FRAME[0])).astype(np.float32)
     intrinsics = (600.0, 600.0, FRAME[0] / 2 - 0.5, FRAME[1] / 2 - 0.5)
     with torch.inference_mode():
-        dense_extract = _median_ms(lambda: extractor.extract(frame), repeats)
-        dense_net = _median_ms(lambda: fast_net(frame_tensor), repeats)
-        normals_extract = _median_ms(
-            lambda: with_normals.extract(frame, normals=depth_normals(depth, intrinsics)), repeats)
-        normals_only = _median_ms(lambda: depth_normals(depth, intrinsics), repeats)
+        dense = _interleaved_medians_ms({
+            "ms_per_frame": lambda: extractor.extract(frame),
+            "network_ms": lambda: fast_net(frame_tensor),
+            "with_normals_ms": lambda: with_normals.extract(frame, normals=depth_normals(depth, intrinsics)),
+            "normals_ms": lambda: depth_normals(depth, intrinsics),
+        }, repeats)
     try:
         from transformers import Dinov2Config, Dinov2Model
     except ImportError as exc:
@@ -93,10 +103,7 @@ def _run(repeats: int) -> dict[str, Any]:
         "repeats": repeats,
         "kdil-dense": {
             "input": list(FRAME),
-            "ms_per_frame": dense_extract,
-            "network_ms": dense_net,
-            "with_normals_ms": normals_extract,
-            "normals_ms": normals_only,
+            **dense,
             "goal_ms": DENSE_GOAL_MS,
             "params": _params(net),
             "dim": net.config.dim,

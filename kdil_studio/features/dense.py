@@ -100,40 +100,69 @@ INPUT_MULTIPLE = 32
 
 
 class Normalize(nn.Module):
-    """(B, C, H, W) -> (x - mean) / std per channel; mean and std are not saved weights."""
+    """The stem's input: (B, 3, H, W) RGB in [0, 1] -> (x - mean) / std per channel, then with
+    ``normals`` ((B, 3, H/2, W/2), see :class:`DenseNet`) those upsampled to H x W
+    (bilinear) and appended: (B, 6, H, W). Mean and std are not saved weights."""
 
     def __init__(self, mean: tuple[float, ...], std: tuple[float, ...]) -> None:
         super().__init__()
         self.register_buffer("mean", torch.tensor(mean).view(1, -1, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(std).view(1, -1, 1, 1), persistent=False)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return (x - self.mean) / self.std
+    def forward(self, x: torch.Tensor, normals: torch.Tensor | None = None) -> torch.Tensor:
+        x = (x - self.mean) / self.std
+        if normals is None:
+            return x
+        return torch.cat([x, F.interpolate(normals, size=x.shape[2:], mode="bilinear", align_corners=False)], 1)
 
 
-class NormalizedInputConv(nn.Module):
-    """``conv(normalize(x))`` in one convolution, the normalisation folded into the weights.
+UPSAMPLED_TAPS = torch.tensor([[0.75, 0.25, 0.0], [0.25, 0.75, 0.75], [0.0, 0.0, 0.25]])
+"""(3, 3): row t, column a: the weight of half-resolution pixel o + t in the 2x bilinear
+upsample (align_corners False) at full-resolution pixel 2 o + a, for t, a in (-1, 0, 1); it
+holds at the image's ends with the half-resolution image replicate-padded."""
 
-    With zero padding, ``conv(pad((x - m) / s), W) + b = conv(pad(x), W / s) + offset``
+
+class FusedInputConv(nn.Module):
+    """``conv(normalize(x, normals))`` (a stride-2, 3x3, zero-padded convolution of
+    :class:`Normalize`'s output) without building that input.
+
+    RGB: with zero padding, ``conv(pad((x - m) / s), W) + b = conv(pad(x), W / s) + offset``
     where ``offset = b - conv(pad(m / s everywhere on the image), W)``: constant inside,
     different where the kernel reaches the padding. The offset depends only on the input
-    size, so it is computed once per (H, W, device) and kept. Exact up to float
-    rounding; on a 640x480 frame it saves the two broadcast passes over the
-    channels-last image (33.9 -> 31.1 ms a frame on 2 CPU threads, timed interleaved).
+    size, so it is computed once per (H, W, device) and kept. On a 640x480 frame it saves
+    the two broadcast passes over the channels-last image (33.9 -> 31.1 ms a frame on 2 CPU
+    threads, timed interleaved).
+
+    Normals: a stride-2 convolution of the 2x bilinear upsample of an (h, w) image is a
+    stride-1 3x3 convolution of the replicate-padded (h, w) image with kernel
+    ``T W T^T`` (:data:`UPSAMPLED_TAPS`), except on the first output row and column, where
+    the full-resolution kernel's first row (column) read the zero padding: that part is
+    taken off again (and the corner, taken off twice, put back). So the normals are never
+    upsampled and never concatenated. Both parts are exact up to float rounding.
     """
 
     def __init__(self, conv: nn.Conv2d, normalize: Normalize) -> None:
         super().__init__()
-        if conv.padding_mode != "zeros" or conv.groups != 1:
-            raise InputError("NormalizedInputConv folds only zero-padded, ungrouped convolutions")
+        if (conv.padding_mode != "zeros" or conv.groups != 1 or conv.kernel_size != (3, 3) or conv.stride != (2, 2)
+                or conv.padding != (1, 1) or conv.dilation != (1, 1)):
+            raise InputError("FusedInputConv folds only zero-padded, ungrouped 3x3 convolutions of stride 2")
+        rgb = normalize.std.shape[1]
+        weight = conv.weight.detach()
         self.conv = copy.deepcopy(conv)
+        self.conv.in_channels = rgb
         self.conv.bias = None
-        self.conv.weight = nn.Parameter(conv.weight.detach() / normalize.std, requires_grad=False)
-        self.register_buffer("unfolded_weight", conv.weight.detach().clone())
+        self.conv.weight = nn.Parameter(weight[:, :rgb] / normalize.std, requires_grad=False)
+        self.register_buffer("unfolded_weight", weight[:, :rgb].clone())
         bias = conv.bias.detach() if conv.bias is not None else torch.zeros(conv.out_channels)
         self.register_buffer("bias", bias.clone().view(1, -1, 1, 1))
         self.register_buffer("shift", normalize.mean / normalize.std)  # (1, C, 1, 1)
         self._offsets: dict[tuple[int, int, torch.device], torch.Tensor] = {}
+        w = weight[:, rgb:]  # (O, 3, 3, 3) of the normals, or (O, 0, 3, 3)
+        taps = UPSAMPLED_TAPS.to(w)
+        self.register_buffer("normals_weight", (taps @ w @ taps.T).contiguous(memory_format=torch.channels_last))
+        self.register_buffer("first_row", w[:, :, 0, :] @ taps.T)  # (O, 3, 3): read where row -1 was padding
+        self.register_buffer("first_col", w[:, :, :, 0] @ taps.T)
+        self.register_buffer("corner", w[:, :, 0, 0])  # (O, 3)
 
     def _offset(self, height: int, width: int) -> torch.Tensor:
         key = (height, width, self.shift.device)
@@ -144,8 +173,16 @@ class NormalizedInputConv(nn.Module):
             self._offsets[key] = (self.bias - border).contiguous(memory_format=torch.channels_last)
         return self._offsets[key]
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.conv(x).add_(self._offset(x.shape[2], x.shape[3]))
+    def forward(self, x: torch.Tensor, normals: torch.Tensor | None = None) -> torch.Tensor:
+        out = self.conv(x).add_(self._offset(x.shape[2], x.shape[3]))
+        if normals is None:
+            return out
+        padded = F.pad(normals, (1, 1, 1, 1), mode="replicate")
+        out += F.conv2d(padded, self.normals_weight)
+        out[:, :, 0, :] -= F.conv1d(padded[:, :, 1, :], self.first_row)
+        out[:, :, :, 0] -= F.conv1d(padded[:, :, :, 1], self.first_col)
+        out[:, :, 0, 0] += normals[:, :, 0, 0] @ self.corner.T
+        return out
 
 
 def conv_bn(c_in: int, c_out: int, stride: int = 1, kernel: int = 3) -> nn.Sequential:
@@ -175,20 +212,21 @@ class BasicBlock(nn.Module):
 
 
 class DenseNet(nn.Module):
-    """(B, C, H, W) float32 -> (B, D, H/4, W/4) float32 unit features.
+    """(B, 3, H, W) float32 RGB in [0, 1] -> (B, D, H/4, W/4) float32 unit features.
 
-    The C = :attr:`DenseConfig.in_channels` input channels are RGB in [0, 1], then with
-    ``config.normals`` the unit camera-frame normals (0 where undefined), unscaled. H and
-    W must be multiples of 32. Input normalisation is part of the network, so training
-    and extraction cannot disagree about it.
+    With ``config.normals`` it also takes the (B, 3, H/2, W/2) unit camera-frame normals
+    (0 where undefined, unscaled: :func:`~kdil_studio.geometry.normals.normals_from_depth`
+    gives them at half the resolution), upsampled to H x W and appended to the normalised
+    RGB as :attr:`DenseConfig.in_channels` = 6 input channels. H and W must be multiples of
+    32. Input normalisation is part of the network, so training and extraction cannot
+    disagree about it.
     """
 
     def __init__(self, config: DenseConfig = DenseConfig()) -> None:
         super().__init__()
         self.config = config
         c4, c8, c16, c32 = config.widths
-        extra = config.in_channels - 3
-        self.normalize = Normalize(config.mean + (0.0,) * extra, config.std + (1.0,) * extra)
+        self.normalize = Normalize(config.mean, config.std)
         self.stem = nn.Sequential(conv_bn(config.in_channels, c4 // 2, stride=2), conv_bn(c4 // 2, c4, stride=2))
         stages, c_in = [], c4
         for i, (c_out, n) in enumerate(zip(config.widths, config.blocks)):
@@ -200,11 +238,14 @@ class DenseNet(nn.Module):
         self.smooth = nn.ModuleList(conv_bn(config.head_width, config.head_width) for _ in config.widths[1:])
         self.project = nn.Conv2d(config.head_width, config.dim, 1)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        c = self.config.in_channels
-        if x.ndim != 4 or x.shape[1] != c or x.shape[2] % INPUT_MULTIPLE or x.shape[3] % INPUT_MULTIPLE:
-            raise InputError(f"DenseNet input must be (B, {c}, H, W) with H, W multiples of 32, got {tuple(x.shape)}")
-        x = self.stem(self.normalize(x))
+    def forward(self, x: torch.Tensor, normals: torch.Tensor | None = None) -> torch.Tensor:
+        if x.ndim != 4 or x.shape[1] != 3 or x.shape[2] % INPUT_MULTIPLE or x.shape[3] % INPUT_MULTIPLE:
+            raise InputError(f"DenseNet input must be (B, 3, H, W) with H, W multiples of 32, got {tuple(x.shape)}")
+        half = (x.shape[0], 3, x.shape[2] // 2, x.shape[3] // 2)
+        if self.config.normals != (normals is not None) or (normals is not None and normals.shape != half):
+            raise InputError(f"this DenseNet takes {'(B, 3, H/2, W/2) normals ' + str(half) if self.config.normals else 'no normals'}"
+                             f", got {None if normals is None else tuple(normals.shape)}")
+        x = self.stem(self.normalize(x, normals))
         levels = []
         for stage in self.stages:
             x = stage(x)
@@ -219,7 +260,8 @@ class DenseNet(nn.Module):
 
 def fused_for_inference(net: DenseNet) -> DenseNet:
     """An eval-mode copy of ``net`` with every BatchNorm folded into its convolution and
-    the input normalisation folded into the first one (:class:`NormalizedInputConv`).
+    the input normalisation (and the normals' upsampling) folded into the first one
+    (:class:`FusedInputConv`).
 
     Same outputs up to float rounding (~1e-6), about 1/3 less time on CPU.
     """
@@ -229,8 +271,8 @@ def fused_for_inference(net: DenseNet) -> DenseNet:
             if isinstance(module[1], nn.BatchNorm2d):
                 module[0] = fuse_conv_bn_eval(module[0], module[1])
                 module[1] = nn.Identity()
-    fused.stem[0][0] = NormalizedInputConv(fused.stem[0][0], fused.normalize)
-    fused.normalize = nn.Identity()
+    fused.normalize = FusedInputConv(fused.stem[0][0], fused.normalize)
+    fused.stem[0][0] = nn.Identity()
     return fused
 
 
@@ -324,8 +366,8 @@ class DenseExtractor:
         """(H, W, 3) or (B, H, W, 3) uint8 RGB -> (h, w, 32) or (B, h, w, 32) unit features.
 
         ``normals``: the (h, w, 3) or (B, h, w, 3) float32 camera-frame normals of the same
-        view(s) at any resolution (:func:`kdil_studio.geometry.normals.depth_normals`),
-        required exactly when :attr:`uses_normals`.
+        view(s) (:func:`kdil_studio.geometry.normals.depth_normals`, half the image's
+        resolution; any other is resized), required exactly when :attr:`uses_normals`.
         """
         batch, batched = as_batch(rgb)
         if self.uses_normals != (normals is not None):
@@ -334,10 +376,9 @@ class DenseExtractor:
         height, width = batch.shape[1:3]
         size = tuple(max(INPUT_MULTIPLE, round(s / INPUT_MULTIPLE) * INPUT_MULTIPLE) for s in (width, height))
         with torch.inference_mode():
-            x = image_tensor(batch, size, self.device)
-            if normals is not None:
-                x = with_normals(x, normals)
-            features = unit_channels_last(self.net(x.contiguous(memory_format=torch.channels_last)))
+            x = image_tensor(batch, size, self.device).contiguous(memory_format=torch.channels_last)
+            n = None if normals is None else half_resolution_normals(normals, len(batch), size, self.device)
+            features = unit_channels_last(self.net(x, n))
         h, w = features.shape[1:3]
         return FeatureMap(
             features=features if batched else features[0],
@@ -346,15 +387,15 @@ class DenseExtractor:
         )
 
 
-def with_normals(x: torch.Tensor, normals: np.ndarray | torch.Tensor) -> torch.Tensor:
-    """(B, 6, H, W): the (B, 3, H, W) RGB input ``x`` with the views' normals appended, given as
-    (h, w, 3) or (B, h, w, 3) numpy channels last or a (B, 3, h, w) tensor at any resolution
-    (:func:`~kdil_studio.geometry.normals.depth_normals` gives half the image's), resized
-    (bilinear) to H x W on ``x``'s device.
+def half_resolution_normals(normals: np.ndarray | torch.Tensor, batch: int, size: tuple[int, int],
+                            device: str) -> torch.Tensor:
+    """(B, 3, H/2, W/2) float32 on ``device``: the views' normals for a (W, H) = ``size``
+    network input, given as (h, w, 3) or (B, h, w, 3) numpy channels last or a (B, 3, h, w)
+    tensor at any resolution (:func:`~kdil_studio.geometry.normals.depth_normals` gives half
+    the image's: no resizing for sides that are multiples of 32), resized (bilinear) otherwise.
 
-    Raises InputError when they are not normals of B views.
+    Raises InputError when they are not normals of ``batch`` views.
     """
-    batch = x.shape[0]
     if isinstance(normals, torch.Tensor):
         n = normals.float()
     else:
@@ -363,10 +404,11 @@ def with_normals(x: torch.Tensor, normals: np.ndarray | torch.Tensor) -> torch.T
         n = torch.from_numpy(np.ascontiguousarray(a)).permute(0, 3, 1, 2) if a.ndim == 4 else None
     if n is None or n.ndim != 4 or n.shape[:2] != (batch, 3):
         raise InputError(f"normals must be (h, w, 3) per view for {batch} view(s), got {tuple(np.shape(normals))}")
-    n = n.to(x.device)
-    if n.shape[2:] != x.shape[2:]:
-        n = F.interpolate(n, size=tuple(x.shape[2:]), mode="bilinear", align_corners=False)
-    return torch.cat([x, n], 1)
+    n = n.to(device)
+    half = (size[1] // 2, size[0] // 2)
+    if n.shape[2:] != half:
+        n = F.interpolate(n, size=half, mode="bilinear", align_corners=False)
+    return n
 
 
 def load(device: str = "cpu", weights: Path | None = None) -> DenseExtractor:

@@ -32,20 +32,12 @@ two surfaces 3 cm apart give up to 15 mm; the noise grows as z², to 7 mm at 1.6
 
 
 def _box(x: torch.Tensor, radius: int) -> torch.Tensor:
-    """(B, H, W) sums over the (2 radius + 1)² window of every pixel (zero outside), by cumulative sums."""
+    """(N, H, W) sums over the (2 radius + 1)² window of every pixel (zero outside), by cumulative sums."""
     k = 2 * radius + 1
     c = F.pad(x, (radius + 1, radius)).cumsum(2)
     x = c[..., k:] - c[..., :-k]
     c = F.pad(x.transpose(1, 2), (radius + 1, radius)).cumsum(2)
     return (c[..., k:] - c[..., :-k]).transpose(1, 2)
-
-
-def _shift(x: torch.Tensor, du: int, dv: int) -> torch.Tensor:
-    """(B, H, W) ``x`` read at (u + du, v + dv), 0 outside the image."""
-    h, w = x.shape[1:]
-    r = max(abs(du), abs(dv))
-    padded = F.pad(x, (r, r, r, r))
-    return padded[:, r + dv:r + dv + h, r + du:r + du + w]
 
 
 def normals_from_depth(depth: torch.Tensor, intrinsics: torch.Tensor, radius: int = RADIUS,
@@ -59,22 +51,23 @@ def normals_from_depth(depth: torch.Tensor, intrinsics: torch.Tensor, radius: in
     depth, intrinsics = depth[:, ::step, ::step], intrinsics.double() / step  # pixel step i is u = step i
     valid = torch.isfinite(depth) & (depth > 0)
     z = torch.where(valid, depth.double(), torch.zeros((), dtype=torch.float64))  # float64: the sums of z²
-    count = _box(valid.double(), radius)
-    mean = _box(z, radius) / count.clamp_min(1.0)
-    spread = _box(z * z, radius) / count.clamp_min(1.0) - mean * mean
-    ok = valid & (spread < (EDGE_STD * mean) ** 2)
     b, h, w = z.shape
-    fx, fy, cx, cy = (intrinsics[:, i].double().view(b, 1, 1) for i in range(4))
+    count, total, squares = _box(torch.cat([valid.double(), z, z * z]), radius).view(3, b, h, w)
+    mean = total / count.clamp_min(1.0)
+    ok = valid & (squares / count.clamp_min(1.0) - mean * mean < (EDGE_STD * mean) ** 2)
+    fx, fy, cx, cy = (intrinsics[:, i].view(b, 1, 1) for i in range(4))
     u = torch.arange(w, dtype=torch.float64, device=z.device).view(1, 1, w)
     v = torch.arange(h, dtype=torch.float64, device=z.device).view(1, h, 1)
-    x, y = (u - cx) / fx * mean, (v - cy) / fy * mean
-    okf = ok.double()
-    ends = (_shift(okf, radius, 0) * _shift(okf, -radius, 0) * _shift(okf, 0, radius) * _shift(okf, 0, -radius)) > 0
-    # differences along u (a) and v (b) of the smoothed surface, then n = a x b
-    ax, ay, az = (_shift(c, radius, 0) - _shift(c, -radius, 0) for c in (x, y, mean))
-    bx, by, bz = (_shift(c, 0, radius) - _shift(c, 0, -radius) for c in (x, y, mean))
-    nx, ny, nz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+    # the smoothed surface (x, y, z) and where it is defined, read radius to either side
+    surface = F.pad(torch.stack([(u - cx) / fx * mean, (v - cy) / fy * mean, mean, ok.double()], 1), (radius,) * 4)
+    r = radius
+    right, left = surface[:, :, r:r + h, 2 * r:], surface[:, :, r:r + h, :w]
+    down, up = surface[:, :, 2 * r:, r:r + w], surface[:, :, :h, r:r + w]
+    ends = (right[:, 3] * left[:, 3] * down[:, 3] * up[:, 3]) > 0
+    (ax, ay, az), (bx, by, bz) = (right[:, :3] - left[:, :3]).unbind(1), (down[:, :3] - up[:, :3]).unbind(1)
+    nx, ny, nz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx  # along u x along v
     length = torch.sqrt(nx * nx + ny * ny + nz * nz)
+    x, y = surface[:, 0, r:r + h, r:r + w], surface[:, 1, r:r + h, r:r + w]
     sign = torch.where(nx * x + ny * y + nz * mean > 0, -1.0, 1.0).double()  # face the camera
     scale = torch.where(ok & ends & (length > 0), sign / length.clamp_min(1e-30), torch.zeros((), dtype=torch.float64))
     return torch.stack([nx * scale, ny * scale, nz * scale], 1).float()

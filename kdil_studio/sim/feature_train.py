@@ -42,7 +42,7 @@ import torch
 import torch.nn.functional as F
 
 from kdil_studio.errors import InputError
-from kdil_studio.features.dense import DenseConfig, DenseNet, save_weights, with_normals
+from kdil_studio.features.dense import DenseConfig, DenseNet, save_weights
 from kdil_studio.geometry.normals import normals_from_depth
 from kdil_studio.sim.cameras import add_depth_noise
 from kdil_studio.sim.feature_data import CATEGORIES, STRIDE, ViewSet, metric_coords, render_views
@@ -275,9 +275,8 @@ def _features(net: DenseNet, vs: ViewSet) -> np.ndarray:
     with torch.inference_mode():
         for i, img in enumerate(vs.rgb):
             x = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)[None].float() / 255.0
-            if net.config.normals:
-                x = with_normals(x, _noisy_normals(vs.depth[i:i + 1], vs.intrinsics[i:i + 1], rng))
-            out.append(net(x)[0].permute(1, 2, 0).numpy())
+            normals = _noisy_normals(vs.depth[i:i + 1], vs.intrinsics[i:i + 1], rng) if net.config.normals else None
+            out.append(net(x, normals)[0].permute(1, 2, 0).numpy())
     return np.stack(out)
 
 
@@ -395,10 +394,7 @@ def train(out: Path, seed: int | None = None, minutes: float | None = None, step
         budget = None if minutes is None else minutes * 60 - (time.time() - t_start) - 60  # leave 1 min to validate
         for step in range(1, cfg.steps + 1):
             x, normals, labels = _sample_batch(train_sets, cfg, rng)
-            x = _augment(x, gen)
-            if normals is not None:
-                x = with_normals(x, normals)
-            feats = net(x)
+            feats = net(_augment(x, gen), normals)
             loss = _pair_loss(feats, labels, cfg, rng)
             opt.zero_grad(set_to_none=True)
             loss.backward()
