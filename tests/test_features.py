@@ -333,3 +333,26 @@ def test_checkpoints_from_before_normals_load_as_rgb_only(tmp_path: Path) -> Non
     loaded, _, _ = load_weights(path)
     assert loaded.config.normals is False and loaded.config.in_channels == 3
     assert load_weights(dense.SHIPPED_WEIGHTS)[0].config.normals
+
+
+def test_bench_times_its_cases_in_turn(monkeypatch: pytest.MonkeyPatch) -> None:
+    """One call of every case per round (after the warm-up), so a slow spell hits them alike;
+    each case's median is over its own calls."""
+    from kdil_studio.bench import features_speed
+
+    calls: list[str] = []
+    clock = iter(range(10_000))  # every perf_counter read is one second later
+    monkeypatch.setattr(features_speed.time, "perf_counter", lambda: float(next(clock)))
+
+    def case(name: str, seconds: int):
+        def fn() -> None:
+            calls.append(name)
+            for _ in range(seconds - 1):  # the stop read adds the last second
+                next(clock)
+        return fn
+
+    medians = features_speed._interleaved_medians_ms({"a": case("a", 1), "b": case("b", 3)}, repeats=4)
+    warm = features_speed.WARMUP
+    assert calls[:2 * warm] == ["a"] * warm + ["b"] * warm
+    assert calls[2 * warm:] == ["a", "b"] * 4
+    assert medians == {"a": 1000.0, "b": 3000.0}

@@ -53,7 +53,7 @@ BUILD_COMMAND = "kdil-studio features train --out kdil_studio/features/weights/k
 
 @dataclass(frozen=True)
 class DenseConfig:
-    """Architecture of :class:`DenseNet`; defaults cost about 40 ms a 640x480 frame on 2 CPU cores."""
+    """Architecture of :class:`DenseNet`; defaults cost 20-30 ms a 640x480 frame on 2 CPU cores (budget 40 ms)."""
 
     dim: int = 32
     """Output feature dimension D, 16..64 (Dense Object Nets use 3..16; more separates parts better)."""
