@@ -94,13 +94,15 @@ def open_studio(p, url: str, height: int):
     return browser, page
 
 
-def to_canvas(camera, points: np.ndarray) -> np.ndarray:
-    """(N, 2) CSS pixels of base-frame points in a viser client's view (OpenCV pinhole, vertical fov)."""
+def to_canvas(camera, points: np.ndarray, size: tuple[float, float]) -> np.ndarray:
+    """(N, 2) CSS pixels of base-frame points in a viser client's view (OpenCV pinhole, vertical
+    fov) on a canvas of ``size`` = (width, height) CSS pixels: the canvas as it is now, not the
+    image size the browser last reported, which lags a resize of the page's layout."""
     import viser.transforms as vtf
 
     rot = vtf.SO3(np.asarray(camera.wxyz)).as_matrix()
     pc = (np.asarray(points, np.float64) - np.asarray(camera.position)) @ rot
-    h, w = camera.image_height, camera.image_width
+    w, h = size
     f = (h / 2) / np.tan(camera.fov / 2)
     return np.stack([f * pc[:, 0] / pc[:, 2] + w / 2, f * pc[:, 1] / pc[:, 2] + h / 2], axis=1)
 
@@ -113,7 +115,7 @@ def ui_of(app):
 def click_points(page, client, points: np.ndarray) -> None:
     """Click the canvas where each base-frame point shows in ``client``'s view."""
     box = page.locator("canvas").first.bounding_box()
-    for u, v in to_canvas(client.camera, points):
+    for u, v in to_canvas(client.camera, points, (box["width"], box["height"])):
         page.mouse.click(box["x"] + u, box["y"] + v)
 
 
@@ -158,7 +160,11 @@ def test_studio_in_a_real_browser(tmp_path, studio_data, extractor, two_episodes
                     break
                 except AssertionError:
                     if attempt == 2:
-                        raise
+                        box = page.locator("canvas").first.bounding_box()
+                        raise AssertionError(
+                            f"3 clicks did not pick the mug (role {st.role}); the browser camera at "
+                            f"{np.round(client.camera.position, 3)} reports {client.camera.image_width}x"
+                            f"{client.camera.image_height}, the canvas is {box['width']}x{box['height']}") from None
             ui.wait_idle()
             time.sleep(1.0)
             shot(page, "02-pick-object")
@@ -191,10 +197,17 @@ def test_studio_in_a_real_browser(tmp_path, studio_data, extractor, two_episodes
             ui.select(2)
             ui.wait_idle()
             field = page.locator('xpath=//label[normalize-space()="Keypoint name"]/ancestor::div[.//input][1]//input')
-            field.fill("rim")
             # the typed text reaches the server as its own update; on a loaded machine it can come
-            # after an Enter pressed at once, and Enter renames to what the server has
-            wait_for(lambda: ui._typed == "rim", what="the typed name reaching the server")
+            # after an Enter pressed at once, and Enter renames to what the server has. A fill that
+            # lands while the panel still redraws the selection is lost: fill again (twice at most).
+            for attempt in range(3):
+                field.fill("rim")
+                try:
+                    wait_for(lambda: ui._typed == "rim", timeout=15.0, what="the typed name reaching the server")
+                    break
+                except AssertionError:
+                    if attempt == 2:
+                        raise
             field.press("Enter")
             wait_for(lambda: st.draft("mug")["keypoints"][2]["name"] == "rim", what="Enter renames")
             ui.wait_idle()
