@@ -92,6 +92,23 @@ def template_show(file: Path) -> None:
     typer.echo(describe(KnowledgeTemplate.load(file)))
 
 
+@template_app.command("part")
+def template_part(
+    file: Path = typer.Argument(..., help="The template file, rewritten in place."),
+    part: str = typer.Argument(..., help="Part name (e.g. rim), or - for no part."),
+    keypoints: list[str] = typer.Argument(..., help="Names of the keypoints to put in the part."),
+) -> None:
+    """Put keypoints in a part: parts keep the template's rotation in fine matching but scale and
+    move on their own (a mug's rim and handle); a part of one keypoint acts as none."""
+    from kdil_studio.template.model import KnowledgeTemplate
+
+    template = KnowledgeTemplate.load(file).with_part(None if part == "-" else part, keypoints)
+    template.save(file)
+    parts = template.parts
+    shown = "; ".join(f"{name}: {', '.join(template.names[i] for i in idx)}" for name, idx in parts.items())
+    typer.echo(f"wrote {file} (parts: {shown or 'none'})")
+
+
 @app.command("train")
 def train_cmd(
     session: str = typer.Argument(..., help="Session name (folder sessions/<name>/)."),

@@ -48,6 +48,24 @@ def test_template_validate_and_show(template_file: Path) -> None:
         assert name in shown.stdout
 
 
+def test_template_part_groups_keypoints_and_refuses_bad_parts(template_file: Path, tmp_path: Path) -> None:
+    path = tmp_path / "mug.json"
+    path.write_bytes(template_file.read_bytes())
+    names = KnowledgeTemplate.load(path).names
+    done = kdil("template", "part", str(path), "rim", *names[:3])
+    assert done.returncode == 0 and f"parts: rim: {', '.join(names[:3])}" in done.stdout
+    assert [kp.part for kp in KnowledgeTemplate.load(path).keypoints] == ["rim"] * 3 + [None] * (len(names) - 3)
+    assert f"{names[0]}" in kdil("template", "show", str(path)).stdout and "part rim" in kdil(
+        "template", "show", str(path)).stdout
+    before = path.read_bytes()
+    assert_one_line_error(kdil("template", "part", str(path), "a/b", names[3], names[4]), "part", "a/b")
+    assert_one_line_error(kdil("template", "part", str(path), "rim", names[3], "nope"), "no keypoint nope")
+    assert path.read_bytes() == before
+    cleared = kdil("template", "part", str(path), "-", *names[:3])
+    assert cleared.returncode == 0 and "parts: none" in cleared.stdout
+    assert path.read_bytes() == template_file.read_bytes()
+
+
 def test_template_validate_names_the_wrong_field(template_file: Path, tmp_path: Path) -> None:
     data = json.loads(template_file.read_text())
     data["keypoints"][2]["feature"] = data["keypoints"][2]["feature"][:5]

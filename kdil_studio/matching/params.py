@@ -84,6 +84,13 @@ class MatchParams:
     cover part of it, so the true pose can rank below 8 spun ones by support."""
     verify_radius: float = 0.01
     """Metres: how far from a predicted keypoint dense verification looks for agreeing points."""
+    part_rounds: int = 6
+    """Rounds of part refits in fine matching for a template with parts
+    (:func:`kdil_studio.matching.fine.refine_parts`); 0 refines every keypoint around the
+    coarse prediction alone. The shipped mug template (rim and handle) on the GSO mug, whose
+    rim is 1.7x the template's with an ordinary handle, 11 poses, MuJoCo textured, mean over
+    the 7 keypoints: 1.97 cm with 0 rounds, 1.79 with 1, 1.60 with 3, 1.53 with 6 and 10;
+    the YCB mug 1.00 / 0.97 cm with 0 / 6."""
     min_triangle_ratio: float = 0.1
     """A template triplet is degenerate when 2·area / (longest side)² is below this
     (a needle-like triangle leaves the rotation about its long side undetermined)."""
@@ -99,8 +106,8 @@ class MatchParams:
                 raise InputError(f"MatchParams.{name} must be >= 1, got {getattr(self, name)}")
         if self.candidate_pool < self.max_candidates:
             raise InputError(f"MatchParams.candidate_pool ({self.candidate_pool}) must be >= max_candidates")
-        if self.beta < 0 or self.max_refits < 0 or self.similarity_power < 0:
-            raise InputError("MatchParams.beta, max_refits and similarity_power must be >= 0")
+        if self.beta < 0 or self.max_refits < 0 or self.similarity_power < 0 or self.part_rounds < 0:
+            raise InputError("MatchParams.beta, max_refits, similarity_power and part_rounds must be >= 0")
         low, high = self.scale_bounds
         if not 0 < low <= 1 <= high:
             raise InputError(f"MatchParams.scale_bounds must satisfy 0 < low <= 1 <= high, got {self.scale_bounds}")

@@ -21,18 +21,19 @@ from kdil_studio.errors import BackendMismatchError, InputError
 from kdil_studio.geometry.cloud import SemanticCloud
 from kdil_studio.geometry.transforms import Sim3
 from kdil_studio.matching.coarse import find_candidates, ransac
-from kdil_studio.matching.fine import refine
+from kdil_studio.matching.fine import refine, refine_parts
 from kdil_studio.matching.params import MatchParams
 from kdil_studio.matching.top1 import cosine_similarity, rank, top1
 from kdil_studio.template.model import FeatureBackend, KnowledgeTemplate
 
 METHODS = ("top1", "coarse", "fine")
 """Valid values of ``match(method=...)``."""
-VERSION = 3
+VERSION = 4
 """Bumped by a change that moves what :func:`match` returns for the same inputs, so that
 caches of matched keypoints (the policy's) are recomputed. 2: coarse inliers weighted by
 their feature similarity (``MatchParams.similarity_power``). 3: the coarse transform is
-chosen by dense verification (``MatchParams.verify``)."""
+chosen by dense verification (``MatchParams.verify``). 4: a template with parts is refined
+part by part (``MatchParams.part_rounds``)."""
 TIMING_KEYS = ("normalise", "top1", "candidates", "ransac", "fine", "total")
 """Keys of :attr:`MatchResult.timings_ms`; stages a method does not run report 0.
 "normalise" is the (K, N) similarity, "top1" the ranking of it that top-1 and the
@@ -144,8 +145,9 @@ def match(
     Returns:
         The :class:`MatchResult`. "coarse" reports the transformed template (matched for
         inliers, inferred otherwise); "fine" refines every keypoint within δ_p (inferred
-        where no point is that close). Without a transform both report top-1, flagged
-        fallback, with ``ok`` False.
+        where no point is that close), part by part for a template with parts
+        (:func:`kdil_studio.matching.fine.refine_parts`). Without a transform both report
+        top-1, flagged fallback, with ``ok`` False.
 
     Raises:
         InputError: unknown method, empty cloud or a cloud without features.
@@ -239,7 +241,11 @@ def match(
             **coarse_fields,
         )
 
-    refined = refine(torch.from_numpy(fit.positions), points, sim, params)
+    parts = [torch.from_numpy(idx) for idx in template.parts.values()]
+    if parts and params.part_rounds > 0:
+        refined = refine_parts(template_positions, fit.transform, parts, points, sim, params)
+    else:
+        refined = refine(torch.from_numpy(fit.positions), points, sim, params)
     lap("fine")
     return finish(
         positions=refined.positions,

@@ -19,7 +19,7 @@ One JSON object, written atomically on every change (:mod:`kdil_studio.session.s
                               "backend": null | {"name", "dim", "weights_hash"},
                               "keypoints": [{"name", "position": [3], "feature": [D],
                                              "pixel": [u, v] | null, "camera": int | null,
-                                             "point": int | null}]}},
+                                             "point": int | null, "part": "rim"}]}},  # part optional
      "view": {"color_mode": "rgb" | "pca" | "similarity", "point_size": 0.004,
               "selected_keypoint": null | int, "fps_k": 8, "fps_weights": [1, 0.5, 1], "fps_seed": 0,
               "camera": null | {"position": [3], "look_at": [3]}}}
@@ -242,8 +242,14 @@ def _validate_template(tpl: Any, path: str) -> None:
     dims = set()
     for i, kp in enumerate(kps):
         where = f"{path}.keypoints[{i}]"
-        if not isinstance(kp, dict) or set(kp) - {"name", "position", "feature", "pixel", "camera", "point"}:
-            raise FormatError(f"{where}: expected an object with name, position, feature, pixel, camera, point")
+        if not isinstance(kp, dict) or set(kp) - {"name", "position", "feature", "pixel", "camera", "point", "part"}:
+            raise FormatError(f"{where}: expected an object with name, position, feature, pixel, camera, point "
+                              "and optionally part")
+        if kp.get("part") is not None:
+            try:
+                check_name(kp["part"], f"{where}.part:")
+            except InputError as exc:
+                raise FormatError(str(exc)) from None
         name = _text(kp, "name", f"{where}.name")
         if name in names:
             raise FormatError(f"{where}.name: {_short(name)} is used twice")

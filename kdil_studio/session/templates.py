@@ -73,7 +73,8 @@ def draft_template(draft: dict[str, Any], role: str, session: str | None) -> Kno
     src = draft.get("source") or {}
     keypoints = tuple(
         Keypoint(name=kp["name"], position=kp["position"], feature=kp["feature"],
-                 pixel=None if kp.get("pixel") is None else tuple(kp["pixel"]), camera=kp.get("camera"))
+                 pixel=None if kp.get("pixel") is None else tuple(kp["pixel"]), camera=kp.get("camera"),
+                 part=kp.get("part"))
         for kp in kps)
     return KnowledgeTemplate(
         name=draft["name"], category=role, backend=FeatureBackend(**draft["backend"]), keypoints=keypoints,
@@ -103,20 +104,22 @@ def draft_from_template(template: KnowledgeTemplate, label: str) -> dict[str, An
                     "weights_hash": template.backend.weights_hash},
         "keypoints": [{"name": kp.name, "position": [float(x) for x in kp.position],
                        "feature": [float(f"{x:.9g}") for x in kp.feature],
-                       "pixel": None if kp.pixel is None else list(kp.pixel), "camera": kp.camera, "point": None}
+                       "pixel": None if kp.pixel is None else list(kp.pixel), "camera": kp.camera, "point": None,
+                       **({} if kp.part is None else {"part": kp.part})}
                       for kp in template.keypoints],
     }
 
 
 def same_template(draft: dict[str, Any], path: str | Path) -> bool:
-    """Whether the template file at ``path`` holds the draft's keypoints (names, positions, features)."""
+    """Whether the template file at ``path`` holds the draft's keypoints (names, positions, features, parts)."""
     try:
         template = KnowledgeTemplate.load(path)
     except (FormatError, NotFoundError):
         return False
     kps = draft["keypoints"]
     return template.name == draft["name"] and len(kps) == len(template.keypoints) and all(
-        kp["name"] == t.name and [float(x) for x in t.position] == [float(x) for x in kp["position"]]
+        kp["name"] == t.name and kp.get("part") == t.part
+        and [float(x) for x in t.position] == [float(x) for x in kp["position"]]
         and len(kp["feature"]) == len(t.feature)
         and all(abs(float(a) - float(b)) <= 1e-6 for a, b in zip(kp["feature"], t.feature))
         for kp, t in zip(kps, template.keypoints))

@@ -8,9 +8,15 @@ File format (one JSON object, ``schema_version`` 1)::
     {"schema_version": 1, "name": "mug-v1", "category": "mug",
      "backend": {"name": "dinov2", "dim": 384, "weights_hash": "sha256:..."},
      "keypoints": [{"name": "kp00", "position": [x, y, z], "feature": [f_1, ..., f_D],
-                    "pixel": [u, v] | null, "camera": 0 | null}, ...],
+                    "pixel": [u, v] | null, "camera": 0 | null, "part": "rim"}, ...],
      "provenance": {"session": "demo" | null, "episode": 3 | null, "frame": 0 | null,
                     "created": "2025-01-01T12:00:00+00:00"}}
+
+``part`` is optional (absent means none; it is written only when set): keypoints that share
+a part keep the template's rotation in fine matching but get a scale and translation of their
+own (:func:`kdil_studio.matching.fine.refine_parts`), e.g. the rim and the handle of a mug,
+which differ in proportion between instances. A part of one keypoint acts as none (a part's
+scale needs two).
 
 Numbers are written with 9 significant digits, which round-trips float32 exactly.
 Unknown fields are rejected, so a typo in a hand-edited file is reported, not ignored.
@@ -18,6 +24,7 @@ Unknown fields are rejected, so a typo in a hand-edited file is reported, not ig
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -30,7 +37,7 @@ import numpy as np
 from kdil_studio.errors import BackendMismatchError, FormatError, InputError
 from kdil_studio.geometry.cloud import SemanticCloud
 from kdil_studio.io import atomic_write_json, read_json
-from kdil_studio.names import NAME_RE
+from kdil_studio.names import NAME_RE, check_name
 
 SCHEMA_VERSION = 1
 """The template file version this code writes and reads."""
@@ -85,10 +92,15 @@ class Keypoint:
     """Source pixel (u = column, v = row), or None if the point had no pixel."""
     camera: int | None = None
     """Index of the source camera, or None if the point had no camera."""
+    part: str | None = None
+    """The part the keypoint belongs to (a :data:`kdil_studio.names.NAME_RE` name, e.g.
+    ``"rim"``), or None; see the module docstring."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
             raise InputError("keypoint name must be a non-empty string")
+        if self.part is not None:
+            check_name(self.part, f"keypoint {self.name}: part")
         position = np.array(self.position, dtype=np.float32)
         feature = np.array(self.feature, dtype=np.float32)
         if position.shape != (3,):
@@ -116,6 +128,7 @@ class Keypoint:
             and np.array_equal(self.feature, other.feature)
             and self.pixel == other.pixel
             and self.camera == other.camera
+            and self.part == other.part
         )
 
 
@@ -189,6 +202,30 @@ class KnowledgeTemplate:
         """The K keypoint names, in order."""
         return [kp.name for kp in self.keypoints]
 
+    @property
+    def parts(self) -> dict[str, np.ndarray]:
+        """Part name -> (n,) int64 indices of its keypoints, in order of first appearance; empty
+        when no keypoint declares a part."""
+        parts: dict[str, list[int]] = {}
+        for i, kp in enumerate(self.keypoints):
+            if kp.part is not None:
+                parts.setdefault(kp.part, []).append(i)
+        return {name: np.asarray(idx, dtype=np.int64) for name, idx in parts.items()}
+
+    def with_part(self, part: str | None, keypoints: Sequence[str]) -> KnowledgeTemplate:
+        """A copy with the named keypoints put in ``part`` (None: in no part).
+
+        Raises:
+            InputError: an unknown keypoint name or an invalid part name.
+        """
+        unknown = sorted(set(keypoints) - set(self.names))
+        if unknown:
+            raise InputError(f"template {self.name} has no keypoint {', '.join(unknown)}; "
+                             f"its keypoints are {', '.join(self.names)}")
+        chosen = set(keypoints)
+        changed = tuple(dataclasses.replace(kp, part=part) if kp.name in chosen else kp for kp in self.keypoints)
+        return dataclasses.replace(self, keypoints=changed)
+
     def to_dict(self) -> dict[str, Any]:
         """The JSON-ready dict of the file format (see the module docstring)."""
         return {
@@ -207,6 +244,7 @@ class KnowledgeTemplate:
                     "feature": _floats(kp.feature),
                     "pixel": None if kp.pixel is None else list(kp.pixel),
                     "camera": kp.camera,
+                    **({} if kp.part is None else {"part": kp.part}),
                 }
                 for kp in self.keypoints
             ],
@@ -293,6 +331,7 @@ def template_from_cloud(
     backend: FeatureBackend,
     provenance: Provenance,
     names: Sequence[str] | None = None,
+    parts: Sequence[str | None] | None = None,
 ) -> KnowledgeTemplate:
     """A template whose keypoints are the cloud points at ``indices``.
 
@@ -301,6 +340,7 @@ def template_from_cloud(
         indices: K distinct point indices, in keypoint order.
         name, category, backend, provenance: the template's fields.
         names: K keypoint names; default ``kp00, kp01, ...``.
+        parts: K part names or None (see :attr:`Keypoint.part`); default none.
 
     Raises:
         InputError: the cloud has no features, an index is out of range or repeated,
@@ -325,8 +365,12 @@ def template_from_cloud(
         names = [f"kp{i:02d}" for i in range(idx.size)]
     elif len(names) != idx.size:
         raise InputError(f"got {len(names)} names for {idx.size} indices")
+    if parts is None:
+        parts = [None] * idx.size
+    elif len(parts) != idx.size:
+        raise InputError(f"got {len(parts)} parts for {idx.size} indices")
     keypoints = []
-    for kp_name, i in zip(names, idx.tolist()):
+    for kp_name, part, i in zip(names, parts, idx.tolist()):
         u, v = (int(c) for c in cloud.pixels[i])
         camera = int(cloud.camera_index[i])
         has_pixel = u >= 0 and v >= 0 and camera >= 0
@@ -337,6 +381,7 @@ def template_from_cloud(
                 feature=cloud.features[i],
                 pixel=(u, v) if has_pixel else None,
                 camera=camera if has_pixel else None,
+                part=part,
             )
         )
     return KnowledgeTemplate(
@@ -359,7 +404,8 @@ def describe(template: KnowledgeTemplate) -> str:
         x, y, z = (1000.0 * kp.position).tolist()
         source = "-" if kp.pixel is None else f"camera {kp.camera} pixel ({kp.pixel[0]}, {kp.pixel[1]})"
         norm = float(np.linalg.norm(kp.feature))
-        lines.append(f"  {kp.name:<{width}}  ({x:8.1f}, {y:8.1f}, {z:8.1f})  |f| {norm:6.3f}  {source}")
+        part = "" if kp.part is None else f"  part {kp.part}"
+        lines.append(f"  {kp.name:<{width}}  ({x:8.1f}, {y:8.1f}, {z:8.1f})  |f| {norm:6.3f}  {source}{part}")
     return "\n".join(lines)
 
 
@@ -412,9 +458,13 @@ def _parse_keypoint(raw: object, path: str, dim: int) -> Keypoint:
     camera = obj.integer("camera", minimum=0, nullable=True)
     if (pixel_raw is None) != (camera is None):
         raise FormatError(f"{path}: pixel and camera must both be set or both be null")
-    obj.no_extra({"name", "position", "feature", "pixel", "camera"})
+    part = obj.text("part", nullable=True) if "part" in raw else None
+    if part is not None and NAME_RE.fullmatch(part) is None:
+        raise FormatError(f"{path}.part: {part[:40]!r} must be 1-64 letters, digits, '_', '.' or '-', "
+                          "starting with a letter or digit")
+    obj.no_extra({"name", "position", "feature", "pixel", "camera", "part"})
     pixel = None if pixel_raw is None else (pixel_raw[0], pixel_raw[1])
-    return Keypoint(name=name, position=position, feature=feature, pixel=pixel, camera=camera)
+    return Keypoint(name=name, position=position, feature=feature, pixel=pixel, camera=camera, part=part)
 
 
 def _utc_problem(text: object) -> str | None:
