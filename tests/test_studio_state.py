@@ -505,3 +505,44 @@ def test_with_a_feature_crop_the_studio_matches_in_the_cloud_training_matches_in
     assert shown.ok and trained.ok
     np.testing.assert_array_equal(shown.positions, trained.positions)
     np.testing.assert_array_equal(shown.feature_distance, trained.feature_distance)
+
+
+def test_parts_set_in_the_studio_reach_the_template_file_and_survive_edits(studio):
+    from kdil_studio.template.model import KnowledgeTemplate
+
+    idx = np.flatnonzero(studio.object_mask())
+    for j in (0, 40, 80, 120):
+        studio.add_keypoint(int(idx[j]))
+    studio.set_part(0, "rim")
+    studio.set_part(1, " rim ")
+    studio.set_part(2, "handle")
+
+    def parts() -> list:
+        return [kp.part for kp in KnowledgeTemplate.load(studio.templates_dir / f"{studio.role}.json").keypoints]
+
+    assert parts() == ["rim", "rim", "handle", None]
+    studio.move_keypoint(0, studio.scene().cloud.points[idx[7]])
+    studio.reorder_keypoint(0, 3)
+    assert parts() == ["rim", "handle", None, "rim"]
+    studio.set_part(0, "")
+    assert parts() == [None, "handle", None, "rim"]
+    assert studio.undo() and parts() == ["rim", "handle", None, "rim"]
+    with pytest.raises(InputError, match="part name"):
+        studio.set_part(0, "a/b")
+    with pytest.raises(InputError, match="does not exist"):
+        studio.set_part(9, "rim")
+    assert parts() == ["rim", "handle", None, "rim"]
+
+
+def test_a_draft_started_from_the_shipped_mug_keeps_its_parts():
+    from kdil_studio.session.templates import draft_from_template, draft_template, same_template
+    from kdil_studio.template.packaged import SHIPPED_DIR, load_shipped
+
+    shipped = load_shipped("mug")
+    draft = draft_from_template(shipped, "shipped:mug.json")
+    again = draft_template(draft, "mug", None)
+    assert [kp.part for kp in again.keypoints] == [kp.part for kp in shipped.keypoints]
+    assert {"body", "handle"} == set(shipped.parts)
+    assert same_template(draft, SHIPPED_DIR / "mug.json")
+    draft["keypoints"][0].pop("part")
+    assert not same_template(draft, SHIPPED_DIR / "mug.json")

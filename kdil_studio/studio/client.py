@@ -200,6 +200,8 @@ class ClientUI:
         bind(a.save_name.on_click, lambda e: later(self._save_name, a.template_name.value))
         bind(a.kp_form.on_submit, lambda e: later(self._rename, self._typed))
         bind(a.rename.on_click, lambda e: later(self._rename, self._typed))
+        bind(a.part_form.on_submit, lambda e: later(self._set_part, a.part.value))
+        bind(a.set_part.on_click, lambda e: later(self._set_part, a.part.value))
         bind(a.kp_buttons.on_click, lambda e: later(self._kp_button, a.kp_buttons.value))
         bind(a.undo_redo.on_click, lambda e: later(self._history, a.undo_redo.value))
         bind(a.gizmo.on_update, lambda e: later(self.draw_keypoints))
@@ -273,6 +275,10 @@ class ClientUI:
         i, old = self._target()
         self.view.rename_keypoint(i, name, expect=old)
         self._target_name = name.strip()
+
+    def _set_part(self, part: str) -> None:
+        i, name = self._target()
+        self.view.set_part(i, part, expect=name)
 
     def _save_name(self, name: str) -> None:
         if not name.strip():
@@ -517,9 +523,11 @@ class ClientUI:
             typed = self._typed
         if self._shown_selection != before and (not typed or before is None or typed == before[1]):
             self._fill_name(kps[sel]["name"] if sel_label != NONE else "")
-        rows = ["| # | name | x mm | y mm | z mm |", "|---|---|---|---|---|"]
-        rows += [f"| {j} | {kp['name']} | " + " | ".join(f"{1000 * c:.1f}" for c in kp["position"]) + " |"
-                 for j, kp in enumerate(kps)]
+        if self._shown_selection != before:
+            a.part.value = (kps[sel].get("part") or "") if sel_label != NONE else ""
+        rows = ["| # | name | part | x mm | y mm | z mm |", "|---|---|---|---|---|---|"]
+        rows += [f"| {j} | {kp['name']} | {kp.get('part') or '-'} | "
+                 + " | ".join(f"{1000 * c:.1f}" for c in kp["position"]) + " |" for j, kp in enumerate(kps)]
         src = draft.get("source")
         where = "" if not src else f" from {src['template']}" if "template" in src else \
             f" from `{src['dataset']}` episode {src['episode']} frame {src['frame']}"

@@ -698,6 +698,21 @@ class Studio:
             tpl["keypoints"][k]["name"] = name
         self._edit(change, role=role)
 
+    def set_part(self, i: int, part: str | None, role: str | None = None, expect: str | None = None) -> None:
+        """Put keypoint ``i`` in ``part`` (None or blank: in no part); keypoints sharing a part keep
+        the template's rotation in fine matching but scale and move on their own
+        (:attr:`kdil_studio.template.model.Keypoint.part`); ``expect``: see :meth:`_index`."""
+        part = part.strip() if isinstance(part, str) else part
+        part = check_name(part, "a part name") if part else None
+
+        def change(tpl: dict) -> None:
+            kp = tpl["keypoints"][self._index(tpl, i, expect)]
+            if part is None:
+                kp.pop("part", None)
+            else:
+                kp["part"] = part
+        self._edit(change, role=role)
+
     def delete_keypoint(self, i: int, role: str | None = None, expect: str | None = None) -> None:
         self._edit(lambda tpl: tpl["keypoints"].pop(self._index(tpl, i, expect)), role=role)
 
@@ -719,7 +734,10 @@ class Studio:
         def change(tpl: dict) -> int:
             k = self._index(tpl, i, expect)
             self._check_source(tpl)
+            part = tpl["keypoints"][k].get("part")
             tpl["keypoints"][k] = self._keypoint(scene, p, tpl["keypoints"][k]["name"])
+            if part is not None:
+                tpl["keypoints"][k]["part"] = part
             return p
         return self._edit(change, role=role)
 

@@ -8,8 +8,8 @@ NONE = "-"
 KP_BUTTONS = ("Up", "Down", "Delete", "Clear")
 HISTORY_BUTTONS = ("Undo", "Redo")
 HELP = ("**Annotate**: click the object in the 3D view to add a keypoint (only its points are picked), or "
-        "sample K keypoints by FPS below. Select a keypoint to rename (Enter), move (gizmo), reorder or delete "
-        "it. Every edit is saved to `templates/<object>.json`, the file training uses.")
+        "sample K keypoints by FPS below. Select a keypoint to rename (Enter), put in a part, move (gizmo), "
+        "reorder or delete it. Every edit is saved to `templates/<object>.json`, the file training uses.")
 
 
 class AnnotatePanel:
@@ -28,6 +28,11 @@ class AnnotatePanel:
         with gui.add_form(None) as self.kp_form:
             self.kp_name = gui.add_text("Keypoint name", initial_value="", hint="Enter renames the selected keypoint")
             self.rename = gui.add_button("Rename keypoint")
+        with gui.add_form(None) as self.part_form:
+            self.part = gui.add_text("Part", initial_value="",
+                                     hint="Keypoints of one part (a mug's rim, its handle) scale and move together "
+                                          "in fine matching; empty: none. Enter sets it")
+            self.set_part = gui.add_button("Set part")
         self.kp_buttons = gui.add_button_group("Edit", KP_BUTTONS)
         self.undo_redo = gui.add_button_group("History", HISTORY_BUTTONS)
         self.gizmo = gui.add_checkbox("Move with gizmo (snaps to cloud)", initial_value=False)
