@@ -175,6 +175,20 @@ def test_shipped_templates_build_and_validate(tmp_path):
         assert template.category == stem and template.name == f"{stem}-{info['kind']}"
         assert len(template.keypoints) >= 3
     assert report["mug"]["kind"] == "named" and "handle_outer" in report["mug"]["keypoints"]
+    # parts: the simulator's part of each named keypoint, for the mug and tool only; the shipped
+    # files declare the same ones (`kdil-studio template part` put them there)
+    from kdil_studio.bench.shipped_templates import PART_OBJECTS
+    from kdil_studio.template.packaged import SHIPPED_DIR
+
+    for stem, info in report.items():
+        built = {kp.name: kp.part for kp in KnowledgeTemplate.load(info["path"]).keypoints}
+        shipped = {kp.name: kp.part for kp in KnowledgeTemplate.load(SHIPPED_DIR / f"{stem}.json").keypoints}
+        assert built == shipped
+        assert any(built.values()) == (stem in PART_OBJECTS)
+    mug = KnowledgeTemplate.load(report["mug"]["path"])
+    assert {k: [mug.names[i] for i in v] for k, v in mug.parts.items()} == {
+        "body": ["rim_handle", "rim_left", "rim_opposite", "rim_right"],
+        "handle": ["handle_top", "handle_outer", "handle_bottom"]}
 
 
 def test_hidden_keypoints_are_those_the_cloud_does_not_show(envs):

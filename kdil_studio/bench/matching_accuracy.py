@@ -27,6 +27,7 @@ import functools
 import resource
 import time
 from collections.abc import Callable
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -41,7 +42,7 @@ from kdil_studio.errors import InputError
 from kdil_studio.fanout import RaySpec, Retry, cluster_cpus, ordered_map
 from kdil_studio.matching.params import MatchParams
 from kdil_studio.matching.pipeline import match
-from kdil_studio.template.model import FeatureBackend, KnowledgeTemplate, Keypoint
+from kdil_studio.template.model import FeatureBackend, KnowledgeTemplate
 from kdil_studio.template.packaged import SHIPPED_DIR
 from kdil_studio.bench.shipped_templates import TEMPLATE_SEED, build_template
 from kdil_studio.bench.tally import GROUPS, MATCHED_CM, Tally
@@ -94,8 +95,7 @@ def oracle_template(template: KnowledgeTemplate, parts: np.ndarray) -> Knowledge
     """The template with its features replaced by oracle features ``[0, part coordinates]``."""
     feats = np.concatenate([np.zeros((len(parts), 1), np.float32), parts], axis=1)
     backend = FeatureBackend(ORACLE, feats.shape[1], "")
-    kps = tuple(Keypoint(name=k.name, position=k.position, feature=f, pixel=k.pixel, camera=k.camera)
-                for k, f in zip(template.keypoints, feats))
+    kps = tuple(dataclasses.replace(k, feature=f) for k, f in zip(template.keypoints, feats))
     return KnowledgeTemplate(name=template.name + "-oracle", category=template.category, backend=backend,
                              keypoints=kps, provenance=template.provenance)
 

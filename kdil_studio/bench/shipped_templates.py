@@ -9,7 +9,9 @@ the named backend; :func:`kdil_studio.bench.scenes.render_scene`):
   point of the object within :data:`VISIBLE_RADIUS_M` becomes a template keypoint at
   its nearest such point, keeping the keypoint's name (``handle_top``, ``rim_left`` ...).
   The ground truth is used only to *name and place* the clicks a user would make; the
-  features come from the cloud like any hand-picked template.
+  features come from the cloud like any hand-picked template. Each keypoint of an object
+  in :data:`PART_OBJECTS` declares the simulator's part it lies on (the mug's ``body`` and
+  ``handle``), as a user would group them.
 - **fps** otherwise: :data:`FPS_K` keypoints by farthest point sampling over position +
   color + feature inside the object's segmentation mask
   (:func:`kdil_studio.template.sampling.sample_keypoints`).
@@ -36,6 +38,11 @@ NAMED_MIN_VISIBLE = 3
 """A named template needs this many visible semantic keypoints (a similarity needs 3)."""
 VISIBLE_RADIUS_M = 0.008
 """A semantic keypoint is visible when a cloud point of its object lies this close (metres)."""
+PART_OBJECTS = ("mug", "tool")
+"""Categories whose named templates declare parts (``Keypoint.part``). Fine matching with
+parts, 12 scan poses, MuJoCo textured, shipped template, mean over its keypoints, parts off /
+on: GSO mug 1.97 / 1.53 cm, YCB mug 1.00 / 0.97; fork 1.66 / 1.62, spoon 3.12 / 3.05,
+spatula 4.16 / 3.84 (docs/appearance.md, section 5e)."""
 OBJECTS: dict[str, tuple[str, str]] = {
     "mug": ("mug", "mug"),
     "coaster": ("mug", "coaster"),
@@ -66,6 +73,14 @@ def template_scene(task: str, extractor, seed: int = TEMPLATE_SEED, rng_seed: in
     reset_scene(env, seed)
     scene = render_scene(env, extractor, np.random.default_rng([rng_seed, seed]), seed=seed)
     return env, scene
+
+
+def semantic_parts(instance, names: list[str]) -> list[str]:
+    """The simulator's part (one of ``instance.part_names``) that each named keypoint lies on."""
+    points, all_names = instance.keypoint_array()
+    one_hot = instance.part_coordinates(points)[:, :len(instance.part_names)]
+    part = {n: instance.part_names[int(np.argmax(row))] for n, row in zip(all_names, one_hot)}
+    return [part[n] for n in names]
 
 
 def named_indices(env, scene, role_index: int) -> tuple[np.ndarray, list[str]]:
@@ -109,9 +124,10 @@ def build_template(
         names = None
     else:
         kind = "named"
+    parts = semantic_parts(env.objects[role_index], names) if kind == "named" and category in PART_OBJECTS else None
     template = template_from_cloud(
         scene.cloud, idx, name=name or f"{category}-{kind}", category=category, backend=backend,
-        provenance=Provenance.now(), names=names,
+        provenance=Provenance.now(), names=names, parts=parts,
     )
     return BuiltTemplate(template=template, kind=kind, indices=np.asarray(idx, dtype=np.int64))
 
