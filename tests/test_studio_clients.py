@@ -99,6 +99,30 @@ def test_rapid_select_type_rename_from_two_clients_lands_on_the_named_keypoints(
     assert (ua.view.selected, ub.view.selected) == (6, 7)
 
 
+def test_a_part_typed_in_the_browser_lands_on_the_selected_keypoint_and_shows_in_the_table(two_clients):
+    app, (a, b), (ua, ub) = two_clients
+    ua.view.sample(k=4, seed=0)
+    ua.wait_idle()
+    a.update(ua.annotate.keypoint, "1: kp01")
+    a.update(ua.annotate.part, "rim")
+    a.submit(ua.annotate.part_form)  # Enter
+    a.update(ua.annotate.keypoint, "2: kp02")
+    a.update(ua.annotate.part, "rim")
+    a.update(ua.annotate.set_part, True)  # the button
+    wait_for(lambda: [k.get("part") for k in app.studio.draft("mug")["keypoints"]] == [None, "rim", "rim", None],
+             what="two keypoints in the rim part")
+    ua.wait_idle()
+    assert "| 1 | kp01 | rim |" in ua.annotate.table.content
+    b.update(ub.annotate.keypoint, "1: kp01")
+    wait_for(lambda: ub.view.selected == 1, what="b selects keypoint 1")
+    ub.wait_idle()
+    assert ub.annotate.part.value == "rim"  # the field follows the selection
+    b.update(ub.annotate.part, "")
+    b.submit(ub.annotate.part_form)
+    wait_for(lambda: [k.get("part") for k in app.studio.draft("mug")["keypoints"]] == [None, None, "rim", None],
+             what="b takes keypoint 1 out of the part")
+
+
 def test_each_client_has_its_own_frame_and_a_moved_keypoint_is_followed(two_clients):
     app, (a, b), (ua, ub) = two_clients
     a.update(ua.scene.frame, 3)
