@@ -1,8 +1,8 @@
-"""Per-keypoint rows of the shipped template on one scan and rendering (docs/appearance.md,
-section 5d): the scan bench (`bench.scans.run`) with its tally's keypoint rows printed,
-optionally with MatchParams fields overridden for the whole run.
+"""Per-keypoint rows of the shipped (or the FPS) template on one scan and rendering
+(docs/appearance.md, sections 5d, 5e and 7): the scan bench (`bench.scans.run`) with its tally's
+keypoint rows printed, optionally with MatchParams fields overridden for the whole run.
 
-usage: MUJOCO_GL=egl OMP_NUM_THREADS=2 python per_keypoint.py FOLDER POSES RENDERING ['{"fine_radius": 0.05}']
+usage: MUJOCO_GL=egl OMP_NUM_THREADS=2 python per_keypoint.py FOLDER POSES RENDERING ['{"fine_radius": 0.05}'] [fps]
 e.g.   python per_keypoint.py mug_gso_cole_blue 12 mujoco/textured
 """
 
@@ -17,7 +17,7 @@ from kdil_studio.bench.matching_accuracy import ROW_FIELDS
 from kdil_studio.features.registry import get_extractor
 
 
-def main(folder: str, poses: int, rendering: str, overrides: dict) -> None:
+def main(folder: str, poses: int, rendering: str, overrides: dict, template: str) -> None:
     tallies = []
 
     class KeptTally(tally_module.Tally):
@@ -29,11 +29,13 @@ def main(folder: str, poses: int, rendering: str, overrides: dict) -> None:
     params_module.MatchParams = functools.partial(params_module.MatchParams, **overrides)
     scans.run(get_extractor("kdil-dense"), n_poses=poses, renderings=(rendering,), folders=(folder,))
     for r in tallies[0].keypoint_rows(ROW_FIELDS):
-        if r["template"] == "shipped" and r["table"] == "in":
+        if r["template"] == template and r["table"] == "in" and r["backend"] == "kdil-dense":
             print(f"{r['method']:<12}{r['keypoint']:<15}{r['mean_error_cm']:6.2f} cm {100 * r['matched_rate']:4.0f} %  "
                   f"hidden {100 * r['hidden_rate']:3.0f} %")
 
 
 if __name__ == "__main__":
-    fields = json.loads(sys.argv[4]) if len(sys.argv) > 4 else {}
-    main(sys.argv[1], int(sys.argv[2]), sys.argv[3], {k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
+    extra = sys.argv[4:]
+    fields = next((json.loads(a) for a in extra if a.startswith("{")), {})
+    main(sys.argv[1], int(sys.argv[2]), sys.argv[3], {k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()},
+         "fps" if "fps" in extra else "shipped")
