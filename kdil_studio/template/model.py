@@ -459,9 +459,11 @@ def _parse_keypoint(raw: object, path: str, dim: int) -> Keypoint:
     if (pixel_raw is None) != (camera is None):
         raise FormatError(f"{path}: pixel and camera must both be set or both be null")
     part = obj.text("part", nullable=True) if "part" in raw else None
-    if part is not None and NAME_RE.fullmatch(part) is None:
-        raise FormatError(f"{path}.part: {part[:40]!r} must be 1-64 letters, digits, '_', '.' or '-', "
-                          "starting with a letter or digit")
+    if part is not None:
+        try:
+            check_name(part, f"{path}.part:")
+        except InputError as exc:
+            raise FormatError(str(exc)) from None
     obj.no_extra({"name", "position", "feature", "pixel", "camera", "part"})
     pixel = None if pixel_raw is None else (pixel_raw[0], pixel_raw[1])
     return Keypoint(name=name, position=position, feature=feature, pixel=pixel, camera=camera, part=part)
