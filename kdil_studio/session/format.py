@@ -19,10 +19,18 @@ One JSON object, written atomically on every change (:mod:`kdil_studio.session.s
                               "backend": null | {"name", "dim", "weights_hash"},
                               "keypoints": [{"name", "position": [3], "feature": [D],
                                              "pixel": [u, v] | null, "camera": int | null,
-                                             "point": int | null, "part": "rim"}]}},  # part optional
+                                             "point": int | null, "part": "rim",   # part optional
+                                             "prior_views": 8,                     # optional
+                                             "views": [{"dataset", "episode", "frame", "point",
+                                                        "position": [3], "feature": [D]}]}]}},  # optional
      "view": {"color_mode": "rgb" | "pca" | "similarity", "point_size": 0.004,
               "selected_keypoint": null | int, "fps_k": 8, "fps_weights": [1, 0.5, 1], "fps_seed": 0,
               "camera": null | {"position": [3], "look_at": [3]}}}
+
+A keypoint's ``views`` are the same point clicked on other frames (the studio's *Add view*);
+its template feature is their mean with its own (``prior_views``: how many observations its own
+feature already averages, for a draft started from a template file; see
+:func:`kdil_studio.session.templates.draft_feature`).
 
 ``task`` (:class:`~kdil_studio.session.task.TaskSpec`) is null until the session declares
 one (``kdil-studio session new``, a simulator preset, or ``train --task`` on a session
@@ -49,6 +57,7 @@ from kdil_studio.errors import FormatError, InputError
 from kdil_studio.geometry.scene import CloudConfig
 from kdil_studio.io import read_json
 from kdil_studio.session.task import Split, TaskSpec, check_name
+from kdil_studio.template.model import MAX_VIEWS
 
 SCHEMA_VERSION = 2
 """The session file version this code writes."""
@@ -228,6 +237,32 @@ def _validate_view(view: Any) -> dict[str, Any]:
     return view
 
 
+def _validate_views(kp: dict[str, Any], where: str, dim: int) -> None:
+    """A draft keypoint's optional ``prior_views`` and ``views`` (see the module docstring)."""
+    prior = kp.get("prior_views", 1)
+    views = kp.get("views", [])
+    if not _is_int(prior) or not 1 <= prior <= MAX_VIEWS:
+        raise FormatError(f"{where}.prior_views: expected an integer in [1, {MAX_VIEWS}]")
+    if not isinstance(views, list) or prior + len(views) > MAX_VIEWS:
+        raise FormatError(f"{where}.views: expected a list; a keypoint averages at most {MAX_VIEWS} views")
+    seen = set()
+    for j, view in enumerate(views):
+        at = f"{where}.views[{j}]"
+        if not isinstance(view, dict) or set(view) != {"dataset", "episode", "frame", "point", "position", "feature"}:
+            raise FormatError(f"{at}: expected an object with dataset, episode, frame, point, position, feature")
+        if not (_is_path(view["dataset"]) and _is_int(view["episode"]) and _is_int(view["frame"])
+                and view["episode"] >= 0 and view["frame"] >= 0):
+            raise FormatError(f"{at}: dataset must be a relative path, episode and frame integers >= 0")
+        frame = (view["dataset"], view["episode"], view["frame"])
+        if frame in seen:
+            raise FormatError(f"{at}: a second view on {view['dataset']} episode {view['episode']} frame {view['frame']}")
+        seen.add(frame)
+        if view["point"] is not None and (not _is_int(view["point"]) or not 0 <= view["point"] < 10**9):
+            raise FormatError(f"{at}.point: expected null or an integer >= 0")
+        _numbers(view["position"], 3, f"{at}.position")
+        _numbers(view["feature"], dim, f"{at}.feature")
+
+
 def _validate_template(tpl: Any, path: str) -> None:
     if not isinstance(tpl, dict) or set(tpl) - {"name", "source", "backend", "keypoints"}:
         raise FormatError(f"{path}: expected an object with name, source, backend, keypoints")
@@ -242,9 +277,10 @@ def _validate_template(tpl: Any, path: str) -> None:
     dims = set()
     for i, kp in enumerate(kps):
         where = f"{path}.keypoints[{i}]"
-        if not isinstance(kp, dict) or set(kp) - {"name", "position", "feature", "pixel", "camera", "point", "part"}:
+        if not isinstance(kp, dict) or set(kp) - {"name", "position", "feature", "pixel", "camera", "point", "part",
+                                                  "prior_views", "views"}:
             raise FormatError(f"{where}: expected an object with name, position, feature, pixel, camera, point "
-                              "and optionally part")
+                              "and optionally part, prior_views and views")
         if kp.get("part") is not None:
             try:
                 check_name(kp["part"], f"{where}.part:")
@@ -269,6 +305,7 @@ def _validate_template(tpl: Any, path: str) -> None:
         point = kp.get("point")
         if point is not None and (not _is_int(point) or not 0 <= point < 10**9):
             raise FormatError(f"{where}.point: expected null or an integer >= 0")
+        _validate_views(kp, where, len(feature))
     if len(dims) > 1:
         raise FormatError(f"{path}.keypoints: features have different lengths {sorted(dims)}")
     source = tpl.get("source")

@@ -17,7 +17,8 @@ from pathlib import Path
 from typing import Any
 
 from kdil_studio.errors import FormatError, InputError, NotFoundError
-from kdil_studio.template.model import MIN_KEYPOINTS, FeatureBackend, Keypoint, KnowledgeTemplate, Provenance
+from kdil_studio.template.model import (MIN_KEYPOINTS, FeatureBackend, Keypoint, KnowledgeTemplate, Provenance,
+                                        mean_feature)
 
 DIR_NAME = "templates"
 """The templates folder inside a session folder."""
@@ -60,8 +61,20 @@ def template_hashes(templates_dir: str | Path, roles: Sequence[str]) -> dict[str
     return {role: file_hash(template_path(templates_dir, role)) for role in roles}
 
 
+def draft_feature(kp: dict[str, Any]) -> tuple[list[float], int]:
+    """(feature, views) of a draft keypoint: its own feature, counted ``prior_views`` times (a
+    keypoint started from a template file whose feature already averaged that many), averaged
+    with the features of its ``views`` (the same point clicked on other frames) by
+    :func:`~kdil_studio.template.model.mean_feature`; unchanged without views."""
+    prior, views = int(kp.get("prior_views", 1)), kp.get("views") or []
+    if not views:
+        return kp["feature"], prior
+    rows = [kp["feature"], *(v["feature"] for v in views)]
+    return mean_feature(rows, [prior] + [1] * len(views)).tolist(), prior + len(views)
+
+
 def draft_template(draft: dict[str, Any], role: str, session: str | None) -> KnowledgeTemplate:
-    """The template a studio draft describes (category ``role``).
+    """The template a studio draft describes (category ``role``; features by :func:`draft_feature`).
 
     Raises:
         InputError: the draft has fewer than 3 keypoints (matching needs a similarity transform).
@@ -72,10 +85,10 @@ def draft_template(draft: dict[str, Any], role: str, session: str | None) -> Kno
                          f"press Sample (matching needs at least {MIN_KEYPOINTS})")
     src = draft.get("source") or {}
     keypoints = tuple(
-        Keypoint(name=kp["name"], position=kp["position"], feature=kp["feature"],
+        Keypoint(name=kp["name"], position=kp["position"], feature=feature, views=views,
                  pixel=None if kp.get("pixel") is None else tuple(kp["pixel"]), camera=kp.get("camera"),
                  part=kp.get("part"))
-        for kp in kps)
+        for kp, (feature, views) in ((kp, draft_feature(kp)) for kp in kps))
     return KnowledgeTemplate(
         name=draft["name"], category=role, backend=FeatureBackend(**draft["backend"]), keypoints=keypoints,
         provenance=Provenance(session=session, episode=src.get("episode"), frame=src.get("frame"),
@@ -96,7 +109,8 @@ def write_draft(templates_dir: str | Path, role: str, draft: dict[str, Any], ses
 
 def draft_from_template(template: KnowledgeTemplate, label: str) -> dict[str, Any]:
     """A studio draft holding ``template``'s keypoints; its source ``{"template": label}`` marks it
-    as made elsewhere (its keypoints can be renamed, reordered and deleted, not moved or added to)."""
+    as made elsewhere (its keypoints can be renamed, reordered, deleted and given views, not moved
+    or added to). A keypoint whose feature averages several views keeps the count as ``prior_views``."""
     return {
         "name": template.name,
         "source": {"template": label, "created": template.provenance.created},
@@ -105,21 +119,23 @@ def draft_from_template(template: KnowledgeTemplate, label: str) -> dict[str, An
         "keypoints": [{"name": kp.name, "position": [float(x) for x in kp.position],
                        "feature": [float(f"{x:.9g}") for x in kp.feature],
                        "pixel": None if kp.pixel is None else list(kp.pixel), "camera": kp.camera, "point": None,
-                       **({} if kp.part is None else {"part": kp.part})}
+                       **({} if kp.part is None else {"part": kp.part}),
+                       **({} if kp.views == 1 else {"prior_views": kp.views})}
                       for kp in template.keypoints],
     }
 
 
 def same_template(draft: dict[str, Any], path: str | Path) -> bool:
-    """Whether the template file at ``path`` holds the draft's keypoints (names, positions, features, parts)."""
+    """Whether the template file at ``path`` holds the draft's keypoints (names, positions, parts, and
+    features and views by :func:`draft_feature`)."""
     try:
         template = KnowledgeTemplate.load(path)
     except (FormatError, NotFoundError):
         return False
     kps = draft["keypoints"]
     return template.name == draft["name"] and len(kps) == len(template.keypoints) and all(
-        kp["name"] == t.name and kp.get("part") == t.part
+        kp["name"] == t.name and kp.get("part") == t.part and views == t.views
         and [float(x) for x in t.position] == [float(x) for x in kp["position"]]
-        and len(kp["feature"]) == len(t.feature)
-        and all(abs(float(a) - float(b)) <= 1e-6 for a, b in zip(kp["feature"], t.feature))
-        for kp, t in zip(kps, template.keypoints))
+        and len(feature) == len(t.feature)
+        and all(abs(float(a) - float(b)) <= 1e-6 for a, b in zip(feature, t.feature))
+        for kp, t, (feature, views) in ((kp, t, draft_feature(kp)) for kp, t in zip(kps, template.keypoints)))

@@ -8,7 +8,7 @@ File format (one JSON object, ``schema_version`` 1)::
     {"schema_version": 1, "name": "mug-v1", "category": "mug",
      "backend": {"name": "dinov2", "dim": 384, "weights_hash": "sha256:..."},
      "keypoints": [{"name": "kp00", "position": [x, y, z], "feature": [f_1, ..., f_D],
-                    "pixel": [u, v] | null, "camera": 0 | null, "part": "rim"}, ...],
+                    "pixel": [u, v] | null, "camera": 0 | null, "part": "rim", "views": 4}, ...],
      "provenance": {"session": "demo" | null, "episode": 3 | null, "frame": 0 | null,
                     "created": "2025-01-01T12:00:00+00:00"}}
 
@@ -17,6 +17,13 @@ a part keep the template's rotation in fine matching but get a scale and transla
 own (:func:`kdil_studio.matching.fine.refine_parts`), e.g. the rim and the handle of a mug,
 which differ in proportion between instances. A part of one keypoint acts as none (a part's
 scale needs two).
+
+``views`` is optional too (absent means 1, written only when above 1): how many observations of
+the keypoint its feature is the mean of (:func:`mean_feature`), the source frame's and those of
+the same point located in other frames (the studio's *Add view*, the shipped templates' other
+layouts). A feature seen from one view carries that view's bias: the same 12 FPS keypoints of a
+scanned mug matched in 20 other poses are 1.78 cm off with the pose-0 features and 1.16 cm with
+the mean of two poses' (docs/appearance.md, section 5f).
 
 Numbers are written with 9 significant digits, which round-trips float32 exactly.
 Unknown fields are rejected, so a typo in a hand-edited file is reported, not ignored.
@@ -49,6 +56,8 @@ MAX_TEXT = 64
 """Longest name, category, backend name or session name in a template file, characters."""
 MAX_DIM = 4096
 """Largest feature dimension D."""
+MAX_VIEWS = 64
+"""Most observations one keypoint's feature may average."""
 MAX_INT = 10**9
 """Largest integer field (episode, frame, pixel, camera) a template file may hold."""
 FLOAT32_MAX = 3.4028234e38
@@ -95,10 +104,15 @@ class Keypoint:
     part: str | None = None
     """The part the keypoint belongs to (a :data:`kdil_studio.names.NAME_RE` name, e.g.
     ``"rim"``), or None; see the module docstring."""
+    views: int = 1
+    """Observations ``feature`` is the mean of, in [1, :data:`MAX_VIEWS`]; see the module docstring."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
             raise InputError("keypoint name must be a non-empty string")
+        if isinstance(self.views, bool) or not isinstance(self.views, (int, np.integer)) \
+                or not 1 <= self.views <= MAX_VIEWS:
+            raise InputError(f"keypoint {self.name}: views must be an integer in [1, {MAX_VIEWS}], got {self.views!r}")
         if self.part is not None:
             check_name(self.part, f"keypoint {self.name}: part")
         position = np.array(self.position, dtype=np.float32)
@@ -129,6 +143,7 @@ class Keypoint:
             and self.pixel == other.pixel
             and self.camera == other.camera
             and self.part == other.part
+            and self.views == other.views
         )
 
 
@@ -226,6 +241,31 @@ class KnowledgeTemplate:
         changed = tuple(dataclasses.replace(kp, part=part) if kp.name in chosen else kp for kp in self.keypoints)
         return dataclasses.replace(self, keypoints=changed)
 
+    def with_views(self, observations: Sequence[Sequence[np.ndarray]]) -> KnowledgeTemplate:
+        """A copy whose keypoint k's feature is the :func:`mean_feature` of its own (weighted by its
+        ``views``) and the (D,) features ``observations[k]`` of the same point in other frames,
+        ``views`` counting them all.
+
+        Raises:
+            InputError: not one list per keypoint, a feature of the wrong length, or more than
+                :data:`MAX_VIEWS` views.
+        """
+        if len(observations) != len(self.keypoints):
+            raise InputError(f"got observations for {len(observations)} keypoints; template {self.name} has "
+                             f"{len(self.keypoints)}")
+        out = []
+        for kp, extra in zip(self.keypoints, observations):
+            if not len(extra):
+                out.append(kp)
+                continue
+            extra = [np.asarray(f, dtype=np.float32) for f in extra]
+            if any(f.shape != kp.feature.shape for f in extra):
+                raise InputError(f"keypoint {kp.name}: an observation's feature is not of dimension {self.backend.dim}")
+            views = kp.views + len(extra)
+            feature = mean_feature(np.stack([kp.feature, *extra]), [kp.views] + [1] * len(extra))
+            out.append(dataclasses.replace(kp, feature=feature, views=views))
+        return dataclasses.replace(self, keypoints=tuple(out))
+
     def to_dict(self) -> dict[str, Any]:
         """The JSON-ready dict of the file format (see the module docstring)."""
         return {
@@ -245,6 +285,7 @@ class KnowledgeTemplate:
                     "pixel": None if kp.pixel is None else list(kp.pixel),
                     "camera": kp.camera,
                     **({} if kp.part is None else {"part": kp.part}),
+                    **({} if kp.views == 1 else {"views": kp.views}),
                 }
                 for kp in self.keypoints
             ],
@@ -320,6 +361,27 @@ class KnowledgeTemplate:
             return KnowledgeTemplate.from_dict(d)
         except FormatError as e:
             raise FormatError(f"{path}: {e}") from None
+
+
+def mean_feature(features: np.ndarray, weights: Sequence[float] | None = None) -> np.ndarray:
+    """(D,) float32 unit direction of the (weighted) mean of the unit rows of ``features`` (V, D):
+    one keypoint's feature from V observations. A row that is itself a mean of n observations
+    (a template keypoint's ``views``) is given weight n; all-zero rows have no direction and are skipped.
+
+    Raises:
+        InputError: the shapes disagree, a weight is not positive, or no direction is left.
+    """
+    f = np.asarray(features, dtype=np.float64)
+    w = np.ones(len(f)) if weights is None else np.asarray(weights, dtype=np.float64)
+    if f.ndim != 2 or f.shape[0] == 0 or w.shape != (f.shape[0],) or not (w > 0).all():
+        raise InputError(f"expected (V, D) features with V >= 1 and V positive weights, got shapes {f.shape}, {w.shape}")
+    norms = np.linalg.norm(f, axis=1)
+    ok = norms > 0
+    mean = (w[ok, None] * f[ok] / norms[ok, None]).sum(axis=0)
+    length = float(np.linalg.norm(mean))
+    if not length > 1e-9 * w.sum():
+        raise InputError("the observations' features cancel out; they are not of one point")
+    return (mean / length).astype(np.float32)
 
 
 def template_from_cloud(
@@ -405,7 +467,8 @@ def describe(template: KnowledgeTemplate) -> str:
         source = "-" if kp.pixel is None else f"camera {kp.camera} pixel ({kp.pixel[0]}, {kp.pixel[1]})"
         norm = float(np.linalg.norm(kp.feature))
         part = "" if kp.part is None else f"  part {kp.part}"
-        lines.append(f"  {kp.name:<{width}}  ({x:8.1f}, {y:8.1f}, {z:8.1f})  |f| {norm:6.3f}  {source}{part}")
+        views = "" if kp.views == 1 else f"  {kp.views} views"
+        lines.append(f"  {kp.name:<{width}}  ({x:8.1f}, {y:8.1f}, {z:8.1f})  |f| {norm:6.3f}  {source}{part}{views}")
     return "\n".join(lines)
 
 
@@ -464,9 +527,12 @@ def _parse_keypoint(raw: object, path: str, dim: int) -> Keypoint:
             check_name(part, f"{path}.part:")
         except InputError as exc:
             raise FormatError(str(exc)) from None
-    obj.no_extra({"name", "position", "feature", "pixel", "camera", "part"})
+    views = obj.integer("views", minimum=1) if "views" in raw else 1
+    if views > MAX_VIEWS:
+        raise FormatError(f"{path}.views: must be <= {MAX_VIEWS}, got {views}")
+    obj.no_extra({"name", "position", "feature", "pixel", "camera", "part", "views"})
     pixel = None if pixel_raw is None else (pixel_raw[0], pixel_raw[1])
-    return Keypoint(name=name, position=position, feature=feature, pixel=pixel, camera=camera, part=part)
+    return Keypoint(name=name, position=position, feature=feature, pixel=pixel, camera=camera, part=part, views=views)
 
 
 def _utc_problem(text: object) -> str | None:
