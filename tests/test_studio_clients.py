@@ -11,6 +11,7 @@ import threading
 import time
 
 import msgspec.msgpack
+import numpy as np
 import pytest
 import viser
 from websockets.sync.client import connect
@@ -182,3 +183,31 @@ def test_a_save_the_disk_refuses_is_reported_and_the_server_goes_on(two_clients,
     a.update(ua.annotate.rename, True)  # the typed name is still there
     wait_for(lambda: app.studio.draft("mug")["keypoints"][1]["name"] == "full", what="the rename with room again")
     assert len(said) == 1
+
+
+def test_add_view_mode_puts_a_click_on_the_selected_keypoint_and_selects_the_next(two_clients):
+    app, (a, b), (ua, ub) = two_clients
+    ua.view.sample(k=4, seed=0)
+    ua.wait_idle()
+    a.update(ua.scene.frame, 3)
+    wait_for(lambda: ua.view.key.frame == 3, what="client a on frame 3")
+    a.update(ua.scene.click_mode, "add view of keypoint")
+    a.update(ua.annotate.keypoint, "1: kp01")
+    wait_for(lambda: ua.view.selected == 1 and ua.scene.click_mode.value == "add view of keypoint",
+             what="a in add-view mode with kp01 selected")
+    ua.wait_idle()
+    scene = ua.view.scene()
+    target = scene.cloud.points[np.flatnonzero(ua.view.object_mask())[0]]
+    eye = np.array([1.2, -0.4, 0.7], np.float32)
+    ua.click(tuple(eye), tuple(target - eye))
+    wait_for(lambda: len(app.studio.draft("mug")["keypoints"][1].get("views", [])) == 1, what="kp01's view")
+    view = app.studio.draft("mug")["keypoints"][1]["views"][0]
+    assert (view["dataset"], view["episode"], view["frame"]) == (ua.view.key.dataset, 0, 3)
+    assert ua.view.selected == 2  # the next keypoint, to click through them
+    ua.wait_idle()
+    assert "| 1 | kp01 | - | 2 |" in ua.annotate.table.content and "| 0 | kp00 | - | 1 |" in ua.annotate.table.content
+    # b, on frame 0, drops the view with the Edit group's button
+    b.update(ub.annotate.keypoint, "1: kp01")
+    wait_for(lambda: ub.view.selected == 1, what="b selects kp01")
+    b.update(ub.annotate.kp_buttons, "Drop views")
+    wait_for(lambda: "views" not in app.studio.draft("mug")["keypoints"][1], what="the views dropped")

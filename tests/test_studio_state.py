@@ -142,6 +142,17 @@ def test_session_file_validation_names_the_field(tmp_path):
         ({"templates": {"a/b": fmt.empty_template("x")}}, "role 'a/b'"),
         ({"view": {**good["view"], "fps_k": 10**400}}, "view.fps_k"),
         ({"datasets": ["../../etc.zarr"]}, "datasets"),
+        ({"templates": {"mug": {"name": "m", "keypoints": [{"name": "a", "position": [0, 0, 0], "feature": [1.0],
+                                                            "views": [{"dataset": "a.zarr", "episode": 0}]}]}}},
+         r"templates.mug.keypoints\[0\].views\[0\]: expected an object with dataset"),
+        ({"templates": {"mug": {"name": "m", "keypoints": [{"name": "a", "position": [0, 0, 0], "feature": [1.0],
+                                                            "views": [{"dataset": "a.zarr", "episode": 0, "frame": 1,
+                                                                       "point": 3, "position": [0, 0, 0],
+                                                                       "feature": [1.0, 2.0]}]}]}}},
+         r"templates.mug.keypoints\[0\].views\[0\].feature"),
+        ({"templates": {"mug": {"name": "m", "keypoints": [{"name": "a", "position": [0, 0, 0], "feature": [1.0],
+                                                            "prior_views": 65}]}}},
+         r"templates.mug.keypoints\[0\].prior_views"),
     ]
     for patch, field in cases:
         with pytest.raises(FormatError, match=field):
@@ -238,6 +249,47 @@ def test_move_snaps_to_the_nearest_cloud_point_and_source_frame_is_enforced(stud
     studio.set_frame(frame=0)
     studio.add_keypoint(int(idx[5]))
     assert len(studio.draft()["keypoints"]) == 2
+
+
+def test_views_on_other_frames_average_into_the_template_and_follow_edits(studio):
+    from kdil_studio.template.model import mean_feature
+
+    idx = np.flatnonzero(studio.object_mask())
+    for j in (0, 40, 80):
+        studio.add_keypoint(int(idx[j]))
+    studio.set_part(1, "rim")
+    path = studio.templates_dir / f"{studio.role}.json"
+    own = KnowledgeTemplate.load(path).keypoints[1].feature
+    with pytest.raises(InputError, match="the frame template .* is made on"):
+        studio.add_view(int(idx[41]), 1)
+    studio.set_frame(frame=3)
+    scene = studio.scene()
+    other = int(np.flatnonzero(studio.object_mask())[40])
+    assert studio.add_view(other, 1, expect="kp01") == 1
+    kp = KnowledgeTemplate.load(path).keypoints[1]
+    assert kp.views == 2 and kp.part == "rim"
+    np.testing.assert_allclose(kp.feature, mean_feature(np.stack([own, scene.cloud.features[other]])), atol=1e-6)
+    assert KnowledgeTemplate.load(path).keypoints[0].views == 1
+    # a second click on the same frame replaces that frame's view; a click ray picks like add keypoint
+    o, d = ray_to(scene.cloud.points[other])
+    studio.add_view_at(o, d, 1)
+    assert len(studio.draft()["keypoints"][1]["views"]) == 1
+    assert studio.add_view_at(np.array([0.5, 0, 5.0]), np.array([0, 0, 1.0]), 1) is None  # a ray into the sky
+    with pytest.raises(InputError, match="does not exist"):
+        studio.add_view(other, 7)
+    with pytest.raises(InputError, match="no longer exists"):
+        studio.add_view(other, 1, expect="gone")
+    # the session file holds the views: a restarted studio reads them back
+    again = Studio(SessionStore(studio.folder), extractor=studio.extractor)
+    assert len(again.draft()["keypoints"][1]["views"]) == 1
+    # drop the views: the template's feature is its own frame's again; undo brings them back
+    assert studio.drop_views(1) == 1
+    assert np.array_equal(KnowledgeTemplate.load(path).keypoints[1].feature, own)
+    assert studio.undo() and KnowledgeTemplate.load(path).keypoints[1].views == 2
+    # moving the keypoint (on its own frame) drops its views: they were clicks of the point it was
+    studio.set_frame(frame=0)
+    studio.move_keypoint(1, studio.scene().cloud.points[idx[45]])
+    assert KnowledgeTemplate.load(path).keypoints[1].views == 1 and "views" not in studio.draft()["keypoints"][1]
 
 
 def test_fps_samples_only_inside_the_mask(studio):

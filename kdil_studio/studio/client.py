@@ -29,8 +29,9 @@ import numpy as np
 from kdil_studio.errors import KdilError, os_error_message
 from kdil_studio.studio.events import Change, Click
 from kdil_studio.studio.panels.annotate import AnnotatePanel
-from kdil_studio.studio.panels.inspect import (KEYPOINT_COLOR, METHODS, SELECTED_COLOR, FINE_COLOR, InspectPanel,
-                                               scale_html)
+from kdil_studio.session.templates import draft_feature
+from kdil_studio.studio.panels.inspect import (KEYPOINT_COLOR, METHODS, SELECTED_COLOR, FINE_COLOR, VIEW_COLOR,
+                                               InspectPanel, scale_html)
 from kdil_studio.studio.panels.scene import NONE, ScenePanel
 from kdil_studio.studio.scene import FrameKey
 
@@ -295,6 +296,11 @@ class ClientUI:
             self._set_selected(None)
             return
         i, name = self._target()
+        if action == "Drop views":
+            n = st.drop_views(i, expect=name)
+            self.notify("views dropped" if n else "no views", f"{name}: {n} views dropped; its feature is its own "
+                        "frame's" if n else f"{name} has no views to drop", color="green" if n else "yellow")
+            return
         if action == "Delete":
             st.delete_keypoint(i, expect=name)
             n = len(st.draft()["keypoints"])
@@ -397,6 +403,15 @@ class ClientUI:
                             "(table, background or another object); click on its bright points", color="yellow")
             else:
                 self._set_selected(changed)
+        elif mode == "add view of keypoint":
+            i, name = self._target()
+            role = st.role
+            changed = st.add_view_at(event.ray_origin, event.ray_direction, i, role=role, expect=name)
+            if changed is None:
+                self.notify("no view added", f"the click hit no point of the selected object `{role}`", color="yellow")
+            else:
+                n = len(st.draft()["keypoints"])
+                self._set_selected(changed + 1 if changed + 1 < n else changed)
         elif mode == "select object":
             changed = st.select_object_at(event.ray_origin, event.ray_direction)
             if changed is None:
@@ -525,8 +540,8 @@ class ClientUI:
             self._fill_name(kps[sel]["name"] if sel_label != NONE else "")
         if self._shown_selection != before:
             a.part.value = (kps[sel].get("part") or "") if sel_label != NONE else ""
-        rows = ["| # | name | part | x mm | y mm | z mm |", "|---|---|---|---|---|---|"]
-        rows += [f"| {j} | {kp['name']} | {kp.get('part') or '-'} | "
+        rows = ["| # | name | part | views | x mm | y mm | z mm |", "|---|---|---|---|---|---|---|"]
+        rows += [f"| {j} | {kp['name']} | {kp.get('part') or '-'} | {draft_feature(kp)[1]} | "
                  + " | ".join(f"{1000 * c:.1f}" for c in kp["position"]) + " |" for j, kp in enumerate(kps)]
         src = draft.get("source")
         where = "" if not src else f" from {src['template']}" if "template" in src else \
@@ -618,7 +633,8 @@ class ClientUI:
 
     def draw_keypoints(self) -> None:
         """The draft's keypoints where they were picked: gold on their own frame (the selected one
-        magenta); hidden on other frames while a match is shown (the match's markers stand there)."""
+        magenta); on other frames grey, or hidden while a match is shown (the match's markers stand
+        there), and their views on this frame turquoise (the selected keypoint's magenta)."""
         st, api = self.view, self.client.scene
         draft = st.draft()
         kps = draft["keypoints"]
@@ -631,6 +647,8 @@ class ClientUI:
         key = st.key
         here = src is None or "template" not in src and (src["dataset"], src["episode"], src["frame"]) == \
             (key.dataset, key.episode, key.frame)
+        if kps and not here:
+            self._draw_views(kps, sel, key)
         if not kps or (not here and self.match_shown()):
             return
         pts = np.asarray([kp["position"] for kp in kps], np.float32)
@@ -649,6 +667,20 @@ class ClientUI:
             self._bind(gizmo.on_drag_end, lambda e: (lambda p=np.asarray(gizmo.position, np.float32):
                                                      st.move_keypoint(index, p, expect=name)))
             self._gizmo = gizmo
+
+    def _draw_views(self, kps: list[dict[str, Any]], sel: int | None, key: FrameKey) -> None:
+        """Markers and labels of the keypoints' views made on frame ``key``."""
+        api = self.client.scene
+        here = {"dataset": key.dataset, "episode": key.episode, "frame": key.frame}
+        shown = [(j, kp["name"], v["position"]) for j, kp in enumerate(kps) for v in kp.get("views", [])
+                 if {n: v[n] for n in here} == here]
+        if not shown:
+            return
+        colors = np.array([SELECTED_COLOR if j == sel else VIEW_COLOR for j, _, _ in shown], np.uint8)
+        api.add_point_cloud("/keypoints/views", np.asarray([p for _, _, p in shown], np.float32), colors,
+                            point_size=0.012, precision="float32", point_shape="circle", point_shading="flat")
+        for j, name, p in shown:
+            api.add_label(f"/keypoints/view_{j}", f"{j} {name} (view)", position=tuple(p), font_screen_scale=0.7)
 
     def draw_match(self) -> None:
         """The shown match: a marker per keypoint and method (each toggled, each labelled), links

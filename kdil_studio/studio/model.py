@@ -37,6 +37,7 @@ from kdil_studio.session.store import SessionStore
 from kdil_studio.session.task import TaskSpec, check_name
 from kdil_studio.session.templates import (DIR_NAME, draft_from_template, draft_template, file_hash,
                                            same_template, template_path, write_draft)
+from kdil_studio.template.model import MAX_VIEWS
 from kdil_studio.studio.events import Change
 from kdil_studio.studio.scene import FrameKey, FrameScene, nearest_point, pick
 
@@ -669,6 +670,52 @@ class Studio:
         i = pick(self.scene().cloud.points[idx], origin, direction)
         return None if i is None else self.add_keypoint(int(idx[i]), role=role)
 
+    def add_view(self, point_index: int, i: int, role: str | None = None, expect: str | None = None) -> int:
+        """Record the current scene's point ``point_index`` as keypoint ``i`` seen on this frame: the
+        template's feature for ``i`` becomes the mean of its own and its views'
+        (:func:`~kdil_studio.session.templates.draft_feature`). A frame holds one view per keypoint
+        (a second click replaces it); the template's own frame holds none. Returns ``i``'s position."""
+        scene = self.scene()
+        if isinstance(point_index, bool) or not isinstance(point_index, (int, np.integer)) \
+                or not 0 <= point_index < len(scene.cloud):
+            raise InputError(f"point {point_index!r} does not exist (the cloud has {len(scene.cloud)} points)")
+        key = self.key
+
+        def change(tpl: dict) -> int:
+            k = self._index(tpl, i, expect)
+            kp, src = tpl["keypoints"][k], tpl["source"] or {}
+            if (src.get("dataset"), src.get("episode"), src.get("frame")) == (key.dataset, key.episode, key.frame):
+                raise InputError(f"this is the frame template {tpl['name']!r} is made on; a view is the same point "
+                                 "clicked on another frame (another episode shows it from another side)")
+            if tpl.get("backend") != self.backend_dict():
+                raise InputError(f"template {tpl['name']!r} was made with another feature backend; its views must "
+                                 "come from the same one")
+            here = {"dataset": key.dataset, "episode": key.episode, "frame": key.frame}
+            views = [v for v in kp.get("views", []) if {n: v[n] for n in here} != here]
+            if kp.get("prior_views", 1) + len(views) + 1 > MAX_VIEWS:
+                raise InputError(f"keypoint {kp['name']!r} already averages {MAX_VIEWS} views")
+            c = scene.cloud
+            views.append({**here, "point": int(point_index), "position": [float(x) for x in c.points[point_index]],
+                          "feature": [float(f"{x:.9g}") for x in c.features[point_index]]})
+            kp["views"] = views
+            return k
+        return self._edit(change, role=role)
+
+    def add_view_at(self, origin: Sequence[float], direction: Sequence[float], i: int, role: str | None = None,
+                    expect: str | None = None) -> int | None:
+        """:meth:`add_view` at the point of object ``role`` nearest the click ray; None when the ray
+        hits none of its points."""
+        role = role or self.role
+        idx = np.flatnonzero(self.object_mask(role))
+        j = pick(self.scene().cloud.points[idx], origin, direction)
+        return None if j is None else self.add_view(int(idx[j]), i, role=role, expect=expect)
+
+    def drop_views(self, i: int, role: str | None = None, expect: str | None = None) -> int:
+        """Forget keypoint ``i``'s views (its feature is its own frame's again); returns how many there were."""
+        def change(tpl: dict) -> int:
+            return len(tpl["keypoints"][self._index(tpl, i, expect)].pop("views", []))
+        return self._edit(change, role=role)
+
     def _index(self, tpl: dict, i: int, expect: str | None = None) -> int:
         """The position of the keypoint an edit targets: ``i``, or, with ``expect`` (the name the
         editor saw at ``i``), wherever the keypoint of that name is now (another browser may have
@@ -727,7 +774,8 @@ class Studio:
 
     def move_keypoint(self, i: int, position: Sequence[float], role: str | None = None,
                       expect: str | None = None) -> int:
-        """Move keypoint ``i`` to the cloud point nearest ``position`` (snap); returns that point's index."""
+        """Move keypoint ``i`` to the cloud point nearest ``position`` (snap); returns that point's index.
+        Its part stays; its views, clicks of the point it was, are dropped (undo brings them back)."""
         scene = self.scene()
         p = nearest_point(scene.cloud.points, position)
 

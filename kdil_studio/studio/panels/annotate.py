@@ -5,11 +5,14 @@ from __future__ import annotations
 from typing import Any
 
 NONE = "-"
-KP_BUTTONS = ("Up", "Down", "Delete", "Clear")
+KP_BUTTONS = ("Up", "Down", "Delete", "Drop views", "Clear")
 HISTORY_BUTTONS = ("Undo", "Redo")
 HELP = ("**Annotate**: click the object in the 3D view to add a keypoint (only its points are picked), or "
         "sample K keypoints by FPS below. Select a keypoint to rename (Enter), put in a part, move (gizmo), "
-        "reorder or delete it. Every edit is saved to `templates/<object>.json`, the file training uses.")
+        "reorder or delete it. On other frames (another episode shows the object turned), set *Click does* to "
+        "*add view of keypoint* and click each keypoint where it is: its feature becomes the mean of its views, "
+        "which matches more reliably than one view's. Every edit is saved to `templates/<object>.json`, the "
+        "file training uses.")
 
 
 class AnnotatePanel:

@@ -17,6 +17,8 @@ KEYPOINT_COLOR = (255, 215, 0)
 """Gold: template keypoints on their own frame."""
 SELECTED_COLOR = (255, 0, 255)
 """Magenta: the selected keypoint."""
+VIEW_COLOR = (0, 206, 209)
+"""Turquoise: keypoints' views clicked on this frame (*Add view*)."""
 METHODS = (("top1", "top-1", TOP1_COLOR), ("coarse", "coarse", COARSE_COLOR), ("fine", "fine", FINE_COLOR))
 """(key, label, colour) of each method drawn."""
 HELP = ("**Inspect**: *Heatmap* colours the cloud by how much each point looks like the chosen keypoint. "
@@ -34,7 +36,7 @@ def legend_html() -> str:
     """The match legend (always shown): a swatch per method and the template markers."""
     items = "".join(f"{_swatch(c)}{label}" for _, label, c in METHODS)
     return (f'<div style="font-size:0.8em">{items}{_swatch(KEYPOINT_COLOR)}template (its own frame)'
-            f'{_swatch(SELECTED_COLOR)}selected</div>')
+            f'{_swatch(VIEW_COLOR)}views (this frame){_swatch(SELECTED_COLOR)}selected</div>')
 
 
 def scale_html(what: str) -> str:

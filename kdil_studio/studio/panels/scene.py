@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from typing import Any
 
-CLICK_MODES = ("add keypoint", "select object", "nothing")
-"""What a click in the 3D view does."""
+CLICK_MODES = ("add keypoint", "add view of keypoint", "select object", "nothing")
+"""What a click in the 3D view does (*add view of keypoint*: the selected keypoint is this point,
+seen on this frame; the next keypoint is selected)."""
 NONE = "-"
 """Dropdown value meaning "nothing to choose yet"."""
 HELP = ("**Scene**: choose the dataset, episode and frame, and the object to annotate (or set *Click does* "
@@ -24,7 +25,8 @@ class ScenePanel:
         self.frame = gui.add_slider("Frame", min=0, max=1, step=1, initial_value=0)
         self.object = gui.add_dropdown("Object", [NONE], initial_value=NONE)
         self.click_mode = gui.add_dropdown("Click does", CLICK_MODES, initial_value=CLICK_MODES[0],
-                                           hint="add keypoint: only the selected object's points are picked")
+                                           hint="add keypoint: only the selected object's points are picked; add view of "
+                                                "keypoint: on another frame, click where the selected keypoint is")
         self.color_mode = gui.add_dropdown("Color by", ("rgb", "pca", "similarity"), initial_value=color_mode)
         self.point_size = gui.add_slider("Point size (mm)", min=1.0, max=12.0, step=0.5, initial_value=point_size_mm)
         with gui.add_folder("Cameras", expand_by_default=False):
