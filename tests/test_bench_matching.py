@@ -168,8 +168,11 @@ def test_shipped_templates_build_and_validate(tmp_path):
 
     weights = tmp_path / "random.pt"
     save_weights(DenseNet(DenseConfig()), weights, training={})
-    report = build_shipped_templates(tmp_path / "templates", weights=weights)
+    report = build_shipped_templates(tmp_path / "templates", weights=weights, views=3)
     assert set(report) == set(OBJECTS)
+    # each keypoint's feature averages the layouts that see it: most see it in all three
+    assert all(1 <= v <= 3 for info in report.values() for v in info["views"])
+    assert sum(v == 3 for v in report["mug"]["views"]) >= len(report["mug"]["views"]) // 2
     for stem, info in report.items():
         template = KnowledgeTemplate.load(info["path"])
         assert template.category == stem and template.name == f"{stem}-{info['kind']}"
@@ -189,6 +192,37 @@ def test_shipped_templates_build_and_validate(tmp_path):
     assert {k: [mug.names[i] for i in v] for k, v in mug.parts.items()} == {
         "body": ["rim_handle", "rim_left", "rim_opposite", "rim_right"],
         "handle": ["handle_top", "handle_outer", "handle_bottom"]}
+
+
+def test_located_features_are_of_the_same_object_point_in_other_layouts():
+    """A template keypoint's views come from the cloud point of the same body nearest its
+    body-frame point in another layout (the drawer's tray wherever it slid), within the radius."""
+    from kdil_studio.bench.shipped_templates import VISIBLE_RADIUS_M, located_features, template_scene
+
+    def indexed(scene):  # feature = the point's index + 1, to see which point was taken
+        return scene.with_features(np.arange(1, len(scene.cloud) + 1, dtype=np.float32)[:, None])
+
+    for task in ("mug", "drawer"):
+        env, scene = template_scene(task, None, 0)
+        role = env.roles.index(task)
+        scene = indexed(scene)
+        built = build_template(env, scene, role, FeatureBackend("id", 1, ""), kind="fps")
+        env.close()
+        local = scene.body_frame_points()[built.indices]
+        for seed in (1, 2):
+            other_env, other = template_scene(task, None, seed)
+            other_env.close()
+            other = indexed(other)
+            found = located_features(scene, built.indices, [other], role)
+            assert sum(len(f) for f in found) >= len(found) // 2  # most keypoints are seen again
+            points = other.body_frame_points()
+            for k, features in enumerate(found):
+                body = scene.body[built.indices[k]]
+                same = np.flatnonzero((other.object_index == role) & (other.body == body))
+                for feature in features:
+                    j = int(feature[0]) - 1
+                    assert j in same and np.linalg.norm(points[j] - local[k]) <= VISIBLE_RADIUS_M
+                    assert j == same[np.argmin(np.linalg.norm(points[same] - local[k], axis=1))]
 
 
 def test_hidden_keypoints_are_those_the_cloud_does_not_show(envs):

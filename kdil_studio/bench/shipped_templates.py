@@ -16,6 +16,11 @@ the named backend; :func:`kdil_studio.bench.scenes.render_scene`):
   color + feature inside the object's segmentation mask
   (:func:`kdil_studio.template.sampling.sample_keypoints`).
 
+The shipped files then average each keypoint's feature over :data:`SHIPPED_VIEWS` layouts
+of the same instance (:func:`located_features`, :meth:`KnowledgeTemplate.with_views`): a
+feature from one view carries that view's bias. The benchmark's named and FPS templates
+(:func:`build_template` alone) stay single-view, the paper's protocol.
+
 :func:`build_shipped_templates` writes the files and says which rule each one used.
 """
 
@@ -27,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from kdil_studio.errors import InputError
-from kdil_studio.template.model import FeatureBackend, KnowledgeTemplate, Provenance, template_from_cloud
+from kdil_studio.template.model import MAX_VIEWS, FeatureBackend, KnowledgeTemplate, Provenance, template_from_cloud
 from kdil_studio.template.sampling import sample_keypoints
 
 TEMPLATE_SEED = 0
@@ -43,6 +48,10 @@ PART_OBJECTS = ("mug", "tool")
 parts, 12 scan poses, MuJoCo textured, shipped template, mean over its keypoints, parts off /
 on: GSO mug 1.97 / 1.53 cm, YCB mug 1.00 / 0.97; fork 1.66 / 1.62, spoon 3.12 / 3.05,
 spatula 4.16 / 3.84 (docs/appearance.md, section 5e)."""
+SHIPPED_VIEWS = 8
+"""Layouts (reset seeds ``TEMPLATE_SEED + i``) of the seen instance whose features a shipped
+keypoint averages, where it is visible. Chosen on the simulated unseen instances
+(docs/appearance.md, section 5f)."""
 OBJECTS: dict[str, tuple[str, str]] = {
     "mug": ("mug", "mug"),
     "coaster": ("mug", "coaster"),
@@ -132,8 +141,31 @@ def build_template(
     return BuiltTemplate(template=template, kind=kind, indices=np.asarray(idx, dtype=np.int64))
 
 
+def located_features(scene, indices: np.ndarray, others, role_index: int) -> list[list[np.ndarray]]:
+    """Per keypoint at cloud index ``indices[k]`` of ``scene``, the (D,) features of the same
+    point of object ``role_index`` in each scene of ``others`` (the same model in other layouts)
+    that sees it: the object's cloud point of the same body nearest the keypoint's body-frame
+    point, within :data:`VISIBLE_RADIUS_M` (a drawer's tray point is found wherever the tray slid)."""
+    local = scene.body_frame_points()[indices]
+    body = scene.body[indices]
+    found: list[list[np.ndarray]] = [[] for _ in indices]
+    for other in others:
+        points = other.body_frame_points()
+        on = other.object_index == role_index
+        for k, (b, p) in enumerate(zip(body, local)):
+            candidates = np.flatnonzero(on & (other.body == b))
+            if candidates.size == 0:
+                continue
+            d = np.linalg.norm(points[candidates] - p, axis=1)
+            j = int(np.argmin(d))
+            if d[j] <= VISIBLE_RADIUS_M:
+                found[k].append(other.cloud.features[candidates[j]])
+    return found
+
+
 def build_shipped_templates(
     out_dir: Path | None = None, backend: str = "kdil-dense", weights: Path | None = None, seed: int = 0,
+    views: int = SHIPPED_VIEWS,
 ) -> dict[str, dict]:
     """Build and write ``<out_dir>/<object>.json`` for every object of :data:`OBJECTS`.
 
@@ -143,10 +175,13 @@ def build_shipped_templates(
         backend: feature backend registry name.
         weights: the backend's weights, or None for its shipped ones.
         seed: seed of the FPS first pick and of the depth noise.
+        views: layouts each keypoint's feature averages (1: the template scene's alone).
 
     Returns:
-        object -> {"path", "kind" ("named" | "fps"), "keypoints" (names)}.
+        object -> {"path", "kind" ("named" | "fps"), "keypoints" (names), "views" (per keypoint)}.
     """
+    if not 1 <= views <= MAX_VIEWS:
+        raise InputError(f"views must be in [1, {MAX_VIEWS}], got {views}")
     from kdil_studio.features.registry import get_extractor
 
     from kdil_studio.template.packaged import SHIPPED_DIR
@@ -157,14 +192,23 @@ def build_shipped_templates(
     scenes: dict[str, tuple] = {}
     for stem, (task, role) in OBJECTS.items():
         if task not in scenes:
-            scenes[task] = template_scene(task, extractor, TEMPLATE_SEED, rng_seed=seed)
-        env, scene = scenes[task]
-        built = build_template(env, scene, env.roles.index(role), extractor.backend(), kind="auto", seed=seed)
-        template = built.template  # named "<category>-<kind>"; the category is the stem
+            env, scene = template_scene(task, extractor, TEMPLATE_SEED, rng_seed=seed)
+            others = []
+            for i in range(1, views):
+                other_env, other = template_scene(task, extractor, TEMPLATE_SEED + i, rng_seed=seed)
+                other_env.close()
+                others.append(other)
+            scenes[task] = (env, scene, others)
+        env, scene, others = scenes[task]
+        role_index = env.roles.index(role)
+        built = build_template(env, scene, role_index, extractor.backend(), kind="auto", seed=seed)
+        # named "<category>-<kind>"; the category is the stem
+        template = built.template.with_views(located_features(scene, built.indices, others, role_index))
         path = out_dir / f"{stem}.json"
         template.save(path)
         KnowledgeTemplate.load(path)  # what we ship must read back
-        report[stem] = {"path": str(path), "kind": built.kind, "keypoints": template.names}
-    for env, _ in scenes.values():
+        report[stem] = {"path": str(path), "kind": built.kind, "keypoints": template.names,
+                        "views": [kp.views for kp in template.keypoints]}
+    for env, _, _ in scenes.values():
         env.close()
     return report
