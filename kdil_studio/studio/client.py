@@ -27,9 +27,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from kdil_studio.errors import KdilError, os_error_message
+from kdil_studio.session.templates import draft_feature
 from kdil_studio.studio.events import Change, Click
 from kdil_studio.studio.panels.annotate import AnnotatePanel
-from kdil_studio.session.templates import draft_feature
 from kdil_studio.studio.panels.inspect import (KEYPOINT_COLOR, METHODS, SELECTED_COLOR, FINE_COLOR, VIEW_COLOR,
                                                InspectPanel, scale_html)
 from kdil_studio.studio.panels.scene import NONE, ScenePanel

@@ -113,6 +113,7 @@ class Keypoint:
         if isinstance(self.views, bool) or not isinstance(self.views, (int, np.integer)) \
                 or not 1 <= self.views <= MAX_VIEWS:
             raise InputError(f"keypoint {self.name}: views must be an integer in [1, {MAX_VIEWS}], got {self.views!r}")
+        object.__setattr__(self, "views", int(self.views))
         if self.part is not None:
             check_name(self.part, f"keypoint {self.name}: part")
         position = np.array(self.position, dtype=np.float32)
