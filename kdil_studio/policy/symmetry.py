@@ -28,13 +28,13 @@ centroid is at least this fraction of the group's largest (so never a centre poi
 
 def symmetric_groups(keypoint_roles: Sequence[str], roles: Sequence[str], keypoints: np.ndarray
                      ) -> tuple[tuple[int, ...], ...]:
-    """Index groups of the keypoints of ``roles``, reference first, from one observation.
+    """Index groups of the keypoints of ``roles``, reference first, from one set of positions.
 
     Args:
         keypoint_roles: the role of each of the K keypoints, in observation order.
         roles: the yaw-symmetric roles (:attr:`kdil_studio.sim.tasks.Task.yaw_symmetric`).
-        keypoints: (K, 3) one observation in that order (a training episode's first frame),
-            which picks each group's reference keypoint.
+        keypoints: (K, 3) positions in that order, metres (the templates' own, or a training
+            episode's first frame), which pick each group's reference keypoint.
 
     Returns:
         One tuple per role: the role's keypoint indices, its reference keypoint first,

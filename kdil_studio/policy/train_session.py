@@ -19,6 +19,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
+
 from kdil_studio.data.verify import require_intact
 from kdil_studio.errors import InputError, NotFoundError
 from kdil_studio.fanout import RaySpec, Retry
@@ -104,7 +106,7 @@ def train_session(session: str, obs: str = "fine", steps: int = 1000, device: st
         run: run name (default ``<task>_<obs>_s<seed>``).
         config: policy config (default ``PolicyConfig()``); ``obs_source`` is set to ``obs``
             and ``yaw_symmetric`` from the task's symmetric roles (reference keypoints
-            picked on the first demonstration).
+            picked on the templates' own positions; for ``oracle``, on the first demonstration's).
         templates_dir: where ``<role>.json`` live (default the session's ``templates/``).
         max_demos: train on the first ``max_demos`` training episodes (datasets in name
             order, episodes in order); default all of them.
@@ -144,8 +146,10 @@ def train_session(session: str, obs: str = "fine", steps: int = 1000, device: st
     keypoint_names = _keypoint_names(observer, sess, plan["train"][0])
     keypoint_roles = [n.split("/", 1)[0] for n in keypoint_names] if obs == "oracle" else \
         [r for r, t in zip(roles, observer.templates) for _ in t.keypoints]
-    config = config.replace(yaw_symmetric=symmetric_groups(keypoint_roles, task.yaw_symmetric,
-                                                           train_eps[0].keypoints))
+    # the templates' positions are the geometry as annotated; a matched observation of a plain disc
+    # may put its edge keypoints anywhere on the rim, bunched, so that the centre looks like an edge
+    reference = train_eps[0].keypoints if obs == "oracle" else np.concatenate([t.positions for t in observer.templates])
+    config = config.replace(yaw_symmetric=symmetric_groups(keypoint_roles, task.yaw_symmetric, reference))
     run_info = {"format": RUN_FORMAT, "version": RUN_VERSION, "session": sess.name, "task": task.to_dict(),
                 "obs": obs, "roles": roles, "device": device,
                 "templates": {r: t["sha256"] for r, t in plan["templates"].items()},
