@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from scipy.spatial import cKDTree
 
 from kdil_studio.bench import matching_accuracy as ma
@@ -158,6 +159,24 @@ def test_scan_loader_renders_onto_the_mesh_surface():
     assert on.sum() > 2000
     dist, _ = cKDTree(scans.surface_points(spec)).query(scene.body_frame_points()[on])
     assert np.percentile(dist, 99) < 0.003 and np.median(dist) < 0.0015
+
+
+@pytest.mark.skipif(scans.meshes_root() is None, reason=f"no meshes at {scans.MESHES_DIR}")
+def test_scan_rows_have_the_fps_template_with_and_without_extra_views(tmp_path):
+    """scans.run on one scan, 3 poses: the FPS template, the same with EXTRA_VIEWS more views (other
+    features, the same 2 matched poses) and the shipped template; the oracle matches the FPS one."""
+    from kdil_studio.features.dense import DenseConfig, DenseNet, save_weights
+    from kdil_studio.features.registry import get_extractor
+
+    torch.manual_seed(0)
+    save_weights(DenseNet(DenseConfig()), tmp_path / "random.pt", training={})
+    extractor = get_extractor("kdil-dense", weights=tmp_path / "random.pt")
+    rows, info = scans.run(extractor, n_poses=3, folders=("mug_gso_cole_blue",))
+    got = {(r["backend"], r["template"]) for r in rows if r["table"] == "in" and r["method"] == "top1"}
+    assert got == {("kdil-dense", "fps"), ("kdil-dense", "fps+views"), ("oracle", "fps")}  # random weights: no shipped
+    top1 = {r["template"]: r for r in rows if r["table"] == "in" and r["method"] == "top1" and r["backend"] != "oracle"}
+    assert top1["fps"]["n_scenes"] == top1["fps+views"]["n_scenes"] == 2
+    assert top1["fps"]["mean_error_cm"] != top1["fps+views"]["mean_error_cm"]  # the views changed the features
 
 
 def test_shipped_templates_build_and_validate(tmp_path):

@@ -17,7 +17,10 @@ metres (``mug_ycb_025`` is in centimetres; the cabinet is scaled to :data:`CABIN
 wide), centred on its footprint and set on the table. It is rendered in ``n_poses``
 random table poses (yaw + position; the cabinet's front turned toward the cameras ±30°),
 both cameras fused, depth noise on. A template (FPS, K = 12) is built on pose 0 and
-matched on all the others. Ground truth: each keypoint's noise-free surface point at its
+matched on all the others; template ``fps+views`` is the same with each keypoint's feature
+averaged over :data:`EXTRA_VIEWS` more views, the same body point in as many more random poses
+(not among the matched ones; :func:`~kdil_studio.bench.shipped_templates.located_features`), as
+a user's *add view of keypoint* clicks would give it (docs/appearance.md, section 5f). Ground truth: each keypoint's noise-free surface point at its
 source pixel, in the object frame, moved by the known pose. The oracle row uses the
 object-frame coordinates (divided by the half extent) as features. On the mugs and tools the
 shipped templates (``templates/mug.json``, ``tool.json``, made on the simulated seen
@@ -54,6 +57,9 @@ CABINET_WIDTH_M = 0.40
 """The LIBERO cabinet is in its own units; scaled to this width (README: about 0.4 m)."""
 N_POSES = 31
 """Poses per object in a full run: pose 0 makes the template, the other 30 are matched (issue: ≥ 30)."""
+EXTRA_VIEWS = 4
+"""Extra poses of the ``fps+views`` template: one view is a draw (on the GSO mug one extra pose
+moved the error by -0.7 to +0.2 cm), four average it out (docs/appearance.md, section 5f)."""
 N_POSES_QUICK = 6
 """Poses per object with ``--quick``."""
 SCAN_WORKSPACE = Box(np.array([0.25, -0.36, -0.01], dtype=np.float32), np.array([0.95, 0.36, 0.42], dtype=np.float32))
@@ -421,6 +427,7 @@ def run(extractor, quick: bool = False, seed: int = 0, n_poses: int | None = Non
                 template = template_from_cloud(scene.cloud, idx, name=f"{spec.folder}-fps", category=category,
                                                backend=backend, provenance=Provenance.now())
                 kp_obj = body_points_at(scene, world, template)
+                viewed = template.with_views(extra_views(world, extractor, scene, idx, seed, spec))
                 of = _oracle(kp_obj, np.ones(len(kp_obj), bool), half)
                 otemplate = KnowledgeTemplate(
                     name=template.name + "-oracle", category=category, backend=FeatureBackend(ORACLE, 5, ""),
@@ -431,7 +438,7 @@ def run(extractor, quick: bool = False, seed: int = 0, n_poses: int | None = Non
                 continue
             T = world.pose()
             truth = (kp_obj @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
-            templates, truths = {"fps": template}, {"fps": truth}
+            templates, truths = {"fps": template, "fps+views": viewed}, {"fps": truth, "fps+views": truth}
             if cross is not None:
                 lab = np.stack([labels[spec.folder][name] for name in cross.names])
                 templates["shipped"], truths["shipped"] = cross, (lab @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
@@ -447,6 +454,22 @@ def run(extractor, quick: bool = False, seed: int = 0, n_poses: int | None = Non
         if on_handle is not None:
             info[category]["shipped_handle_on_handle"] = on_handle.rates()
     return tally.rows(ROW_FIELDS), info
+
+
+def extra_views(world: ScanWorld, extractor, scene: EvalScene, indices: np.ndarray, seed: int,
+                spec: ScanSpec) -> list[list[np.ndarray]]:
+    """Per keypoint at cloud ``indices`` of ``scene``, its features in :data:`EXTRA_VIEWS` more
+    renders of ``world`` in random poses of their own stream (``[seed, len(folder), 1]``, not the
+    bench's poses) that see it; leaves the world in the last of those poses."""
+    from kdil_studio.bench.shipped_templates import located_features
+
+    rng = np.random.default_rng([seed, len(spec.folder), 1])
+    others = []
+    for i in range(EXTRA_VIEWS):
+        world.set_pose(*random_pose(spec.kind, rng))
+        others.append(render_scene(world, extractor, np.random.default_rng([seed, 1_000_000 + i]), voxel=VOXEL_M,
+                                   workspace=SCAN_WORKSPACE, seed=1_000_000 + i))
+    return located_features(scene, indices, others, 0)
 
 
 def labelled_surfaces(root: Path | None = None) -> dict[str, tuple[str, np.ndarray]]:
