@@ -13,9 +13,11 @@ from kdil_studio.template.model import Keypoint
 folder, n, rendering = sys.argv[1], int(sys.argv[2]), sys.argv[3]
 template, _, items, T0 = cached_scenes(folder, rendering, n)
 test = items[10:]
-for m in [0, 1, 2, 4, 9]:
+runs = [("pose 0 + %d more views averaged" % m, items[:m]) for m in [0, 1, 2, 4, 9]]
+runs += [("pose 0 + pose %d" % items[i][2], [items[i]]) for i in range(10)]  # which one extra view
+for label, extra in runs:
     feats = [template.features / np.linalg.norm(template.features, axis=1, keepdims=True)]
-    for cloud, truth, _, _ in items[:m]:
+    for cloud, truth, _, _ in extra:
         d, idx = cKDTree(cloud.points).query(truth)
         f = cloud.features[idx] / np.linalg.norm(cloud.features[idx], axis=1, keepdims=True)
         feats.append(np.where((d < 0.005)[:, None], f, np.nan))
@@ -26,4 +28,4 @@ for m in [0, 1, 2, 4, 9]:
         c = match(t, cloud, method="coarse", seed=j); f = match(t, cloud, method="fine", seed=j)
         ec.append(np.linalg.norm(c.positions - truth, axis=1).mean()); ef.append(np.linalg.norm(f.positions - truth, axis=1))
     ef = np.concatenate(ef)
-    print(f"pose 0 + {m} more views averaged: coarse {100*np.mean(ec):.2f} c+f {100*ef.mean():.2f} / {100*np.mean(ef < 0.03):.0f} % on poses 11-30", flush=True)
+    print(f"{label}: coarse {100*np.mean(ec):.2f} c+f {100*ef.mean():.2f} / {100*np.mean(ef < 0.03):.0f} % on poses 11-30", flush=True)
