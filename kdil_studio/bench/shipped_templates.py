@@ -152,8 +152,9 @@ def located_features(scene, indices: np.ndarray, others, role_index: int) -> lis
     for other in others:
         points = other.body_frame_points()
         on = other.object_index == role_index
+        of_body = {b: np.flatnonzero(on & (other.body == b)) for b in np.unique(body)}
         for k, (b, p) in enumerate(zip(body, local)):
-            candidates = np.flatnonzero(on & (other.body == b))
+            candidates = of_body[b]
             if candidates.size == 0:
                 continue
             d = np.linalg.norm(points[candidates] - p, axis=1)

@@ -61,16 +61,22 @@ def template_hashes(templates_dir: str | Path, roles: Sequence[str]) -> dict[str
     return {role: file_hash(template_path(templates_dir, role)) for role in roles}
 
 
+def draft_views(kp: dict[str, Any]) -> int:
+    """How many observations a draft keypoint's template feature averages (:func:`draft_feature`)."""
+    return int(kp.get("prior_views", 1)) + len(kp.get("views") or [])
+
+
 def draft_feature(kp: dict[str, Any]) -> tuple[list[float], int]:
     """(feature, views) of a draft keypoint: its own feature, counted ``prior_views`` times (a
     keypoint started from a template file whose feature already averaged that many), averaged
     with the features of its ``views`` (the same point clicked on other frames) by
     :func:`~kdil_studio.template.model.mean_feature`; unchanged without views."""
-    prior, views = int(kp.get("prior_views", 1)), kp.get("views") or []
+    views = kp.get("views") or []
     if not views:
-        return kp["feature"], prior
+        return kp["feature"], draft_views(kp)
     rows = [kp["feature"], *(v["feature"] for v in views)]
-    return mean_feature(rows, [prior] + [1] * len(views)).tolist(), prior + len(views)
+    weights = [int(kp.get("prior_views", 1))] + [1] * len(views)
+    return mean_feature(rows, weights).tolist(), draft_views(kp)
 
 
 def draft_template(draft: dict[str, Any], role: str, session: str | None) -> KnowledgeTemplate:

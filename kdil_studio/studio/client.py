@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from kdil_studio.errors import KdilError, os_error_message
-from kdil_studio.session.templates import draft_feature
+from kdil_studio.session.templates import draft_views
 from kdil_studio.studio.events import Change, Click
 from kdil_studio.studio.panels.annotate import AnnotatePanel
 from kdil_studio.studio.panels.inspect import (KEYPOINT_COLOR, METHODS, SELECTED_COLOR, FINE_COLOR, VIEW_COLOR,
@@ -541,7 +541,7 @@ class ClientUI:
         if self._shown_selection != before:
             a.part.value = (kps[sel].get("part") or "") if sel_label != NONE else ""
         rows = ["| # | name | part | views | x mm | y mm | z mm |", "|---|---|---|---|---|---|---|"]
-        rows += [f"| {j} | {kp['name']} | {kp.get('part') or '-'} | {draft_feature(kp)[1]} | "
+        rows += [f"| {j} | {kp['name']} | {kp.get('part') or '-'} | {draft_views(kp)} | "
                  + " | ".join(f"{1000 * c:.1f}" for c in kp["position"]) + " |" for j, kp in enumerate(kps)]
         src = draft.get("source")
         where = "" if not src else f" from {src['template']}" if "template" in src else \
@@ -645,8 +645,7 @@ class ClientUI:
             self._gizmo = None
         src = draft.get("source")
         key = st.key
-        here = src is None or "template" not in src and (src["dataset"], src["episode"], src["frame"]) == \
-            (key.dataset, key.episode, key.frame)
+        here = src is None or "template" not in src and key.names(src)
         if kps and not here:
             self._draw_views(kps, sel, key)
         if not kps or (not here and self.match_shown()):
@@ -671,9 +670,8 @@ class ClientUI:
     def _draw_views(self, kps: list[dict[str, Any]], sel: int | None, key: FrameKey) -> None:
         """Markers and labels of the keypoints' views made on frame ``key``."""
         api = self.client.scene
-        here = {"dataset": key.dataset, "episode": key.episode, "frame": key.frame}
         shown = [(j, kp["name"], v["position"]) for j, kp in enumerate(kps) for v in kp.get("views", [])
-                 if {n: v[n] for n in here} == here]
+                 if key.names(v)]
         if not shown:
             return
         colors = np.array([SELECTED_COLOR if j == sel else VIEW_COLOR for j, _, _ in shown], np.uint8)

@@ -600,7 +600,7 @@ class Studio:
             if "template" in src:
                 raise InputError(f"template {tpl['name']!r} was started from {src['template']}, made on another "
                                  "frame; rename, reorder or delete its keypoints, or clear it to annotate this frame")
-            if (src["dataset"], src["episode"], src["frame"]) != (key.dataset, key.episode, key.frame):
+            if not key.names(src):
                 raise InputError(
                     f"template {tpl['name']!r} is built on {src['dataset']} episode {src['episode']} frame "
                     f"{src['frame']}; go to that frame to edit it, or clear it first")
@@ -626,9 +626,8 @@ class Studio:
         """Mark the draft as made on the current frame (keeping its creation time if it already was)."""
         key = self.key
         src = tpl.get("source") or {}
-        here = {"dataset": key.dataset, "episode": key.episode, "frame": key.frame}
-        created = src.get("created") if all(src.get(k) == v for k, v in here.items()) and tpl["keypoints"] else None
-        tpl["source"] = {**here, "created": created or datetime.now(timezone.utc).isoformat(timespec="seconds")}
+        created = src.get("created") if key.names(src) and tpl["keypoints"] else None
+        tpl["source"] = {**key.to_dict(), "created": created or datetime.now(timezone.utc).isoformat(timespec="seconds")}
         tpl["backend"] = self.backend_dict()
 
     @staticmethod
@@ -683,19 +682,18 @@ class Studio:
 
         def change(tpl: dict) -> int:
             k = self._index(tpl, i, expect)
-            kp, src = tpl["keypoints"][k], tpl["source"] or {}
-            if (src.get("dataset"), src.get("episode"), src.get("frame")) == (key.dataset, key.episode, key.frame):
+            kp = tpl["keypoints"][k]
+            if key.names(tpl["source"] or {}):
                 raise InputError(f"this is the frame template {tpl['name']!r} is made on; a view is the same point "
                                  "clicked on another frame (another episode shows it from another side)")
             if tpl.get("backend") != self.backend_dict():
                 raise InputError(f"template {tpl['name']!r} was made with another feature backend; its views must "
                                  "come from the same one")
-            here = {"dataset": key.dataset, "episode": key.episode, "frame": key.frame}
-            views = [v for v in kp.get("views", []) if {n: v[n] for n in here} != here]
+            views = [v for v in kp.get("views", []) if not key.names(v)]
             if kp.get("prior_views", 1) + len(views) + 1 > MAX_VIEWS:
                 raise InputError(f"keypoint {kp['name']!r} already averages {MAX_VIEWS} views")
             c = scene.cloud
-            views.append({**here, "point": int(point_index), "position": [float(x) for x in c.points[point_index]],
+            views.append({**key.to_dict(), "point": int(point_index), "position": [float(x) for x in c.points[point_index]],
                           "feature": [float(f"{x:.9g}") for x in c.features[point_index]]})
             kp["views"] = views
             return k

@@ -33,6 +33,14 @@ class FrameKey:
         """``mug_seen.zarr e3 f0``: how the studio lists a frame."""
         return f"{self.dataset} e{self.episode} f{self.frame}"
 
+    def names(self, d: dict) -> bool:
+        """Whether ``d`` (a draft's source or a keypoint's view) names this frame."""
+        return (d.get("dataset"), d.get("episode"), d.get("frame")) == (self.dataset, self.episode, self.frame)
+
+    def to_dict(self) -> dict:
+        """``{"dataset", "episode", "frame"}``, as drafts record a frame."""
+        return {"dataset": self.dataset, "episode": self.episode, "frame": self.frame}
+
 
 @dataclass
 class FrameScene:
