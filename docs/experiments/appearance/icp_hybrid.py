@@ -39,40 +39,46 @@ def turned(M0, c, deg):
     M = M0.copy(); M[:3, :3] = Rz @ M[:3, :3]; M[:3, 3] = Rz @ (M[:3, 3] - c) + c
     return M
 
-rows = [("mug_gso_cole_blue", r) for r in ("mujoco/textured", "mujoco/untextured", "raycast/flat")] + \
-       [("mug_ycb_025", r) for r in ("mujoco/textured", "mujoco/untextured", "raycast/flat")] + \
-       [(f, "mujoco/textured") for f in ("tool_ycb_030_fork", "tool_ycb_031_spoon", "tool_ycb_033_spatula")]
-for folder, rendering in rows:
-    template, kp_obj, items, T0 = cached_scenes(folder, rendering, 31)
-    spec = next(s for s in scans.SCANS if s.folder == folder)
-    world = scans.ScanWorld(spec, rendering=rendering)
-    world.set_pose(*scans.random_pose(spec.kind, np.random.default_rng([SEED, len(spec.folder)])))
-    scene = render_scene(world, None, np.random.default_rng([SEED, 0]), voxel=VOXEL_M, workspace=scans.SCAN_WORKSPACE, seed=0)
-    world.close()
-    P = scene.cloud.points
-    kp = template.positions.astype(np.float64)
-    lo, hi = kp.min(0) - 0.01, kp.max(0) + 0.01
-    src = P[np.all((P >= lo) & (P <= hi), 1) & ~scene.table].astype(np.float64)
-    out = {}
-    for cloud, truth, j, T in items:
-        f = match(template, cloud, method="fine", seed=j)
-        c = match(template, cloud, method="coarse", seed=j)
-        M0 = f.transform.matrix().astype(np.float64)
-        cen = (M0[:3, :3] @ src.mean(0)) + M0[:3, 3]
-        cands = [M0, icp(src, cloud.points, M0)] + [icp(src, cloud.points, turned(M0, cen, d)) for d in (-20, -10, 10, 20)]
-        tree = cKDTree(cloud.points)
-        g = np.array([np.mean(np.exp(-(tree.query((M[:3, :3] @ src.T).T + M[:3, 3])[0] / 0.003) ** 2)) for M in cands])
-        sim = cosine_similarity(torch.from_numpy(template.features), torch.from_numpy(cloud.features))
-        pred = np.stack([(M[:3, :3] @ kp.T).T + M[:3, 3] for M in cands]).astype(np.float32)
-        v = verify(torch.from_numpy(pred), torch.from_numpy(cloud.points), sim, P_).numpy()
-        err = np.linalg.norm(pred - truth[None], axis=2)  # (C, K)
-        out.setdefault("coarse", []).append(np.linalg.norm(c.positions - truth, axis=1))
-        out.setdefault("c+f", []).append(np.linalg.norm(f.positions - truth, axis=1))
-        out.setdefault("icp", []).append(err[1])
-        for tau in (0.5, 1.0, 2.0):
-            ok = v >= v[0] - tau
-            out.setdefault(f"geo|v>=v0-{tau}", []).append(err[int(np.argmax(np.where(ok, g, -1)))])
-        out.setdefault("g*v", []).append(err[int(np.argmax(g * v))])
-        out.setdefault("icp-if-both-up", []).append(err[1] if (g[1] > g[0] and v[1] >= v[0] - 0.5) else err[0])
-    cells = [f"{k} {100 * np.concatenate(e).mean():.2f}/{100 * np.mean(np.concatenate(e) < 0.03):.0f}" for k, e in out.items()]
-    print(f"{folder} {rendering}: " + " | ".join(cells), flush=True)
+
+def main():
+    rows = [("mug_gso_cole_blue", r) for r in ("mujoco/textured", "mujoco/untextured", "raycast/flat")] + \
+           [("mug_ycb_025", r) for r in ("mujoco/textured", "mujoco/untextured", "raycast/flat")] + \
+           [(f, "mujoco/textured") for f in ("tool_ycb_030_fork", "tool_ycb_031_spoon", "tool_ycb_033_spatula")]
+    for folder, rendering in rows:
+        template, kp_obj, items, T0 = cached_scenes(folder, rendering, 31)
+        spec = next(s for s in scans.SCANS if s.folder == folder)
+        world = scans.ScanWorld(spec, rendering=rendering)
+        world.set_pose(*scans.random_pose(spec.kind, np.random.default_rng([SEED, len(spec.folder)])))
+        scene = render_scene(world, None, np.random.default_rng([SEED, 0]), voxel=VOXEL_M, workspace=scans.SCAN_WORKSPACE, seed=0)
+        world.close()
+        P = scene.cloud.points
+        kp = template.positions.astype(np.float64)
+        lo, hi = kp.min(0) - 0.01, kp.max(0) + 0.01
+        src = P[np.all((P >= lo) & (P <= hi), 1) & ~scene.table].astype(np.float64)
+        out = {}
+        for cloud, truth, j, T in items:
+            f = match(template, cloud, method="fine", seed=j)
+            c = match(template, cloud, method="coarse", seed=j)
+            M0 = f.transform.matrix().astype(np.float64)
+            cen = (M0[:3, :3] @ src.mean(0)) + M0[:3, 3]
+            cands = [M0, icp(src, cloud.points, M0)] + [icp(src, cloud.points, turned(M0, cen, d)) for d in (-20, -10, 10, 20)]
+            tree = cKDTree(cloud.points)
+            g = np.array([np.mean(np.exp(-(tree.query((M[:3, :3] @ src.T).T + M[:3, 3])[0] / 0.003) ** 2)) for M in cands])
+            sim = cosine_similarity(torch.from_numpy(template.features), torch.from_numpy(cloud.features))
+            pred = np.stack([(M[:3, :3] @ kp.T).T + M[:3, 3] for M in cands]).astype(np.float32)
+            v = verify(torch.from_numpy(pred), torch.from_numpy(cloud.points), sim, P_).numpy()
+            err = np.linalg.norm(pred - truth[None], axis=2)  # (C, K)
+            out.setdefault("coarse", []).append(np.linalg.norm(c.positions - truth, axis=1))
+            out.setdefault("c+f", []).append(np.linalg.norm(f.positions - truth, axis=1))
+            out.setdefault("icp", []).append(err[1])
+            for tau in (0.5, 1.0, 2.0):
+                ok = v >= v[0] - tau
+                out.setdefault(f"geo|v>=v0-{tau}", []).append(err[int(np.argmax(np.where(ok, g, -1)))])
+            out.setdefault("g*v", []).append(err[int(np.argmax(g * v))])
+            out.setdefault("icp-if-both-up", []).append(err[1] if (g[1] > g[0] and v[1] >= v[0] - 0.5) else err[0])
+        cells = [f"{k} {100 * np.concatenate(e).mean():.2f}/{100 * np.mean(np.concatenate(e) < 0.03):.0f}" for k, e in out.items()]
+        print(f"{folder} {rendering}: " + " | ".join(cells), flush=True)
+
+
+if __name__ == "__main__":
+    main()
