@@ -234,4 +234,6 @@ def test_maps_stopped_early_over_and_over_leave_the_driver_alive(local_ray):
     address = ray.get_runtime_context().gcs_address
     done = subprocess.run([sys.executable, str(TESTS / "_ray_stops.py"), address, "30"], env=env, timeout=300,
                           capture_output=True, text=True)
-    assert done.returncode == 0 and done.stdout.strip() == "survived", done.stderr[-2000:]
+    # the driver's own last word; Ray may print a "(raylet) A worker died ..." notice before it on
+    # stdout (its error channel ignores log_to_driver), which says nothing about the driver
+    assert done.returncode == 0 and done.stdout.strip().splitlines()[-1:] == ["survived"], done.stderr[-2000:]
