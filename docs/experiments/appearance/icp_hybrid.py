@@ -3,8 +3,13 @@
 ICP from it turned -20, -10, 10, 20 deg; `geo|v>=v0-tau` keeps the candidate whose surface covers the
 scene best among those whose verification score is within tau of the coarse fit's.
 
-usage: MUJOCO_GL=egl python icp_hybrid.py    (the nine cached scan rows)
+The table is left out of the surface by the ground truth (`gt`, default) or, as a user's frame
+would need, by removing the dominant plane of the box's points (`plane`: open3d segment_plane, 4 mm).
+
+usage: MUJOCO_GL=egl python icp_hybrid.py [gt|plane]    (the nine cached scan rows)
 """
+import sys
+
 import numpy as np, torch
 import open3d as o3d
 from scipy.spatial import cKDTree
@@ -40,7 +45,17 @@ def turned(M0, c, deg):
     return M
 
 
-def main():
+def without_plane(points):
+    """The (N, 3) points off their dominant plane (open3d RANSAC, 4 mm)."""
+    o3d.utility.random.seed(0)
+    p = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    _, on = p.segment_plane(distance_threshold=0.004, ransac_n=3, num_iterations=500)
+    keep = np.ones(len(points), bool)
+    keep[on] = False
+    return points[keep]
+
+
+def main(table="gt"):
     rows = [("mug_gso_cole_blue", r) for r in ("mujoco/textured", "mujoco/untextured", "raycast/flat")] + \
            [("mug_ycb_025", r) for r in ("mujoco/textured", "mujoco/untextured", "raycast/flat")] + \
            [(f, "mujoco/textured") for f in ("tool_ycb_030_fork", "tool_ycb_031_spoon", "tool_ycb_033_spatula")]
@@ -54,7 +69,8 @@ def main():
         P = scene.cloud.points
         kp = template.positions.astype(np.float64)
         lo, hi = kp.min(0) - 0.01, kp.max(0) + 0.01
-        src = P[np.all((P >= lo) & (P <= hi), 1) & ~scene.table].astype(np.float64)
+        inside = np.all((P >= lo) & (P <= hi), 1)
+        src = (P[inside & ~scene.table] if table == "gt" else without_plane(P[inside])).astype(np.float64)
         out = {}
         for cloud, truth, j, T in items:
             f = match(template, cloud, method="fine", seed=j)
@@ -77,8 +93,8 @@ def main():
             out.setdefault("g*v", []).append(err[int(np.argmax(g * v))])
             out.setdefault("icp-if-both-up", []).append(err[1] if (g[1] > g[0] and v[1] >= v[0] - 0.5) else err[0])
         cells = [f"{k} {100 * np.concatenate(e).mean():.2f}/{100 * np.mean(np.concatenate(e) < 0.03):.0f}" for k, e in out.items()]
-        print(f"{folder} {rendering}: " + " | ".join(cells), flush=True)
+        print(f"{folder} {rendering} ({table}, {len(src)} surface points): " + " | ".join(cells), flush=True)
 
 
 if __name__ == "__main__":
-    main()
+    main(*sys.argv[1:2])
