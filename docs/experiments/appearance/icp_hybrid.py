@@ -4,9 +4,11 @@ ICP from it turned -20, -10, 10, 20 deg; `geo|v>=v0-tau` keeps the candidate who
 scene best among those whose verification score is within tau of the coarse fit's.
 
 The table is left out of the surface by the ground truth (`gt`, default) or, as a user's frame
-would need, by removing the dominant plane of the box's points (`plane`: open3d segment_plane, 4 mm).
+would need, without it: `plane` removes the dominant plane of the box's points, `scene-plane` the
+box's points within 4 mm of the whole frame's dominant plane (the table), both by open3d
+segment_plane at 4 mm.
 
-usage: MUJOCO_GL=egl python icp_hybrid.py [gt|plane]    (the nine cached scan rows)
+usage: MUJOCO_GL=egl python icp_hybrid.py [gt|plane|scene-plane]    (the nine cached scan rows)
 """
 import sys
 
@@ -45,14 +47,17 @@ def turned(M0, c, deg):
     return M
 
 
-def without_plane(points):
-    """The (N, 3) points off their dominant plane (open3d RANSAC, 4 mm)."""
+def dominant_plane(points):
+    """(a, b, c, d) of the (N, 3) points' dominant plane, unit normal (open3d RANSAC, 4 mm, seeded)."""
     o3d.utility.random.seed(0)
-    p = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    _, on = p.segment_plane(distance_threshold=0.004, ransac_n=3, num_iterations=500)
-    keep = np.ones(len(points), bool)
-    keep[on] = False
-    return points[keep]
+    p = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+    plane, _ = p.segment_plane(distance_threshold=0.004, ransac_n=3, num_iterations=500)
+    return np.asarray(plane) / np.linalg.norm(plane[:3])
+
+
+def off_plane(points, plane):
+    """The (N, 3) points farther than 4 mm from ``plane``."""
+    return points[np.abs(points @ plane[:3] + plane[3]) > 0.004]
 
 
 def main(table="gt"):
@@ -70,7 +75,11 @@ def main(table="gt"):
         kp = template.positions.astype(np.float64)
         lo, hi = kp.min(0) - 0.01, kp.max(0) + 0.01
         inside = np.all((P >= lo) & (P <= hi), 1)
-        src = (P[inside & ~scene.table] if table == "gt" else without_plane(P[inside])).astype(np.float64)
+        if table == "gt":
+            src = P[inside & ~scene.table]
+        else:
+            src = off_plane(P[inside], dominant_plane(P[inside] if table == "plane" else P))
+        src = src.astype(np.float64)
         out = {}
         for cloud, truth, j, T in items:
             f = match(template, cloud, method="fine", seed=j)
