@@ -23,7 +23,6 @@ from kdil_studio.matching.params import MatchParams
 from kdil_studio.matching.pipeline import match
 from kdil_studio.matching.top1 import cosine_similarity
 
-P_ = MatchParams()
 
 def pcd(x):
     p = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(x.astype(np.float64)))
@@ -60,6 +59,33 @@ def off_plane(points, plane):
     return points[np.abs(points @ plane[:3] + plane[3]) > 0.004]
 
 
+def template_surface(scene, positions, table="gt"):
+    """(M, 3) float64 points of ``scene``'s cloud inside the box of the (K, 3) template ``positions``
+    grown 1 cm, the table left out as ``table`` says (see the module docstring)."""
+    P = scene.cloud.points
+    inside = np.all((P >= positions.min(0) - 0.01) & (P <= positions.max(0) + 0.01), 1)
+    if table == "gt":
+        src = P[inside & ~scene.table]
+    else:
+        src = off_plane(P[inside], dominant_plane(P[inside] if table == "plane" else P))
+    return src.astype(np.float64)
+
+
+def scored_candidates(template, src, cloud, M0):
+    """The candidates of the rule for coarse transform (4, 4) ``M0``: M0, ICP from it, ICP from it
+    turned -20, -10, 10, 20 deg. Returns their (C, K, 3) keypoints, (C,) coverage of the scene by
+    the surface ``src`` and (C,) dense verification scores."""
+    kp = template.positions.astype(np.float64)
+    cen = (M0[:3, :3] @ src.mean(0)) + M0[:3, 3]
+    cands = [M0, icp(src, cloud.points, M0)] + [icp(src, cloud.points, turned(M0, cen, d)) for d in (-20, -10, 10, 20)]
+    tree = cKDTree(cloud.points)
+    g = np.array([np.mean(np.exp(-(tree.query((M[:3, :3] @ src.T).T + M[:3, 3])[0] / 0.003) ** 2)) for M in cands])
+    sim = cosine_similarity(torch.from_numpy(template.features), torch.from_numpy(cloud.features))
+    pred = np.stack([(M[:3, :3] @ kp.T).T + M[:3, 3] for M in cands]).astype(np.float32)
+    v = verify(torch.from_numpy(pred), torch.from_numpy(cloud.points), sim, MatchParams()).numpy()
+    return pred, g, v
+
+
 def main(table="gt"):
     rows = [("mug_gso_cole_blue", r) for r in ("mujoco/textured", "mujoco/untextured", "raycast/flat")] + \
            [("mug_ycb_025", r) for r in ("mujoco/textured", "mujoco/untextured", "raycast/flat")] + \
@@ -71,27 +97,12 @@ def main(table="gt"):
         world.set_pose(*scans.random_pose(spec.kind, np.random.default_rng([SEED, len(spec.folder)])))
         scene = render_scene(world, None, np.random.default_rng([SEED, 0]), voxel=VOXEL_M, workspace=scans.SCAN_WORKSPACE, seed=0)
         world.close()
-        P = scene.cloud.points
-        kp = template.positions.astype(np.float64)
-        lo, hi = kp.min(0) - 0.01, kp.max(0) + 0.01
-        inside = np.all((P >= lo) & (P <= hi), 1)
-        if table == "gt":
-            src = P[inside & ~scene.table]
-        else:
-            src = off_plane(P[inside], dominant_plane(P[inside] if table == "plane" else P))
-        src = src.astype(np.float64)
+        src = template_surface(scene, template.positions, table)
         out = {}
         for cloud, truth, j, T in items:
             f = match(template, cloud, method="fine", seed=j)
             c = match(template, cloud, method="coarse", seed=j)
-            M0 = f.transform.matrix().astype(np.float64)
-            cen = (M0[:3, :3] @ src.mean(0)) + M0[:3, 3]
-            cands = [M0, icp(src, cloud.points, M0)] + [icp(src, cloud.points, turned(M0, cen, d)) for d in (-20, -10, 10, 20)]
-            tree = cKDTree(cloud.points)
-            g = np.array([np.mean(np.exp(-(tree.query((M[:3, :3] @ src.T).T + M[:3, 3])[0] / 0.003) ** 2)) for M in cands])
-            sim = cosine_similarity(torch.from_numpy(template.features), torch.from_numpy(cloud.features))
-            pred = np.stack([(M[:3, :3] @ kp.T).T + M[:3, 3] for M in cands]).astype(np.float32)
-            v = verify(torch.from_numpy(pred), torch.from_numpy(cloud.points), sim, P_).numpy()
+            pred, g, v = scored_candidates(template, src, cloud, f.transform.matrix().astype(np.float64))
             err = np.linalg.norm(pred - truth[None], axis=2)  # (C, K)
             out.setdefault("coarse", []).append(np.linalg.norm(c.positions - truth, axis=1))
             out.setdefault("c+f", []).append(np.linalg.norm(f.positions - truth, axis=1))
