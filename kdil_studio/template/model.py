@@ -18,6 +18,13 @@ own (:func:`kdil_studio.matching.fine.refine_parts`), e.g. the rim and the handl
 which differ in proportion between instances. A part of one keypoint acts as none (a part's
 scale needs two).
 
+``surface`` is optional (absent means none): the object's surface in the template's frame,
+``[[x, y, z], ...]`` in metres, at most :data:`MAX_SURFACE` points (the studio records the
+object's points around the keypoints, :func:`kdil_studio.template.surface.object_surface`).
+With it, fine matching of a template without parts aligns this surface to the cloud
+(:mod:`kdil_studio.matching.surface`) instead of moving keypoints one by one: for a user's own
+rigid object, the shape decides what a view-biased feature cannot.
+
 ``views`` is optional too (absent means 1, written only when above 1): how many observations of
 the keypoint its feature is the mean of (:func:`mean_feature`), the source frame's and those of
 the same point located in other frames (the studio's *Add view*, the shipped templates' other
@@ -58,6 +65,8 @@ MAX_DIM = 4096
 """Largest feature dimension D."""
 MAX_VIEWS = 64
 """Most observations one keypoint's feature may average."""
+MAX_SURFACE = 4096
+"""Most points of a template's ``surface``."""
 MAX_INT = 10**9
 """Largest integer field (episode, frame, pixel, camera) a template file may hold."""
 FLOAT32_MAX = 3.4028234e38
@@ -194,6 +203,9 @@ class KnowledgeTemplate:
     """Where the template came from."""
     schema_version: int = SCHEMA_VERSION
     """File format version."""
+    surface: np.ndarray | None = None
+    """(S, 3) float32 points of the object's surface in the template's frame, metres, 3 <= S <=
+    :data:`MAX_SURFACE` (stored read-only), or None; see the module docstring."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "keypoints", tuple(self.keypoints))
@@ -202,6 +214,31 @@ class KnowledgeTemplate:
             raise InputError(problem)
         if self.schema_version != SCHEMA_VERSION:
             raise InputError(f"schema_version {self.schema_version} is not supported (expected {SCHEMA_VERSION})")
+        if self.surface is not None:
+            surface = np.array(self.surface, dtype=np.float32)
+            if surface.ndim != 2 or surface.shape[1] != 3 or not 3 <= len(surface) <= MAX_SURFACE:
+                raise InputError(f"surface: expected (S, 3) points with 3 <= S <= {MAX_SURFACE}, got shape {surface.shape}")
+            if not np.isfinite(surface).all():
+                raise InputError("surface: points must be finite")
+            surface.flags.writeable = False
+            object.__setattr__(self, "surface", surface)
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, KnowledgeTemplate):
+            return NotImplemented
+        same_surface = (self.surface is None and other.surface is None) or (
+            self.surface is not None and other.surface is not None and np.array_equal(self.surface, other.surface))
+        return (self.name, self.category, self.backend, self.keypoints, self.provenance, self.schema_version) == (
+            other.name, other.category, other.backend, other.keypoints, other.provenance, other.schema_version
+        ) and same_surface
+
+    def with_surface(self, surface: np.ndarray | None) -> KnowledgeTemplate:
+        """A copy with ``surface`` (S, 3) metres in the template's frame, or without one (None).
+
+        Raises:
+            InputError: not (S, 3) finite points with 3 <= S <= :data:`MAX_SURFACE`.
+        """
+        return dataclasses.replace(self, surface=surface)
 
     @property
     def positions(self) -> np.ndarray:
@@ -296,6 +333,7 @@ class KnowledgeTemplate:
                 "frame": self.provenance.frame,
                 "created": self.provenance.created,
             },
+            **({} if self.surface is None else {"surface": [_floats(p) for p in self.surface]}),
         }
 
     @staticmethod
@@ -335,12 +373,13 @@ class KnowledgeTemplate:
         )
         prov_obj.no_extra({"session", "episode", "frame", "created"})
         name, category = root.text("name"), root.text("category")
-        root.no_extra({"schema_version", "name", "category", "backend", "keypoints", "provenance"})
+        surface = _parse_surface(root) if "surface" in d else None
+        root.no_extra({"schema_version", "name", "category", "backend", "keypoints", "provenance", "surface"})
         problem = _invariant_problem(name, category, backend, keypoints)
         if problem is not None:
             raise FormatError(problem)
         return KnowledgeTemplate(
-            name=name, category=category, backend=backend, keypoints=keypoints, provenance=provenance
+            name=name, category=category, backend=backend, keypoints=keypoints, provenance=provenance, surface=surface
         )
 
     def save(self, path: str | Path) -> None:
@@ -470,6 +509,8 @@ def describe(template: KnowledgeTemplate) -> str:
         part = "" if kp.part is None else f"  part {kp.part}"
         views = "" if kp.views == 1 else f"  {kp.views} views"
         lines.append(f"  {kp.name:<{width}}  ({x:8.1f}, {y:8.1f}, {z:8.1f})  |f| {norm:6.3f}  {source}{part}{views}")
+    if template.surface is not None:
+        lines.append(f"surface  {len(template.surface)} points")
     return "\n".join(lines)
 
 
@@ -534,6 +575,29 @@ def _parse_keypoint(raw: object, path: str, dim: int) -> Keypoint:
     obj.no_extra({"name", "position", "feature", "pixel", "camera", "part", "views"})
     pixel = None if pixel_raw is None else (pixel_raw[0], pixel_raw[1])
     return Keypoint(name=name, position=position, feature=feature, pixel=pixel, camera=camera, part=part, views=views)
+
+
+def _parse_surface(root: _Object) -> np.ndarray:
+    raw = root.get("surface")
+    if not isinstance(raw, list) or not 3 <= len(raw) <= MAX_SURFACE:
+        got = f"{len(raw)} points" if isinstance(raw, list) else _kind(raw)
+        raise FormatError(f"surface: expected a list of 3 to {MAX_SURFACE} points [x, y, z], got {got}")
+    return np.stack([_numbers(p, 3, f"surface[{i}]") for i, p in enumerate(raw)])
+
+
+def _numbers(value: object, count: int, path: str) -> np.ndarray:
+    """(count,) float32 of a JSON list of ``count`` finite numbers; FormatError names ``path``."""
+    if not isinstance(value, list):
+        raise FormatError(f"{path}: expected a list of {count} numbers, got {_kind(value)}")
+    if len(value) != count:
+        raise FormatError(f"{path}: expected {count} numbers, got {len(value)}")
+    for i, v in enumerate(value):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or abs(v) > FLOAT32_MAX or not math.isfinite(v):
+            raise FormatError(f"{path}[{i}]: expected a finite number, got {v!r}")
+    array = np.array(value, dtype=np.float32)
+    if not np.isfinite(array).all():
+        raise FormatError(f"{path}: a value overflows float32")
+    return array
 
 
 def _utc_problem(text: object) -> str | None:
@@ -617,18 +681,7 @@ class _Object:
         return value
 
     def numbers(self, key: str, count: int) -> np.ndarray:
-        value = self.get(key)
-        if not isinstance(value, list):
-            raise FormatError(f"{self.path(key)}: expected a list of {count} numbers, got {_kind(value)}")
-        if len(value) != count:
-            raise FormatError(f"{self.path(key)}: expected {count} numbers, got {len(value)}")
-        for i, v in enumerate(value):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or abs(v) > FLOAT32_MAX or not math.isfinite(v):
-                raise FormatError(f"{self.path(key)}[{i}]: expected a finite number, got {v!r}")
-        array = np.array(value, dtype=np.float32)
-        if not np.isfinite(array).all():
-            raise FormatError(f"{self.path(key)}: a value overflows float32")
-        return array
+        return _numbers(self.get(key), count, self.path(key))
 
     def no_extra(self, allowed: set[str]) -> None:
         extra = sorted(set(self._d) - allowed)
