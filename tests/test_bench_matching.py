@@ -162,9 +162,10 @@ def test_scan_loader_renders_onto_the_mesh_surface():
 
 
 @pytest.mark.skipif(scans.meshes_root() is None, reason=f"no meshes at {scans.MESHES_DIR}")
-def test_scan_rows_have_the_fps_template_with_and_without_extra_views(tmp_path):
-    """scans.run on one scan, 3 poses: the FPS template, the same with EXTRA_VIEWS more views (other
-    features, the same 2 matched poses) and the shipped template; the oracle matches the FPS one."""
+def test_scan_rows_have_the_fps_template_with_and_without_its_surface_and_extra_views(tmp_path):
+    """scans.run on one scan, 3 poses: the FPS template, the same with its surface (fine differs), with
+    EXTRA_VIEWS more views (other features, the same 2 matched poses) and the shipped template; the
+    oracle matches the FPS one."""
     from kdil_studio.features.dense import DenseConfig, DenseNet, save_weights
     from kdil_studio.features.registry import get_extractor
 
@@ -173,10 +174,14 @@ def test_scan_rows_have_the_fps_template_with_and_without_extra_views(tmp_path):
     extractor = get_extractor("kdil-dense", weights=tmp_path / "random.pt")
     rows, info = scans.run(extractor, n_poses=3, folders=("mug_gso_cole_blue",))
     got = {(r["backend"], r["template"]) for r in rows if r["table"] == "in" and r["method"] == "top1"}
-    assert got == {("kdil-dense", "fps"), ("kdil-dense", "fps+views"), ("oracle", "fps")}  # random weights: no shipped
-    top1 = {r["template"]: r for r in rows if r["table"] == "in" and r["method"] == "top1" and r["backend"] != "oracle"}
-    assert top1["fps"]["n_scenes"] == top1["fps+views"]["n_scenes"] == 2
+    assert got == {("kdil-dense", "fps"), ("kdil-dense", "fps+surface"), ("kdil-dense", "fps+views"),
+                   ("oracle", "fps")}  # random weights: no shipped
+    top1, fine = ({r["template"]: r for r in rows if r["table"] == "in" and r["method"] == m and r["backend"] != "oracle"}
+                  for m in ("top1", "coarse+fine"))
+    assert top1["fps"]["n_scenes"] == top1["fps+views"]["n_scenes"] == top1["fps+surface"]["n_scenes"] == 2
     assert top1["fps"]["mean_error_cm"] != top1["fps+views"]["mean_error_cm"]  # the views changed the features
+    assert top1["fps"]["mean_error_cm"] == top1["fps+surface"]["mean_error_cm"]  # the surface only changes fine
+    assert fine["fps"]["mean_error_cm"] != fine["fps+surface"]["mean_error_cm"]
 
 
 def test_shipped_templates_build_and_validate(tmp_path):

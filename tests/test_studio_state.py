@@ -21,6 +21,7 @@ import torch
 
 from kdil_studio.errors import FormatError, InputError, NotFoundError
 from kdil_studio.geometry.cloud import SemanticCloud
+from kdil_studio.matching.pipeline import match as match_template
 import kdil_studio.session.format as fmt
 from kdil_studio.geometry.scene import cluster_labels
 from kdil_studio.session.store import SessionStore, open_or_create
@@ -303,6 +304,32 @@ def test_fps_samples_only_inside_the_mask(studio):
     assert len(studio.draft("mug")["keypoints"]) == 10  # each object has its own template
 
 
+def test_the_template_records_the_object_surface_around_its_keypoints(studio, tmp_path, studio_data, extractor):
+    """The surface fine matching aligns (kdil_studio.matching.surface): the object's points around the
+    keypoints on the template's own frame, in the file and kept across a restart and deletions."""
+    path = studio.templates_dir / f"{studio.role}.json"
+    points, mask = studio.scene().cloud.points, studio.object_mask()
+    picked = studio.sample(k=6, seed=1)
+    surface = KnowledgeTemplate.load(path).surface
+    low, high = points[picked].min(0) - 0.01, points[picked].max(0) + 0.01
+    near = mask & np.all((points >= low) & (points <= high), axis=1)
+    assert surface is not None and 3 <= len(surface) <= min(int(near.sum()), 2048)
+    assert np.all(surface >= low - 1e-6) and np.all(surface <= high + 1e-6)
+    if near.sum() <= 2048:  # not thinned: exactly the object's points there
+        assert np.array_equal(surface, points[near])
+    studio.delete_keypoint(0)
+    assert np.array_equal(KnowledgeTemplate.load(path).surface, surface)
+    again = Studio(SessionStore(tmp_path / "s"), extractor=extractor)
+    assert again.draft()["surface"] == studio.draft()["surface"]
+    far = int(np.flatnonzero(mask)[np.argmax(np.linalg.norm(points[mask] - points[picked].mean(0), axis=1))])
+    studio.add_keypoint(far)  # a keypoint at the object's far end grows the box: recorded anew
+    grown = KnowledgeTemplate.load(path).surface
+    assert not np.array_equal(grown, surface) and len(grown) <= 2048
+    assert np.all(grown >= np.minimum(low, points[far] - 0.01) - 1e-6)
+    studio.clear_template()
+    assert "surface" not in studio.draft() and not path.exists()
+
+
 def test_autosave_restart_resumes_exactly(tmp_path, studio_data, extractor):
     make_session(tmp_path, "s", studio_data)
     a = Studio(SessionStore(tmp_path / "s"), extractor=extractor)
@@ -355,7 +382,11 @@ def test_heatmap_match_and_export_matches_back_onto_its_frame(studio, tmp_path):
         studio.heatmap(99)
     result = studio.run_match()
     assert result.ok and result.inliers.all()
-    assert np.abs(result.positions - studio.template().positions).max() < 1e-6
+    # the template records its surface, whose alignment keeps the coarse fit's scale: on its own
+    # frame the keypoints come back within a millimetre (keypoint by keypoint they snap back exactly)
+    assert np.abs(result.positions - studio.template().positions).max() < 1e-3
+    snapped = match_template(studio.template().with_surface(None), studio._match_cloud(studio.scene()))
+    assert np.abs(snapped.positions - studio.template().positions).max() < 1e-6
     # Export (UI: a copy in the session's templates/exports/) and read back.
     path = studio.export()
     assert path == studio.folder / "templates" / "exports" / "mug.json"
@@ -368,13 +399,13 @@ def test_heatmap_match_and_export_matches_back_onto_its_frame(studio, tmp_path):
         studio.export(out="../escape")
     with pytest.raises(InputError):
         studio.export(out=str(tmp_path / "abs"))
-    # The exported file matches onto a freshly built cloud of its own frame with ~zero error.
-    from kdil_studio.matching.pipeline import match
-
+    # The exported file matches onto a freshly built cloud of its own frame within a millimetre (its
+    # surface aligned), with ~zero error keypoint by keypoint.
     fresh = Studio(SessionStore(studio.folder), extractor=studio.extractor).scene().cloud
-    again = match(template, fresh, method="fine", backend=studio.extractor.backend())
-    errors_mm = 1000 * np.linalg.norm(again.positions - template.positions, axis=1)
-    assert again.ok and errors_mm.max() < 1e-3
+    again = match_template(template, fresh, method="fine", backend=studio.extractor.backend())
+    assert again.ok and 1000 * np.linalg.norm(again.positions - template.positions, axis=1).max() < 1.0
+    again = match_template(template.with_surface(None), fresh, method="fine", backend=studio.extractor.backend())
+    assert again.ok and 1000 * np.linalg.norm(again.positions - template.positions, axis=1).max() < 1e-3
 
 
 def test_export_template_function_for_the_cli(studio, tmp_path):

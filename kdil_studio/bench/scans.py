@@ -20,7 +20,10 @@ both cameras fused, depth noise on. A template (FPS, K = 12) is built on pose 0 
 matched on all the others; template ``fps+views`` is the same with each keypoint's feature
 averaged over :data:`EXTRA_VIEWS` more views, the same body point in as many more random poses
 (not among the matched ones; :func:`~kdil_studio.bench.shipped_templates.located_features`), as
-a user's *add view of keypoint* clicks would give it (docs/appearance.md, section 5f). Ground truth: each keypoint's noise-free surface point at its
+a user's *add view of keypoint* clicks would give it (docs/appearance.md, section 5f); template
+``fps+surface`` is the FPS one with the surface the studio records on pose 0
+(:func:`~kdil_studio.template.surface.object_surface` of the scan's points), which its fine
+matching aligns (:mod:`kdil_studio.matching.surface`). Ground truth: each keypoint's noise-free surface point at its
 source pixel, in the object frame, moved by the known pose. The oracle row uses the
 object-frame coordinates (divided by the half extent) as features. On the mugs and tools the
 shipped templates (``templates/mug.json``, ``tool.json``, made on the simulated seen
@@ -394,6 +397,7 @@ def run(extractor, quick: bool = False, seed: int = 0, n_poses: int | None = Non
     from kdil_studio.matching.params import MatchParams
     from kdil_studio.template.sampling import sample_keypoints
     from kdil_studio.template.model import Provenance, template_from_cloud
+    from kdil_studio.template.surface import object_surface
 
     root = meshes_root(root)
     n = n_poses if n_poses is not None else (N_POSES_QUICK if quick else N_POSES)
@@ -428,6 +432,7 @@ def run(extractor, quick: bool = False, seed: int = 0, n_poses: int | None = Non
                                                backend=backend, provenance=Provenance.now())
                 kp_obj = body_points_at(scene, world, template)
                 viewed = template.with_views(extra_views(world, extractor, scene, idx, seed, spec))
+                surfaced = template.with_surface(object_surface(scene.cloud.points, on, template.positions))
                 of = _oracle(kp_obj, np.ones(len(kp_obj), bool), half)
                 otemplate = KnowledgeTemplate(
                     name=template.name + "-oracle", category=category, backend=FeatureBackend(ORACLE, 5, ""),
@@ -438,7 +443,8 @@ def run(extractor, quick: bool = False, seed: int = 0, n_poses: int | None = Non
                 continue
             T = world.pose()
             truth = (kp_obj @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
-            templates, truths = {"fps": template, "fps+views": viewed}, {"fps": truth, "fps+views": truth}
+            templates = {"fps": template, "fps+surface": surfaced, "fps+views": viewed}
+            truths = dict.fromkeys(templates, truth)
             if cross is not None:
                 lab = np.stack([labels[spec.folder][name] for name in cross.names])
                 templates["shipped"], truths["shipped"] = cross, (lab @ T[:3, :3].T + T[:3, 3]).astype(np.float32)

@@ -91,6 +91,16 @@ class MatchParams:
     rim is 1.7x the template's with an ordinary handle, 11 poses, MuJoCo textured, mean over
     the 7 keypoints: 1.97 cm with 0 rounds, 1.79 with 1, 1.60 with 3, 1.53 with 6 and 10;
     the YCB mug 1.00 / 0.97 cm with 0 / 6."""
+    surface: bool = True
+    """Fine matching of a template with a surface and no parts aligns the surface
+    (:mod:`kdil_studio.matching.surface`); False refines keypoint by keypoint as for any other."""
+    surface_tau: float = 1.0
+    """τ: a surface candidate may lose at most this much dense verification against the coarse fit
+    (one keypoint's full agreement). Chosen on simulated layouts (30 per category, mug / tool /
+    drawer c+f cm, τ = 0.5, 1, 2): see docs/appearance.md section 5g."""
+    surface_turns: tuple[float, ...] = (-20.0, -10.0, 10.0, 20.0)
+    """Degrees about the vertical that ICP also starts from: the coarse fit's turn about a mug's
+    axis was 12.9° on average where it missed (docs/appearance.md, section 5f)."""
     min_triangle_ratio: float = 0.1
     """A template triplet is degenerate when 2·area / (longest side)² is below this
     (a needle-like triangle leaves the rotation about its long side undetermined)."""
@@ -106,8 +116,11 @@ class MatchParams:
                 raise InputError(f"MatchParams.{name} must be >= 1, got {getattr(self, name)}")
         if self.candidate_pool < self.max_candidates:
             raise InputError(f"MatchParams.candidate_pool ({self.candidate_pool}) must be >= max_candidates")
-        if self.beta < 0 or self.max_refits < 0 or self.similarity_power < 0 or self.part_rounds < 0:
-            raise InputError("MatchParams.beta, max_refits, similarity_power and part_rounds must be >= 0")
+        if self.beta < 0 or self.max_refits < 0 or self.similarity_power < 0 or self.part_rounds < 0 \
+                or self.surface_tau < 0:
+            raise InputError("MatchParams.beta, max_refits, similarity_power, part_rounds and surface_tau must be >= 0")
+        if not all(abs(t) <= 180 for t in self.surface_turns):
+            raise InputError(f"MatchParams.surface_turns must be degrees in [-180, 180], got {self.surface_turns}")
         low, high = self.scale_bounds
         if not 0 < low <= 1 <= high:
             raise InputError(f"MatchParams.scale_bounds must satisfy 0 < low <= 1 <= high, got {self.scale_bounds}")

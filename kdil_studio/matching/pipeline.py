@@ -2,7 +2,9 @@
 
 Methods: ``"top1"`` (nearest feature per keypoint, the P3-PO baseline), ``"coarse"``
 (RANSAC + Umeyama with scale over feature-thresholded candidates) and ``"fine"``
-(coarse, then neighbourhood refinement; the paper's method). When coarse matching
+(coarse, then neighbourhood refinement; the paper's method; for a template that records its
+object's surface and has no parts, the surface's alignment, :mod:`kdil_studio.matching.surface`).
+When coarse matching
 finds no transform, "coarse" and "fine" fall back to top-1 for every keypoint.
 """
 
@@ -23,17 +25,19 @@ from kdil_studio.geometry.transforms import Sim3
 from kdil_studio.matching.coarse import find_candidates, ransac
 from kdil_studio.matching.fine import refine, refine_parts
 from kdil_studio.matching.params import MatchParams
+from kdil_studio.matching.surface import refine_surface
 from kdil_studio.matching.top1 import cosine_similarity, rank, top1
 from kdil_studio.template.model import FeatureBackend, KnowledgeTemplate
 
 METHODS = ("top1", "coarse", "fine")
 """Valid values of ``match(method=...)``."""
-VERSION = 4
+VERSION = 5
 """Bumped by a change that moves what :func:`match` returns for the same inputs, so that
 caches of matched keypoints (the policy's) are recomputed. 2: coarse inliers weighted by
 their feature similarity (``MatchParams.similarity_power``). 3: the coarse transform is
 chosen by dense verification (``MatchParams.verify``). 4: a template with parts is refined
-part by part (``MatchParams.part_rounds``)."""
+part by part (``MatchParams.part_rounds``). 5: a template with a surface is refined by aligning
+it (``MatchParams.surface``)."""
 TIMING_KEYS = ("normalise", "top1", "candidates", "ransac", "fine", "total")
 """Keys of :attr:`MatchResult.timings_ms`; stages a method does not run report 0.
 "normalise" is the (K, N) similarity, "top1" the ranking of it that top-1 and the
@@ -146,8 +150,11 @@ def match(
         The :class:`MatchResult`. "coarse" reports the transformed template (matched for
         inliers, inferred otherwise); "fine" refines every keypoint within δ_p (inferred
         where no point is that close), part by part for a template with parts
-        (:func:`kdil_studio.matching.fine.refine_parts`). Without a transform both report
-        top-1, flagged fallback, with ``ok`` False.
+        (:func:`kdil_studio.matching.fine.refine_parts`), or for a template with a surface
+        and no parts places the keypoints by the surface's alignment
+        (:func:`kdil_studio.matching.surface.refine_surface`; matched where a cloud point lies
+        within ``params.verify_radius``). Without a transform both report top-1, flagged
+        fallback, with ``ok`` False.
 
     Raises:
         InputError: unknown method, empty cloud or a cloud without features.
@@ -242,7 +249,9 @@ def match(
         )
 
     parts = [torch.from_numpy(idx) for idx in template.parts.values()]
-    if parts and params.part_rounds > 0:
+    if template.surface is not None and not parts and params.surface:
+        refined = refine_surface(template.surface, fit.transform, template.positions, points, sim, params)
+    elif parts and params.part_rounds > 0:
         refined = refine_parts(template_positions, fit.transform, parts, points, sim, params)
     else:
         refined = refine(torch.from_numpy(fit.positions), points, sim, params)

@@ -57,7 +57,7 @@ from kdil_studio.errors import FormatError, InputError
 from kdil_studio.geometry.scene import CloudConfig
 from kdil_studio.io import read_json
 from kdil_studio.session.task import Split, TaskSpec, check_name
-from kdil_studio.template.model import MAX_VIEWS
+from kdil_studio.template.model import MAX_SURFACE, MAX_VIEWS
 
 SCHEMA_VERSION = 2
 """The session file version this code writes."""
@@ -264,8 +264,8 @@ def _validate_views(kp: dict[str, Any], where: str, dim: int) -> None:
 
 
 def _validate_template(tpl: Any, path: str) -> None:
-    if not isinstance(tpl, dict) or set(tpl) - {"name", "source", "backend", "keypoints"}:
-        raise FormatError(f"{path}: expected an object with name, source, backend, keypoints")
+    if not isinstance(tpl, dict) or set(tpl) - {"name", "source", "backend", "keypoints", "surface"}:
+        raise FormatError(f"{path}: expected an object with name, source, backend, keypoints and optionally surface")
     try:
         check_name(tpl.get("name"), f"{path}.name:")
     except InputError as exc:
@@ -320,6 +320,12 @@ def _validate_template(tpl: Any, path: str) -> None:
     if source is not None and "created" in source and not (isinstance(source["created"], str)
                                                            and len(source["created"]) <= 40):
         raise FormatError(f"{path}.source.created: expected an ISO 8601 time")
+    surface = tpl.get("surface")
+    if surface is not None:
+        if not isinstance(surface, list) or not 3 <= len(surface) <= MAX_SURFACE:
+            raise FormatError(f"{path}.surface: expected a list of 3 to {MAX_SURFACE} points")
+        for i, point in enumerate(surface):
+            _numbers(point, 3, f"{path}.surface[{i}]")
     backend = tpl.setdefault("backend", None)
     if backend is not None and not (isinstance(backend, dict) and set(backend) == {"name", "dim", "weights_hash"}
                                     and isinstance(backend["name"], str) and _is_int(backend["dim"])

@@ -16,6 +16,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from kdil_studio.errors import FormatError, InputError, NotFoundError
 from kdil_studio.template.model import (MIN_KEYPOINTS, FeatureBackend, Keypoint, KnowledgeTemplate, Provenance,
                                         mean_feature)
@@ -98,7 +100,8 @@ def draft_template(draft: dict[str, Any], role: str, session: str | None) -> Kno
     return KnowledgeTemplate(
         name=draft["name"], category=role, backend=FeatureBackend(**draft["backend"]), keypoints=keypoints,
         provenance=Provenance(session=session, episode=src.get("episode"), frame=src.get("frame"),
-                              created=src.get("created", EPOCH)))
+                              created=src.get("created", EPOCH)),
+        surface=None if draft.get("surface") is None else np.asarray(draft["surface"], dtype=np.float32))
 
 
 def write_draft(templates_dir: str | Path, role: str, draft: dict[str, Any], session: str | None) -> Path | None:
@@ -128,18 +131,24 @@ def draft_from_template(template: KnowledgeTemplate, label: str) -> dict[str, An
                        **({} if kp.part is None else {"part": kp.part}),
                        **({} if kp.views == 1 else {"prior_views": kp.views})}
                       for kp in template.keypoints],
+        **({} if template.surface is None else {"surface": [[float(f"{x:.9g}") for x in p]
+                                                             for p in template.surface.tolist()]}),
     }
 
 
 def same_template(draft: dict[str, Any], path: str | Path) -> bool:
     """Whether the template file at ``path`` holds the draft's keypoints (names, positions, parts, and
-    features and views by :func:`draft_feature`)."""
+    features and views by :func:`draft_feature`) and its surface."""
     try:
         template = KnowledgeTemplate.load(path)
     except (FormatError, NotFoundError):
         return False
     kps = draft["keypoints"]
-    return template.name == draft["name"] and len(kps) == len(template.keypoints) and all(
+    surface = draft.get("surface")
+    same_surface = (surface is None and template.surface is None) or (
+        surface is not None and template.surface is not None
+        and np.array_equal(np.asarray(surface, dtype=np.float32), template.surface))
+    return template.name == draft["name"] and same_surface and len(kps) == len(template.keypoints) and all(
         kp["name"] == t.name and kp.get("part") == t.part and views == t.views
         and [float(x) for x in t.position] == [float(x) for x in kp["position"]]
         and len(feature) == len(t.feature)

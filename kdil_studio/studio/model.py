@@ -37,7 +37,8 @@ from kdil_studio.session.store import SessionStore
 from kdil_studio.session.task import TaskSpec, check_name
 from kdil_studio.session.templates import (DIR_NAME, draft_from_template, draft_template, file_hash,
                                            same_template, template_path, write_draft)
-from kdil_studio.template.model import MAX_VIEWS
+from kdil_studio.template.model import MAX_VIEWS, MIN_KEYPOINTS
+from kdil_studio.template.surface import object_surface
 from kdil_studio.studio.events import Change
 from kdil_studio.studio.scene import FrameKey, FrameScene, nearest_point, pick
 
@@ -586,6 +587,7 @@ class Studio:
                 if not tpl["keypoints"]:
                     tpl["source"] = None
                     tpl["backend"] = None
+                    tpl.pop("surface", None)
                 holder["after"] = copy.deepcopy(tpl)
             self.store.update(apply)
             self.history.record(role, before, holder["after"])
@@ -630,6 +632,20 @@ class Studio:
         tpl["source"] = {**key.to_dict(), "created": created or datetime.now(timezone.utc).isoformat(timespec="seconds")}
         tpl["backend"] = self.backend_dict()
 
+    def _record_surface(self, tpl: dict[str, Any], role: str | None = None) -> None:
+        """Record the object's surface around the draft's keypoints on the current frame, the one it
+        is made on (:func:`~kdil_studio.template.surface.object_surface` of ``role``'s mask, default
+        the current object's); none below 3 keypoints. Deleting keypoints keeps it (it is then a
+        superset, which aligns as well)."""
+        positions = [kp["position"] for kp in tpl["keypoints"]]
+        surface = None
+        if len(positions) >= MIN_KEYPOINTS:
+            surface = object_surface(self.scene().cloud.points, self.object_mask(role), np.asarray(positions))
+        if surface is None:
+            tpl.pop("surface", None)
+        else:
+            tpl["surface"] = [[float(f"{x:.9g}") for x in p] for p in surface.tolist()]
+
     @staticmethod
     def _free_name(tpl: dict[str, Any]) -> str:
         used = {kp["name"] for kp in tpl["keypoints"]}
@@ -657,6 +673,7 @@ class Studio:
                 raise InputError(f"keypoint name {kp_name!r} is already used")
             self._stamp(tpl)
             tpl["keypoints"].append(self._keypoint(scene, int(point_index), kp_name))
+            self._record_surface(tpl, role)
             return len(tpl["keypoints"]) - 1
         return self._edit(change, role=role)
 
@@ -784,6 +801,7 @@ class Studio:
             tpl["keypoints"][k] = self._keypoint(scene, p, tpl["keypoints"][k]["name"])
             if part is not None:
                 tpl["keypoints"][k]["part"] = part
+            self._record_surface(tpl, role)
             return p
         return self._edit(change, role=role)
 
@@ -819,6 +837,7 @@ class Studio:
             tpl["keypoints"] = []
             self._stamp(tpl)
             tpl["keypoints"] = [self._keypoint(scene, int(p), f"kp{j:02d}") for j, p in enumerate(picked)]
+            self._record_surface(tpl)
             return [int(p) for p in picked]
         out = self._edit(change)
         self.store.update(lambda d: d["view"].update(fps_k=k, fps_weights=list(weights), fps_seed=seed))
