@@ -42,6 +42,8 @@ from kdil_studio.template.surface import object_surface
 from kdil_studio.studio.events import Change
 from kdil_studio.studio.scene import FrameKey, FrameScene, nearest_point, pick
 
+MATCHED_VIEWS = 4
+"""Episodes *Add views by matching* matches on: three or four views settle a view's bias (docs/studio.md)."""
 HISTORY_LIMIT = 100
 """Undo steps kept (in memory and in ``studio/history.jsonl``)."""
 EXPORTS = "exports"
@@ -716,6 +718,67 @@ class Studio:
             return k
         return self._edit(change, role=role)
 
+    def add_views_by_matching(self, count: int = MATCHED_VIEWS, role: str | None = None) -> list[FrameKey]:
+        """Give ``role``'s template (default the current object's) views without clicks: match it on the
+        first frame of ``count`` training episodes other than its own (spread over the session's; never a
+        held-out one) and record each keypoint matched onto a point there as a view of it on that frame,
+        as :meth:`add_view` records a click (replacing that frame's earlier view). A frame where coarse
+        matching fails gives none. Worth it for a template whose surface fine matching aligns: the
+        matched points are then placed by the object's shape, not by the biased features alone
+        (docs/appearance.md, section 5i). Returns the frames that gave views; check them there.
+
+        Raises:
+            InputError: ``count`` outside [1, 16], no template file yet, or no other training episode.
+        """
+        from kdil_studio.matching.pipeline import match
+        from kdil_studio.session.task import EpisodeRef, Split
+        from kdil_studio.template.model import FeatureBackend
+
+        if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= 16:
+            raise InputError(f"the number of episodes must be in [1, 16], got {count!r}")
+        role = role or self.role
+        template = self.template(role)
+        src = self.draft(role).get("source") or {}
+        split = Split.from_dict(self.data["split"])
+        episodes = [(rel, e) for ds, rel, e in self.match_episodes()
+                    if (rel, e) != (src.get("dataset"), src.get("episode"))
+                    and not split.holds_out(EpisodeRef(rel, e), ds.episode(e).meta)]
+        if not episodes:
+            raise InputError("the session has no other training episode to match the template on")
+        picked = sorted({int(round(x)) for x in np.linspace(0, len(episodes) - 1, min(count, len(episodes)))})
+        backend = FeatureBackend(**self.backend_dict())
+        found: list[tuple[FrameKey, list[dict[str, Any] | None]]] = []
+        for rel, e in (episodes[j] for j in picked):
+            key = FrameKey(rel, e, 0)
+            scene = self._build(key)
+            result = match(template, self._match_cloud(scene), backend=backend)
+            if not result.ok:
+                continue
+            views = []
+            for position, index in zip(result.positions, result.point_index):
+                p = nearest_point(scene.cloud.points, position) if index >= 0 else None
+                views.append(None if p is None else {
+                    **key.to_dict(), "point": int(p), "position": [float(x) for x in scene.cloud.points[p]],
+                    "feature": [float(f"{x:.9g}") for x in scene.cloud.features[p]]})
+            found.append((key, views))
+
+        def change(tpl: dict) -> None:
+            if tpl.get("backend") != self.backend_dict():
+                raise InputError(f"template {tpl['name']!r} was made with another feature backend; its views must "
+                                 "come from the same one")
+            if [kp["name"] for kp in tpl["keypoints"]] != template.names:
+                raise InputError(f"template {tpl['name']!r} changed while it was matched; try again")
+            for k, kp in enumerate(tpl["keypoints"]):
+                views = [v for v in kp.get("views", []) if not any(key.names(v) for key, _ in found)]
+                views += [vs[k] for _, vs in found if vs[k] is not None]
+                if kp.get("prior_views", 1) + len(views) > MAX_VIEWS:
+                    raise InputError(f"keypoint {kp['name']!r} would average more than {MAX_VIEWS} views")
+                if views:
+                    kp["views"] = views
+        if found:
+            self._edit(change, role=role)
+        return [key for key, _ in found]
+
     def add_view_at(self, origin: Sequence[float], direction: Sequence[float], i: int, role: str | None = None,
                     expect: str | None = None) -> int | None:
         """:meth:`add_view` at the point of object ``role`` nearest the click ray; None when the ray
@@ -865,16 +928,22 @@ class Studio:
         self._edit(change, role=role)
 
     def undo(self) -> bool:
-        return self._restore(self.history.undo())
+        """Restore the draft before the last edit; False with nothing to undo."""
+        return self._restore(self.history.undo)
 
     def redo(self) -> bool:
-        return self._restore(self.history.redo())
+        """Apply the last undone edit again; False with nothing to redo."""
+        return self._restore(self.history.redo)
 
-    def _restore(self, entry: tuple[str, dict] | None) -> bool:
-        if entry is None:
-            return False
-        role, draft = entry
+    def _restore(self, step: Callable[[], tuple[str, dict] | None]) -> bool:
+        """Take a history ``step`` and save the draft it gives, under the edit lock: another
+        client's edit that is saved but not yet recorded finishes first, and cannot clear the
+        redo stack between the step and its draft."""
         with self._lock:
+            entry = step()
+            if entry is None:
+                return False
+            role, draft = entry
             self.store.update(lambda d: d["templates"].__setitem__(role, draft))
             self._sync_file(role, draft)
         self._emit(Change.TEMPLATE)
