@@ -123,6 +123,8 @@ CASES: dict[str, Callable[[dict], None] | bytes] = {
     "keypoint_view_twice": _set(f"{KP}.views", [{"dataset": "mug_seen.zarr", "episode": 0, "frame": 1, "point": 0,
                                                  "position": [0, 0, 0], "feature": [0.5] * 16}] * 2),
     "keypoint_prior_views_zero": _set(f"{KP}.prior_views", 0),
+    "template_surface_text": _set("templates.mug.surface", "dense"),
+    "template_surface_point_nan": _set("templates.mug.surface", [[0, 0, 0], [1, 1, 1], [float("nan"), 0, 0]]),
     "view_text": _set("view", "none"),
     "view_fps_k_abc": _set("view.fps_k", "abc"),
     "view_fps_k_huge": _set("view.fps_k", 10**400),

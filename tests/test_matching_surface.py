@@ -2,6 +2,7 @@
 (kdil_studio.template.surface)."""
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ from kdil_studio.data.synthetic import make_object, make_scene, make_template
 from kdil_studio.errors import FormatError, InputError
 from kdil_studio.geometry.transforms import Sim3, rotation_about_z
 from kdil_studio.matching.params import MatchParams
-from kdil_studio.matching.pipeline import match
+from kdil_studio.matching.pipeline import MatchResult, match
 from kdil_studio.matching.surface import refine_surface
 from kdil_studio.matching.top1 import cosine_similarity
 from kdil_studio.template.model import MAX_SURFACE, KnowledgeTemplate
@@ -88,6 +89,11 @@ def test_match_uses_the_surface_only_for_a_template_with_one_and_no_parts(mug):
                           match(parted.with_surface(None), scene.cloud, seed=0).positions)
     assert np.linalg.norm(with_surface.positions - truth, axis=1).mean() < 0.004
     assert with_surface.timings_ms["fine"] > 0
+    assert without.fine_transform is None and off.fine_transform is None
+    assert np.allclose(with_surface.fine_transform.apply(template.positions), with_surface.positions, atol=1e-5)
+    back = MatchResult.from_dict(json.loads(json.dumps(with_surface.to_dict())))
+    assert np.allclose(back.fine_transform.matrix(), with_surface.fine_transform.matrix(), atol=1e-6)
+    assert MatchResult.from_dict(without.to_dict()).fine_transform is None
 
 
 def test_object_surface_keeps_the_masked_points_near_the_keypoints_and_thins_dense_ones():

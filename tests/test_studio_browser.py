@@ -225,9 +225,10 @@ def test_studio_in_a_real_browser(tmp_path, studio_data, extractor, two_episodes
             page.get_by_role("button", name="Match this frame").click()
             result = wait_for(lambda: st.last_match, what="a match result")
             assert result.ok and int(result.inliers.sum()) == 7
-            assert np.abs(result.positions - st.template().positions).max() < 1e-6
+            assert np.abs(result.positions - st.template().positions).max() < 1e-3  # its surface aligned
             ui.wait_idle()
             assert "error mm t1 / c / f" in ui.inspect.match_info.content  # the simulator knows the truth
+            assert "fine aligned the template's surface" in ui.inspect.match_info.content
 
             # --- another episode (another mug): match there, compare top-1 / coarse / fine.
             st.set_view(color_mode="rgb")
@@ -415,3 +416,44 @@ def test_training_from_the_train_tab(tmp_path, studio_data, extractor, monkeypat
             browser.close()
     finally:
         app.stop()
+
+
+def test_views_by_matching_record_each_matched_keypoint_on_another_episode(tmp_path, studio_data, extractor,  # noqa: F811
+                                                                           two_episodes):
+    """*Add views by matching* (no browser needed): the template of episode 0 matched on episode 1's
+    first frame gives each keypoint matched there a view at that frame's point, which the template
+    file averages in; a held-out episode is never used."""
+    from kdil_studio.errors import InputError
+    from kdil_studio.matching.pipeline import match
+    from kdil_studio.session.store import SessionStore
+    from kdil_studio.studio.model import Studio
+    from kdil_studio.studio.scene import FrameKey
+
+    make_session(tmp_path, "v", {**studio_data, "dataset": two_episodes})
+    st = Studio(SessionStore(tmp_path / "v"), extractor=extractor)
+    st.sample(k=6, seed=0)
+    own = KnowledgeTemplate.load(st.templates_dir / "mug.json")
+    st.store.update(lambda d: d.__setitem__("split", {"held_out_episodes": [{"dataset": "mug_seen.zarr", "episode": 1}],
+                                                      "held_out_instances": []}))
+    with pytest.raises(InputError, match="no other training episode"):
+        st.add_views_by_matching()
+    st.store.update(lambda d: d.__setitem__("split", {"held_out_episodes": [], "held_out_instances": []}))
+    key = FrameKey("mug_seen.zarr", 1, 0)
+    expected = match(own, st._match_cloud(st._build(key)), backend=extractor.backend())
+    assert expected.ok
+    assert st.add_views_by_matching() == [key]
+    cloud = st._build(key).cloud
+    drafted = st.draft()["keypoints"]
+    got = KnowledgeTemplate.load(st.templates_dir / "mug.json")
+    for kp, position, index, before, after in zip(drafted, expected.positions, expected.point_index, own.keypoints,
+                                                  got.keypoints):
+        if index < 0:
+            assert "views" not in kp and after.views == 1
+            continue
+        (view,) = kp["views"]
+        assert key.names(view) and np.allclose(view["position"], cloud.points[view["point"]])
+        assert np.linalg.norm(cloud.points[view["point"]] - position) <= np.linalg.norm(cloud.points - position, axis=1).min() + 1e-7
+        assert after.views == 2 and not np.allclose(after.feature, before.feature)
+    assert sum(kp.views == 2 for kp in got.keypoints) == int((expected.point_index >= 0).sum()) > 0
+    assert st.add_views_by_matching() == [key]  # again: the frame's views are replaced, not added
+    assert all(len(kp.get("views", [])) <= 1 for kp in st.draft()["keypoints"])

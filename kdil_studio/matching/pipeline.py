@@ -83,6 +83,10 @@ class MatchResult:
     """A coarse transform was found (always False for top1)."""
     timings_ms: dict[str, float]
     """Wall time per stage in milliseconds, keys :data:`TIMING_KEYS`."""
+    fine_transform: Sim3 | None = None
+    """The transform fine matching placed the keypoints by (template -> cloud): the template's
+    surface aligned (:mod:`kdil_studio.matching.surface`); None when fine moved keypoints one by one
+    or did not run."""
 
     def displacement(self) -> np.ndarray:
         """(K,) float32 metres moved by fine matching from the coarse prediction (NaN without one)."""
@@ -105,6 +109,7 @@ class MatchResult:
             "coarse_positions": None if self.coarse_positions is None else self.coarse_positions.tolist(),
             "ok": self.ok,
             "timings_ms": dict(self.timings_ms),
+            "fine_transform": None if self.fine_transform is None else self.fine_transform.to_dict(),
         }
 
     @staticmethod
@@ -123,7 +128,8 @@ class MatchResult:
             candidate_counts=np.asarray(d["candidate_counts"], dtype=np.int32),
             top1_positions=f32(d["top1_positions"]),
             coarse_positions=None if d["coarse_positions"] is None else f32(d["coarse_positions"]),
-            ok=bool(d["ok"]), timings_ms={k: float(v) for k, v in d["timings_ms"].items()})
+            ok=bool(d["ok"]), timings_ms={k: float(v) for k, v in d["timings_ms"].items()},
+            fine_transform=None if d.get("fine_transform") is None else Sim3.from_dict(d["fine_transform"]))
 
 
 @torch.inference_mode()  # no autograd bookkeeping: RANSAC's hundreds of small ops run ~10 % faster
@@ -249,8 +255,10 @@ def match(
         )
 
     parts = [torch.from_numpy(idx) for idx in template.parts.values()]
+    fine_transform = None
     if template.surface is not None and not parts and params.surface:
         refined = refine_surface(template.surface, fit.transform, template.positions, points, sim, params)
+        fine_transform = refined.transform
     elif parts and params.part_rounds > 0:
         refined = refine_parts(template_positions, fit.transform, parts, points, sim, params)
     else:
@@ -263,6 +271,7 @@ def match(
         feature_distance=refined.feature_distance,
         coarse_positions=fit.positions,
         ok=True,
+        fine_transform=fine_transform,
         **coarse_fields,
     )
 

@@ -29,9 +29,10 @@ import numpy as np
 from kdil_studio.errors import KdilError, os_error_message
 from kdil_studio.session.templates import draft_views
 from kdil_studio.studio.events import Change, Click
+from kdil_studio.studio.model import MATCHED_VIEWS
 from kdil_studio.studio.panels.annotate import AnnotatePanel
-from kdil_studio.studio.panels.inspect import (KEYPOINT_COLOR, METHODS, SELECTED_COLOR, FINE_COLOR, VIEW_COLOR,
-                                               InspectPanel, scale_html)
+from kdil_studio.studio.panels.inspect import (KEYPOINT_COLOR, METHODS, SELECTED_COLOR, FINE_COLOR, SURFACE_COLOR,
+                                               VIEW_COLOR, InspectPanel, scale_html)
 from kdil_studio.studio.panels.scene import NONE, ScenePanel
 from kdil_studio.studio.scene import FrameKey
 
@@ -205,6 +206,7 @@ class ClientUI:
         bind(a.set_part.on_click, lambda e: later(self._set_part, a.part.value))
         bind(a.kp_buttons.on_click, lambda e: later(self._kp_button, a.kp_buttons.value))
         bind(a.undo_redo.on_click, lambda e: later(self._history, a.undo_redo.value))
+        bind(a.match_views.on_click, lambda e: later(self._views_by_matching))
         bind(a.gizmo.on_update, lambda e: later(self.draw_keypoints))
         bind(a.shipped.on_click, lambda e: later(st.start_from_template))
         bind(a.sample.on_click, lambda e: later(self._sample, int(a.fps_k.value), a.weights(), int(a.fps_seed.value)))
@@ -308,6 +310,16 @@ class ClientUI:
         else:
             j = i - 1 if action == "Up" else i + 1
             self._set_selected(st.reorder_keypoint(i, j, expect=name))
+
+    def _views_by_matching(self) -> None:
+        self.notify("matching for views", f"the template on up to {MATCHED_VIEWS} other training episodes…",
+                    color="blue")
+        keys = self.view.add_views_by_matching()
+        if keys:
+            self.notify("views added", "matched on " + ", ".join(k.label() for k in keys)
+                        + "; each keypoint's feature is now the mean over its views", color="green")
+        else:
+            self.notify("no views", "the template matched on none of those frames", color="yellow")
 
     def _history(self, action: str) -> None:
         done = self.view.undo() if action == "Undo" else self.view.redo()
@@ -703,6 +715,10 @@ class ClientUI:
                 for j, p in enumerate(pts):
                     api.add_label(f"/match/{key}_label_{j}", f"{names[j]} {label}", position=tuple(map(float, p)),
                                   font_screen_scale=0.6)
+        aligned = template.surface is not None and result.fine_transform is not None
+        if aligned and i.show["fine"].value:
+            api.add_point_cloud("/match/surface", result.fine_transform.apply(template.surface), SURFACE_COLOR,
+                                point_size=0.003, precision="float32", point_shading="flat")
         if i.links.value:
             api.add_line_segments("/match/links", np.stack([template.positions, result.positions], axis=1),
                                   FINE_COLOR, thickness=0.0015)
@@ -736,7 +752,9 @@ class ClientUI:
         i.match_info.content = (
             f"`{template.name}` on `{st.last_match_key.label()}`: {sim3}; RANSAC inliers "
             f"**{int(result.inliers.sum())}/{len(names)}**{gt}; total {t['total']:.0f} ms (top-1 {t['top1']:.0f}, "
-            f"candidates {t['candidates']:.0f}, RANSAC {t['ransac']:.0f}, fine {t['fine']:.0f})\n\n" + "\n".join(rows))
+            f"candidates {t['candidates']:.0f}, RANSAC {t['ransac']:.0f}, fine {t['fine']:.0f})"
+            + ("; fine aligned the template's surface (drawn with the fine keypoints)" if aligned else "")
+            + "\n\n" + "\n".join(rows))
 
     def draw_match_all(self, out: dict[str, Any]) -> None:
         fails = [r for r in out["rows"] if r["failure"] is not None]

@@ -11,7 +11,8 @@ HELP = ("**Annotate**: click the object in the 3D view to add a keypoint (only i
         "sample K keypoints by FPS below. Select a keypoint to rename (Enter), put in a part, move (gizmo), "
         "reorder or delete it. On other frames (another episode shows the object turned), set *Click does* to "
         "*add view of keypoint* and click each keypoint where it is: its feature becomes the mean of its views, "
-        "which matches more reliably than one view's. Every edit is saved to `templates/<object>.json`, the "
+        "which matches more reliably than one view's (*Add views by matching* does this for 4 episodes without "
+        "clicks, best on a template of your own object, whose surface places the matches). Every edit is saved to `templates/<object>.json`, the "
         "file training uses.")
 
 
@@ -37,6 +38,10 @@ class AnnotatePanel:
                                           "in fine matching; empty: none. Enter sets it")
             self.set_part = gui.add_button("Set part")
         self.kp_buttons = gui.add_button_group("Edit", KP_BUTTONS)
+        self.match_views = gui.add_button(
+            "Add views by matching", hint="Match the template on the first frame of 4 other training episodes and "
+                                          "record each keypoint matched there as a view (look at them there; Drop "
+                                          "views forgets a keypoint's)")
         self.undo_redo = gui.add_button_group("History", HISTORY_BUTTONS)
         self.gizmo = gui.add_checkbox("Move with gizmo (snaps to cloud)", initial_value=False)
         self.shipped = gui.add_button("Start from shipped template",

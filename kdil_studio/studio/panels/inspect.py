@@ -19,6 +19,8 @@ SELECTED_COLOR = (255, 0, 255)
 """Magenta: the selected keypoint."""
 VIEW_COLOR = (0, 206, 209)
 """Turquoise: keypoints' views clicked on this frame (*Add view*)."""
+SURFACE_COLOR = (255, 160, 170)
+"""Pale crimson: the template's surface where fine matching aligned it (drawn with the fine keypoints)."""
 METHODS = (("top1", "top-1", TOP1_COLOR), ("coarse", "coarse", COARSE_COLOR), ("fine", "fine", FINE_COLOR))
 """(key, label, colour) of each method drawn."""
 HELP = ("**Inspect**: *Heatmap* colours the cloud by how much each point looks like the chosen keypoint. "
