@@ -109,6 +109,20 @@ def template_part(
     typer.echo(f"wrote {file} (parts: {shown or 'none'})")
 
 
+@template_app.command("drop-surface")
+def template_drop_surface(file: Path = typer.Argument(..., help="The template file, rewritten in place.")) -> None:
+    """Remove a template's surface, so that fine matching refines keypoint by keypoint again: for a
+    template meant for other instances of its category, whose shapes its object's surface is not."""
+    from kdil_studio.template.model import KnowledgeTemplate
+
+    template = KnowledgeTemplate.load(file)
+    if template.surface is None:
+        typer.echo(f"{file} has no surface; left as it was")
+        return
+    template.with_surface(None).save(file)
+    typer.echo(f"wrote {file} (surface of {len(template.surface)} points removed)")
+
+
 @app.command("train")
 def train_cmd(
     session: str = typer.Argument(..., help="Session name (folder sessions/<name>/)."),

@@ -66,6 +66,21 @@ def test_template_part_groups_keypoints_and_refuses_bad_parts(template_file: Pat
     assert path.read_bytes() == template_file.read_bytes()
 
 
+def test_template_drop_surface_removes_only_the_surface(template_file: Path, tmp_path: Path) -> None:
+    path = tmp_path / "mug.json"
+    plain = KnowledgeTemplate.load(template_file)
+    surface = np.random.default_rng(1).normal(size=(50, 3)).astype(np.float32) * 0.03
+    plain.with_surface(surface).save(path)
+    assert "surface  50 points" in kdil("template", "show", str(path)).stdout
+    done = kdil("template", "drop-surface", str(path))
+    assert done.returncode == 0 and "surface of 50 points removed" in done.stdout
+    assert KnowledgeTemplate.load(path) == plain and KnowledgeTemplate.load(path).surface is None
+    again = kdil("template", "drop-surface", str(path))
+    assert again.returncode == 0 and "has no surface" in again.stdout
+    assert KnowledgeTemplate.load(path) == plain
+    assert_one_line_error(kdil("template", "drop-surface", str(tmp_path / "missing.json")), "does not exist")
+
+
 def test_template_validate_names_the_wrong_field(template_file: Path, tmp_path: Path) -> None:
     data = json.loads(template_file.read_text())
     data["keypoints"][2]["feature"] = data["keypoints"][2]["feature"][:5]
