@@ -125,6 +125,9 @@ CASES: dict[str, Callable[[dict], None] | bytes] = {
     "keypoint_prior_views_zero": _set(f"{KP}.prior_views", 0),
     "template_surface_text": _set("templates.mug.surface", "dense"),
     "template_surface_point_nan": _set("templates.mug.surface", [[0, 0, 0], [1, 1, 1], [float("nan"), 0, 0]]),
+    "template_align_surface_text": _set("templates.mug.align_surface", "no"),
+    "template_surface_while_align_off": lambda d: d["templates"]["mug"].update(
+        align_surface=False, surface=[[0, 0, 0], [1, 1, 1], [0, 1, 0]]),
     "view_text": _set("view", "none"),
     "view_fps_k_abc": _set("view.fps_k", "abc"),
     "view_fps_k_huge": _set("view.fps_k", 10**400),

@@ -268,10 +268,21 @@ def test_studio_in_a_real_browser(tmp_path, studio_data, extractor, two_episodes
             from kdil_studio.matching.pipeline import match
 
             again = match(template, st.scene().cloud, backend=extractor.backend())
-            assert again.ok and np.abs(again.positions - template.positions).max() < 1e-6
+            # its own frame back within a millimetre: the surface's ICP does not refit the coarse scale
+            assert again.ok and np.abs(again.positions - template.positions).max() < 1e-3
             page.get_by_text("templates/exports/mug.json").first.wait_for(timeout=30_000)
             time.sleep(0.5)
             shot(page, "07-export")
+
+            # --- Align surface off (a template for other instances) and on again, on its own frame.
+            box = page.get_by_role("checkbox", name="Align surface")
+            box.click()
+            wait_for(lambda: st.draft("mug").get("align_surface") is False, what="align surface off")
+            assert KnowledgeTemplate.load(st.folder / "templates" / "mug.json").surface is None
+            box.click()
+            wait_for(lambda: "align_surface" not in st.draft("mug"), what="align surface on")
+            assert np.array_equal(KnowledgeTemplate.load(st.folder / "templates" / "mug.json").surface,
+                                  template.surface)
 
             # --- match all episodes: a row per episode, cached for training.
             page.get_by_role("tab", name="Inspect").click()

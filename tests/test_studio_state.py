@@ -330,6 +330,31 @@ def test_the_template_records_the_object_surface_around_its_keypoints(studio, tm
     assert "surface" not in studio.draft() and not path.exists()
 
 
+def test_align_surface_off_drops_the_surface_and_keeps_it_off_until_turned_on(studio, tmp_path, extractor):
+    """*Align surface* off: a template for other instances, whose shapes the surface is not."""
+    path = studio.templates_dir / f"{studio.role}.json"
+    studio.sample(k=6, seed=1)
+    recorded = KnowledgeTemplate.load(path).surface
+    assert recorded is not None
+    studio.set_align_surface(False)
+    assert KnowledgeTemplate.load(path).surface is None and "surface" not in studio.draft()
+    studio.add_keypoint(int(np.flatnonzero(studio.object_mask())[0]))  # edits record none while off
+    assert KnowledgeTemplate.load(path).surface is None
+    again = Studio(SessionStore(tmp_path / "s"), extractor=extractor)  # the choice survives a restart
+    assert again.draft()["align_surface"] is False and again.template().surface is None
+    studio.set_frame(frame=2)
+    with pytest.raises(InputError, match="go to that frame"):
+        studio.set_align_surface(True)  # the surface is the draft's own frame's
+    assert studio.draft()["align_surface"] is False
+    studio.set_frame(frame=0)
+    studio.set_align_surface(True)
+    assert "align_surface" not in studio.draft() and KnowledgeTemplate.load(path).surface is not None
+    studio.undo()
+    assert KnowledgeTemplate.load(path).surface is None and studio.draft()["align_surface"] is False
+    with pytest.raises(InputError, match="true or false"):
+        studio.set_align_surface("yes")
+
+
 def test_autosave_restart_resumes_exactly(tmp_path, studio_data, extractor):
     make_session(tmp_path, "s", studio_data)
     a = Studio(SessionStore(tmp_path / "s"), extractor=extractor)

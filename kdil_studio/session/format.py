@@ -264,8 +264,11 @@ def _validate_views(kp: dict[str, Any], where: str, dim: int) -> None:
 
 
 def _validate_template(tpl: Any, path: str) -> None:
-    if not isinstance(tpl, dict) or set(tpl) - {"name", "source", "backend", "keypoints", "surface"}:
-        raise FormatError(f"{path}: expected an object with name, source, backend, keypoints and optionally surface")
+    if not isinstance(tpl, dict) or set(tpl) - {"name", "source", "backend", "keypoints", "surface", "align_surface"}:
+        raise FormatError(f"{path}: expected an object with name, source, backend, keypoints and optionally surface "
+                          "and align_surface")
+    if not isinstance(tpl.get("align_surface", True), bool):
+        raise FormatError(f"{path}.align_surface: expected true or false")
     try:
         check_name(tpl.get("name"), f"{path}.name:")
     except InputError as exc:
@@ -322,6 +325,8 @@ def _validate_template(tpl: Any, path: str) -> None:
         raise FormatError(f"{path}.source.created: expected an ISO 8601 time")
     surface = tpl.get("surface")
     if surface is not None:
+        if tpl.get("align_surface", True) is False:
+            raise FormatError(f"{path}.surface: recorded while align_surface is false")
         if not isinstance(surface, list) or not 3 <= len(surface) <= MAX_SURFACE:
             raise FormatError(f"{path}.surface: expected a list of 3 to {MAX_SURFACE} points")
         for i, point in enumerate(surface):

@@ -207,6 +207,7 @@ class ClientUI:
         bind(a.kp_buttons.on_click, lambda e: later(self._kp_button, a.kp_buttons.value))
         bind(a.undo_redo.on_click, lambda e: later(self._history, a.undo_redo.value))
         bind(a.match_views.on_click, lambda e: later(self._views_by_matching))
+        bind(a.align_surface.on_update, lambda e: later(st.set_align_surface, bool(a.align_surface.value)))
         bind(a.gizmo.on_update, lambda e: later(self.draw_keypoints))
         bind(a.shipped.on_click, lambda e: later(st.start_from_template))
         bind(a.sample.on_click, lambda e: later(self._sample, int(a.fps_k.value), a.weights(), int(a.fps_seed.value)))
@@ -535,6 +536,7 @@ class ClientUI:
             box.value = not chosen or name in chosen
         draft = st.draft()
         a.template_name.value = draft["name"]
+        a.align_surface.value = draft.get("align_surface", True)
         kps = draft["keypoints"]
         self._follow_selection([kp["name"] for kp in kps])
         options = [f"{j}: {kp['name']}" for j, kp in enumerate(kps)] or [NONE]

@@ -638,10 +638,10 @@ class Studio:
         """Record the object's surface around the draft's keypoints on the current frame, the one it
         is made on (:func:`~kdil_studio.template.surface.object_surface` of ``role``'s mask, default
         the current object's); none below 3 keypoints. Deleting keypoints keeps it (it is then a
-        superset, which aligns as well)."""
+        superset, which aligns as well). None while the draft's ``align_surface`` is false."""
         positions = [kp["position"] for kp in tpl["keypoints"]]
         surface = None
-        if len(positions) >= MIN_KEYPOINTS:
+        if len(positions) >= MIN_KEYPOINTS and tpl.get("align_surface", True):
             surface = object_surface(self.scene().cloud.points, self.object_mask(role), np.asarray(positions))
         if surface is None:
             tpl.pop("surface", None)
@@ -867,6 +867,27 @@ class Studio:
             self._record_surface(tpl, role)
             return p
         return self._edit(change, role=role)
+
+    def set_align_surface(self, on: bool, role: str | None = None) -> None:
+        """Whether ``role``'s template (default the current object's) records its object's surface,
+        which fine matching then aligns (docs/studio.md). Off drops the surface: for a template used on
+        other instances of its category, whose shapes it is not. On records it again, on the draft's frame.
+
+        Raises:
+            InputError: ``on`` not a bool; turned on away from the frame the draft is made on.
+        """
+        if not isinstance(on, bool):
+            raise InputError(f"align surface must be true or false, got {on!r}")
+
+        def change(tpl: dict) -> None:
+            if on:
+                self._check_source(tpl)
+                tpl.pop("align_surface", None)
+                self._record_surface(tpl, role)
+            else:
+                tpl["align_surface"] = False
+                tpl.pop("surface", None)
+        self._edit(change, role=role)
 
     def clear_template(self, role: str | None = None) -> None:
         self._edit(lambda tpl: tpl["keypoints"].clear(), role=role)

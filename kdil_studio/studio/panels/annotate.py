@@ -42,6 +42,10 @@ class AnnotatePanel:
             "Add views by matching", hint="Match the template on the first frame of 4 other training episodes and "
                                           "record each keypoint matched there as a view (look at them there; Drop "
                                           "views forgets a keypoint's)")
+        self.align_surface = gui.add_checkbox(
+            "Align surface", initial_value=True,
+            hint="Record the object's surface around the keypoints, which fine matching aligns: best for your own "
+                 "object; off for a template used on other instances of its category")
         self.undo_redo = gui.add_button_group("History", HISTORY_BUTTONS)
         self.gizmo = gui.add_checkbox("Move with gizmo (snaps to cloud)", initial_value=False)
         self.shipped = gui.add_button("Start from shipped template",
