@@ -275,14 +275,15 @@ def test_studio_in_a_real_browser(tmp_path, studio_data, extractor, two_episodes
             shot(page, "07-export")
 
             # --- Align surface off (a template for other instances) and on again, on its own frame.
-            box = page.get_by_role("checkbox", name="Align surface")
+            # (the draft is saved a moment before the template file is rewritten: wait for both)
+            box, file = page.get_by_role("checkbox", name="Align surface"), st.folder / "templates" / "mug.json"
             box.click()
-            wait_for(lambda: st.draft("mug").get("align_surface") is False, what="align surface off")
-            assert KnowledgeTemplate.load(st.folder / "templates" / "mug.json").surface is None
+            wait_for(lambda: st.draft("mug").get("align_surface") is False and KnowledgeTemplate.load(file).surface
+                     is None, what="align surface off")
             box.click()
-            wait_for(lambda: "align_surface" not in st.draft("mug"), what="align surface on")
-            assert np.array_equal(KnowledgeTemplate.load(st.folder / "templates" / "mug.json").surface,
-                                  template.surface)
+            wait_for(lambda: "align_surface" not in st.draft("mug") and KnowledgeTemplate.load(file).surface
+                     is not None, what="align surface on")
+            assert np.array_equal(KnowledgeTemplate.load(file).surface, template.surface)
 
             # --- match all episodes: a row per episode, cached for training.
             page.get_by_role("tab", name="Inspect").click()
