@@ -106,8 +106,9 @@ def refine_surface(surface: np.ndarray, coarse: Sim3, template_positions: np.nda
     allowed = verification >= verification[0] - params.surface_tau
     chosen = int(np.argmax(np.where(allowed, coverage, -1.0)))
     positions = predicted[chosen]
-    gap, nearest = cKDTree(cloud).query(positions)
-    index = np.where(gap <= params.verify_radius, nearest, -1).astype(np.int64)
+    # K x N distances in float64: a few ms, where a k-d tree over the whole cloud took ~30 ms to build
+    gap, nearest = torch.cdist(torch.from_numpy(positions).to(points.device, torch.float64), points.double()).min(dim=1)
+    index = torch.where(gap <= params.verify_radius, nearest, -1).cpu().numpy().astype(np.int64)
     distance = np.full(len(index), np.nan, dtype=np.float32)
     found = np.flatnonzero(index >= 0)
     if found.size:

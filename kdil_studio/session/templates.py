@@ -20,7 +20,7 @@ import numpy as np
 
 from kdil_studio.errors import FormatError, InputError, NotFoundError
 from kdil_studio.template.model import (MIN_KEYPOINTS, FeatureBackend, Keypoint, KnowledgeTemplate, Provenance,
-                                        mean_feature)
+                                        json_floats, mean_feature, same_points)
 
 DIR_NAME = "templates"
 """The templates folder inside a session folder."""
@@ -126,13 +126,12 @@ def draft_from_template(template: KnowledgeTemplate, label: str) -> dict[str, An
         "backend": {"name": template.backend.name, "dim": template.backend.dim,
                     "weights_hash": template.backend.weights_hash},
         "keypoints": [{"name": kp.name, "position": [float(x) for x in kp.position],
-                       "feature": [float(f"{x:.9g}") for x in kp.feature],
+                       "feature": json_floats(kp.feature),
                        "pixel": None if kp.pixel is None else list(kp.pixel), "camera": kp.camera, "point": None,
                        **({} if kp.part is None else {"part": kp.part}),
                        **({} if kp.views == 1 else {"prior_views": kp.views})}
                       for kp in template.keypoints],
-        **({} if template.surface is None else {"surface": [[float(f"{x:.9g}") for x in p]
-                                                             for p in template.surface.tolist()]}),
+        **({} if template.surface is None else {"surface": [json_floats(p) for p in template.surface]}),
     }
 
 
@@ -144,11 +143,7 @@ def same_template(draft: dict[str, Any], path: str | Path) -> bool:
     except (FormatError, NotFoundError):
         return False
     kps = draft["keypoints"]
-    surface = draft.get("surface")
-    same_surface = (surface is None and template.surface is None) or (
-        surface is not None and template.surface is not None
-        and np.array_equal(np.asarray(surface, dtype=np.float32), template.surface))
-    return template.name == draft["name"] and same_surface and len(kps) == len(template.keypoints) and all(
+    return template.name == draft["name"] and same_points(draft.get("surface"), template.surface) and len(kps) == len(template.keypoints) and all(
         kp["name"] == t.name and kp.get("part") == t.part and views == t.views
         and [float(x) for x in t.position] == [float(x) for x in kp["position"]]
         and len(feature) == len(t.feature)

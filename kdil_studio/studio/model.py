@@ -37,7 +37,7 @@ from kdil_studio.session.store import SessionStore
 from kdil_studio.session.task import TaskSpec, check_name
 from kdil_studio.session.templates import (DIR_NAME, draft_from_template, draft_template, file_hash,
                                            same_template, template_path, write_draft)
-from kdil_studio.template.model import MAX_VIEWS, MIN_KEYPOINTS
+from kdil_studio.template.model import MAX_VIEWS, MIN_KEYPOINTS, json_floats
 from kdil_studio.template.surface import object_surface
 from kdil_studio.studio.events import Change
 from kdil_studio.studio.scene import FrameKey, FrameScene, nearest_point, pick
@@ -620,7 +620,7 @@ class Studio:
         return {
             "name": name,
             "position": [float(x) for x in c.points[index]],
-            "feature": [float(f"{x:.9g}") for x in c.features[index]],
+            "feature": json_floats(c.features[index]),
             "pixel": [u, v] if has_pixel else None,
             "camera": cam if has_pixel else None,
             "point": int(index),
@@ -646,7 +646,7 @@ class Studio:
         if surface is None:
             tpl.pop("surface", None)
         else:
-            tpl["surface"] = [[float(f"{x:.9g}") for x in p] for p in surface.tolist()]
+            tpl["surface"] = [json_floats(p) for p in surface]
 
     @staticmethod
     def _free_name(tpl: dict[str, Any]) -> str:
@@ -711,9 +711,7 @@ class Studio:
             views = [v for v in kp.get("views", []) if not key.names(v)]
             if kp.get("prior_views", 1) + len(views) + 1 > MAX_VIEWS:
                 raise InputError(f"keypoint {kp['name']!r} already averages {MAX_VIEWS} views")
-            c = scene.cloud
-            views.append({**key.to_dict(), "point": int(point_index), "position": [float(x) for x in c.points[point_index]],
-                          "feature": [float(f"{x:.9g}") for x in c.features[point_index]]})
+            views.append(_view(key, scene, int(point_index)))
             kp["views"] = views
             return k
         return self._edit(change, role=role)
@@ -754,13 +752,8 @@ class Studio:
             result = match(template, self._match_cloud(scene), backend=backend)
             if not result.ok:
                 continue
-            views = []
-            for position, index in zip(result.positions, result.point_index):
-                p = nearest_point(scene.cloud.points, position) if index >= 0 else None
-                views.append(None if p is None else {
-                    **key.to_dict(), "point": int(p), "position": [float(x) for x in scene.cloud.points[p]],
-                    "feature": [float(f"{x:.9g}") for x in scene.cloud.features[p]]})
-            found.append((key, views))
+            found.append((key, [None if index < 0 else _view(key, scene, nearest_point(scene.cloud.points, position))
+                                 for position, index in zip(result.positions, result.point_index)]))
 
         def change(tpl: dict) -> None:
             if tpl.get("backend") != self.backend_dict():
@@ -1242,6 +1235,14 @@ def _check_export_target(target: Path) -> None:
             KnowledgeTemplate.load(resolved)
         except KdilError:
             raise InputError(f"{target} exists and is not a knowledge template; refusing to overwrite it") from None
+
+
+def _view(key: FrameKey, scene: FrameScene, point: int) -> dict[str, Any]:
+    """A keypoint's view in a draft: ``scene``'s point ``point`` on frame ``key`` (its position, metres,
+    and its feature)."""
+    c = scene.cloud
+    return {**key.to_dict(), "point": point, "position": [float(x) for x in c.points[point]],
+            "feature": json_floats(c.features[point])}
 
 
 def _identity(ds: Any, episode: int) -> str:

@@ -226,11 +226,9 @@ class KnowledgeTemplate:
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, KnowledgeTemplate):
             return NotImplemented
-        same_surface = (self.surface is None and other.surface is None) or (
-            self.surface is not None and other.surface is not None and np.array_equal(self.surface, other.surface))
         return (self.name, self.category, self.backend, self.keypoints, self.provenance, self.schema_version) == (
             other.name, other.category, other.backend, other.keypoints, other.provenance, other.schema_version
-        ) and same_surface
+        ) and same_points(self.surface, other.surface)
 
     def with_surface(self, surface: np.ndarray | None) -> KnowledgeTemplate:
         """A copy with ``surface`` (S, 3) metres in the template's frame, or without one (None).
@@ -318,8 +316,8 @@ class KnowledgeTemplate:
             "keypoints": [
                 {
                     "name": kp.name,
-                    "position": _floats(kp.position),
-                    "feature": _floats(kp.feature),
+                    "position": json_floats(kp.position),
+                    "feature": json_floats(kp.feature),
                     "pixel": None if kp.pixel is None else list(kp.pixel),
                     "camera": kp.camera,
                     **({} if kp.part is None else {"part": kp.part}),
@@ -333,7 +331,7 @@ class KnowledgeTemplate:
                 "frame": self.provenance.frame,
                 "created": self.provenance.created,
             },
-            **({} if self.surface is None else {"surface": [_floats(p) for p in self.surface]}),
+            **({} if self.surface is None else {"surface": [json_floats(p) for p in self.surface]}),
         }
 
     @staticmethod
@@ -518,9 +516,16 @@ def _or_dash(value: object) -> str:
     return "-" if value is None else str(value)
 
 
-def _floats(a: np.ndarray) -> list[float]:
+def json_floats(a: np.ndarray) -> list[float]:
     """float32 values as Python floats with 9 significant digits (an exact float32 round trip)."""
-    return [float(f"{v:.9g}") for v in a.tolist()]
+    return [float(f"{v:.9g}") for v in np.asarray(a).tolist()]
+
+
+def same_points(a: np.ndarray | None, b: np.ndarray | None) -> bool:
+    """Whether two optional point arrays (a template's surface) are both None or equal as float32."""
+    if a is None or b is None:
+        return a is None and b is None
+    return np.array_equal(np.asarray(a, dtype=np.float32), np.asarray(b, dtype=np.float32))
 
 
 def _invariant_problem(

@@ -70,3 +70,11 @@ def gated(gamma):
                                    index=np.where(keep, fit.index, fine.index),
                                    feature_distance=np.where(keep, fit.feature_distance, fine.feature_distance))
     return fit_fn
+
+
+def gate_args(args):
+    """(the arguments before ``--gate``, the γ values after it as floats; none without it)."""
+    if "--gate" not in args:
+        return args, []
+    i = args.index("--gate")
+    return args[:i], [float(g) for g in args[i + 1:]]
