@@ -1,0 +1,36 @@
+"""Views synthesised from the template frame alone (novelviews.py) on simulated same-instance
+layouts (layouts.py): the FPS template with and without its surface, and each with the views of
+the object turned by each angle set, c+f. Prints cm / % under 3 cm.
+
+usage: MUJOCO_GL=egl OMP_NUM_THREADS=2 python novel_sim.py N ANGLES[;ANGLES...] mug tool drawer
+"""
+import sys
+
+import numpy as np
+
+from kdil_studio.bench.shipped_templates import TEMPLATE_SEED
+from kdil_studio.sim.cameras import add_depth_noise
+from layouts import fine, run
+from novelviews import halves, synthesised
+
+SETS = [[float(a) for a in s.split(",")] for s in sys.argv[2].split(";")]
+
+
+def variants(ex, env, template, surfaced):
+    role = env.roles.index(template.category)
+    views = env.render_views()
+    rng = np.random.default_rng([0, TEMPLATE_SEED])      # template_scene's depth noise
+    frame = [(views[c.name].rgb, add_depth_noise(views[c.name].depth_m, rng),
+              env.segmentation(views[c.name].geom_id) == role, c) for c in env.cameras]
+    out = {"c+f": fine(template), "c+f+surface": fine(surfaced)}
+    for angles in SETS:
+        obs = synthesised(template, frame, angles)
+        tag = "/".join(f"{a:g}" for a in angles if a > 0)
+        out[f"+synth{tag}"] = fine(template.with_views(obs))
+        out[f"+synth{tag}+surface"] = fine(surfaced.with_views(obs))
+        out[f"+synth{tag}/2"] = fine(template.with_views(halves(obs)))
+        out[f"+synth{tag}/2+surface"] = fine(surfaced.with_views(halves(obs)))
+    return out
+
+
+run(int(sys.argv[1]), sys.argv[3:], variants)
