@@ -4,6 +4,7 @@ the object turned by each angle set, c+f. Prints cm / % under 3 cm.
 
 usage: MUJOCO_GL=egl OMP_NUM_THREADS=2 python novel_sim.py N ANGLES[;ANGLES...] mug tool drawer
 """
+import os
 import sys
 
 import numpy as np
@@ -14,6 +15,8 @@ from layouts import fine, run
 from novelviews import halves, synthesised
 
 SETS = [[float(a) for a in s.split(",")] for s in sys.argv[2].split(";")]
+GATE = tuple(float(x) if "." in x else int(x) for x in os.environ["HOLE_GATE"].split(",")) if "HOLE_GATE" in os.environ else None
+"""novelviews.synthesised's hole_gate, from HOLE_GATE=RADIUS_PX,SHARE (e.g. 12,0.05)."""
 
 
 def variants(ex, env, template, surfaced):
@@ -24,12 +27,13 @@ def variants(ex, env, template, surfaced):
               env.segmentation(views[c.name].geom_id) == role, c) for c in env.cameras]
     out = {"c+f": fine(template), "c+f+surface": fine(surfaced)}
     for angles in SETS:
-        obs = synthesised(template, frame, angles)
+        obs = synthesised(template, frame, angles, GATE)
         tag = "/".join(f"{a:g}" for a in angles if a > 0)
         out[f"+synth{tag}"] = fine(template.with_views(obs))
         out[f"+synth{tag}+surface"] = fine(surfaced.with_views(obs))
         out[f"+synth{tag}/2"] = fine(template.with_views(halves(obs)))
         out[f"+synth{tag}/2+surface"] = fine(surfaced.with_views(halves(obs)))
+        print(f"  {tag}: {sum(map(len, obs))} views", flush=True)
     return out
 
 

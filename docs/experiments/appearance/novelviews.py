@@ -54,7 +54,8 @@ def splat(layers, cam):
     """(rgb (H, W, 3) uint8, depth (H, W) float32 m) of ``layers`` seen by ``cam``: a list of
     (points (N, 3), colours (N, 3)), each only filling the pixels the earlier ones left empty (the
     camera's own pixels first, so that its depth noise is not mixed with another camera's); nearest
-    point wins within a layer; pixels left empty take their nearest filled pixel's colour and depth."""
+    point wins within a layer; pixels left empty take their nearest filled pixel's colour and depth.
+    Also returns the (H, W) bool mask of those filled pixels."""
     depth = np.zeros((cam.height, cam.width), np.float32)
     rgb = np.zeros((cam.height, cam.width, 3), np.uint8)
     for points, colours in layers:
@@ -68,12 +69,15 @@ def splat(layers, cam):
         order = np.argsort(-zz)                   # far first: the nearest point is written last
         depth[v[order], u[order]] = zz[order]
         rgb[v[order], u[order]] = col[order]
-    _, (ii, jj) = ndimage.distance_transform_edt(depth == 0, return_indices=True)
-    return rgb[ii, jj], depth[ii, jj]
+    holes = depth == 0
+    _, (ii, jj) = ndimage.distance_transform_edt(holes, return_indices=True)
+    return rgb[ii, jj], depth[ii, jj], holes
 
 
-def synthesised(template, frame, angles):
-    """(K lists of (D,) features): each keypoint's feature in the frame re-splatted with the object turned."""
+def synthesised(template, frame, angles, hole_gate=None):
+    """(K lists of (D,) features): each keypoint's feature in the frame re-splatted with the object turned.
+    ``hole_gate`` (radius px, share): keep a view only where, in every camera that sees the keypoint,
+    at most that share of the pixels within the radius were filled holes."""
     pts, cols, obj, src = [], [], [], []
     for i, (rgb, depth, on, cam) in enumerate(frame):
         z = cam.depth_metres(depth)
@@ -95,18 +99,22 @@ def synthesised(template, frame, angles):
         rendered = [splat([(turned[src == i], cols[src == i]), (turned[src != i], cols[src != i])], cam)
                     for i, (*_, cam) in enumerate(frame)]
         cams = [cam for *_, cam in frame]
-        rgb = np.stack([r for r, _ in rendered])
-        normals = np.stack([view_normals(z, c) for (_, z), c in zip(rendered, cams)]) if EX.uses_normals else None
+        rgb = np.stack([r for r, _, _ in rendered])
+        normals = np.stack([view_normals(z, c) for (_, z, _), c in zip(rendered, cams)]) if EX.uses_normals else None
         fmap = EX.extract(rgb, normals=normals).features
-        cloud = lift_views([View(r, z, c, i, features=fmap[i]) for i, ((r, z), c) in enumerate(zip(rendered, cams))],
+        cloud = lift_views([View(r, z, c, i, features=fmap[i]) for i, ((r, z, _), c) in enumerate(zip(rendered, cams))],
                            scans.SCAN_WORKSPACE, VOXEL_M)
         for k, p in enumerate(kp_t):
-            seen = False
-            for (_, z), c in zip(rendered, cams):
+            seen, clean = False, True
+            for (_, z, holes), c in zip(rendered, cams):
                 uv, d = c.project(p[None])
                 u, v = np.round(uv[0]).astype(int)
-                seen |= bool(0 <= u < c.width and 0 <= v < c.height and abs(z[v, u] - d[0]) < VISIBLE_M)
-            if seen:
+                here = bool(0 <= u < c.width and 0 <= v < c.height and abs(z[v, u] - d[0]) < VISIBLE_M)
+                seen |= here
+                if here and hole_gate is not None:
+                    r = hole_gate[0]
+                    clean &= bool(holes[max(v - r, 0):v + r + 1, max(u - r, 0):u + r + 1].mean() <= hole_gate[1])
+            if seen and clean:
                 near = np.argmin(np.linalg.norm(cloud.points - p, axis=1))
                 obs[k].append(cloud.features[near])
     return obs
