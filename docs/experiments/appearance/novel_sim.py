@@ -7,12 +7,8 @@ usage: MUJOCO_GL=egl OMP_NUM_THREADS=2 python novel_sim.py N ANGLES[;ANGLES...] 
 import os
 import sys
 
-import numpy as np
-
-from kdil_studio.bench.shipped_templates import TEMPLATE_SEED
-from kdil_studio.sim.cameras import add_depth_noise
 from layouts import fine, run
-from novelviews import halves, synthesised
+from novelviews import env_frame, halves, synthesised
 
 SETS = [[float(a) for a in s.split(",")] for s in sys.argv[2].split(";")]
 GATE = tuple(float(x) if "." in x else int(x) for x in os.environ["HOLE_GATE"].split(",")) if "HOLE_GATE" in os.environ else None
@@ -20,11 +16,7 @@ GATE = tuple(float(x) if "." in x else int(x) for x in os.environ["HOLE_GATE"].s
 
 
 def variants(ex, env, template, surfaced):
-    role = env.roles.index(template.category)
-    views = env.render_views()
-    rng = np.random.default_rng([0, TEMPLATE_SEED])      # template_scene's depth noise
-    frame = [(views[c.name].rgb, add_depth_noise(views[c.name].depth_m, rng),
-              env.segmentation(views[c.name].geom_id) == role, c) for c in env.cameras]
+    frame = env_frame(env, env.roles.index(template.category))
     out = {"c+f": fine(template), "c+f+surface": fine(surfaced)}
     for angles in SETS:
         obs = synthesised(template, frame, angles, GATE)

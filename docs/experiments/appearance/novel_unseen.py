@@ -7,13 +7,9 @@ usage: MUJOCO_GL=egl OMP_NUM_THREADS=2 python novel_unseen.py N ANGLES mug tool 
 """
 import sys
 
-import numpy as np
-
 from kdil_studio.bench import matching_accuracy as ma
-from kdil_studio.bench.shipped_templates import TEMPLATE_SEED
 from kdil_studio.features.registry import get_extractor
-from kdil_studio.sim.cameras import add_depth_noise
-from novelviews import halves, synthesised
+from novelviews import env_frame, halves, synthesised
 from surface_unseen import build_and_record, print_rows, surfaces
 
 ANGLES = [float(a) for a in sys.argv[2].split(",")]
@@ -25,11 +21,7 @@ def build_record_views(env, tscene, role, backend, kind, seed=0):
     """surface_unseen.build_and_record, also synthesising the FPS template's views on the seen instance."""
     built = build_and_record(env, tscene, role, backend, kind, seed=seed)
     if kind == "fps":
-        views = env.render_views()
-        rng = np.random.default_rng([0, TEMPLATE_SEED])      # template_scene's depth noise
-        frame = [(views[c.name].rgb, add_depth_noise(views[c.name].depth_m, rng),
-                  env.segmentation(views[c.name].geom_id) == role, c) for c in env.cameras]
-        observed["fps"] = synthesised(built.template, frame, ANGLES)
+        observed["fps"] = synthesised(built.template, env_frame(env, role), ANGLES)
     return built
 
 

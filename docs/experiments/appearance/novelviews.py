@@ -50,6 +50,17 @@ def pose0_frame(folder, rendering):
     return out
 
 
+def env_frame(env, role):
+    """A simulated world's current frame as pose0_frame gives a scan's, object ``role``'s mask, with
+    template_scene's depth noise (rng [0, TEMPLATE_SEED])."""
+    from kdil_studio.bench.shipped_templates import TEMPLATE_SEED
+
+    views = env.render_views()
+    rng = np.random.default_rng([0, TEMPLATE_SEED])
+    return [(views[c.name].rgb, add_depth_noise(views[c.name].depth_m, rng),
+             env.segmentation(views[c.name].geom_id) == role, c) for c in env.cameras]
+
+
 def splat(layers, cam):
     """(rgb (H, W, 3) uint8, depth (H, W) float32 m) of ``layers`` seen by ``cam``: a list of
     (points (N, 3), colours (N, 3)), each only filling the pixels the earlier ones left empty (the
