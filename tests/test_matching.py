@@ -142,6 +142,21 @@ def test_reproducible_for_a_seed(cases):
     assert np.array_equal(again.scene.cloud.features, c.scene.cloud.features)
 
 
+def test_fine_from_refines_only_a_fit_that_explains_enough_keypoints(cases, results):
+    """``fine_from``: below that share of coarse inliers, "fine" stops at the coarse result."""
+    c, coarse, fine = cases[0], results["coarse"][0], results["fine"][0]
+    share = float(np.mean(coarse.inliers))
+    assert 0 < share < 1  # the case has occluded keypoints: a share strictly between
+    stopped = match(c.template, c.scene.cloud, "fine", fine_from=share + 1e-6)
+    assert stopped.method == "coarse" and np.array_equal(stopped.positions, coarse.positions)
+    assert stopped.status == coarse.status and np.array_equal(stopped.inliers, coarse.inliers)
+    refined = match(c.template, c.scene.cloud, "fine", fine_from=share)  # exactly the share: refined
+    assert refined.method == "fine" and np.array_equal(refined.positions, fine.positions)
+    assert not np.array_equal(fine.positions, coarse.positions)  # fine did move keypoints here
+    with pytest.raises(InputError, match="fine_from"):
+        match(c.template, c.scene.cloud, "fine", fine_from=float("nan"))
+
+
 def test_result_to_dict_is_strict_json(results):
     for method in ("top1", "coarse", "fine"):
         r = results[method][0]

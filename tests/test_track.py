@@ -83,3 +83,31 @@ def test_a_lost_prior_falls_back_to_the_full_fit(pushed):
     assert np.median(np.linalg.norm(result.keypoints[n:] - near.keypoints[n:], axis=1)) < 0.01  # the mug, re-found
     with pytest.raises(InputError, match="previous keypoints"):
         observer.observe(after, cameras, previous=wrong[:3])
+
+
+def test_a_tracked_fit_that_will_be_discarded_is_not_refined(pushed, monkeypatch):
+    """A tracked fit below ``min_score`` is thrown away for the full fit: its fine stage does not run,
+    and the keypoints are the full fit's."""
+    from kdil_studio.matching import pipeline, track
+
+    observer, before, after, cameras, _, _, _ = pushed
+    prior = observer.observe(before, cameras).keypoints
+    full = observer.observe(after, cameras)
+    refined, crops = [], []
+    for name in ("refine", "refine_parts", "refine_surface"):
+        monkeypatch.setattr(pipeline, name, lambda *a, _f=getattr(pipeline, name), **k: refined.append(1) or _f(*a, **k))
+
+    def crop_match(*args, **kwargs):
+        result = pipeline.match(*args, **kwargs)
+        if "fine_from" in kwargs:
+            crops.append(result)
+        return result
+    monkeypatch.setattr(track, "match", crop_match)
+    result = observer.observe(after, cameras, previous=prior, params=TrackParams(min_score=1.0))
+    lost = [i for i, m in enumerate(result.modes) if m is TrackMode.FULL]
+    assert lost and len(crops) == len(result.modes)
+    assert all(crops[i].ok and crops[i].method == "coarse" for i in lost)  # fitted, too weakly to keep: not refined
+    assert len(refined) == len(result.modes)  # one fine stage per role: the kept crop's or the full fit's
+    ends = np.cumsum([0] + [len(t.keypoints) for t in observer.templates])
+    for i in lost:
+        assert np.allclose(result.keypoints[ends[i]:ends[i + 1]], full.keypoints[ends[i]:ends[i + 1]])

@@ -60,7 +60,8 @@ class MatchResult:
     """Keypoints of one template matched in one cloud (K keypoints, template order)."""
 
     method: str
-    """"top1", "coarse" or "fine": the method that was asked for."""
+    """"top1", "coarse" or "fine": the method that was asked for; "coarse" where ``match``'s
+    ``fine_from`` stopped a "fine" match after its coarse fit."""
     positions: np.ndarray
     """(K, 3) float32 matched keypoint positions in the cloud frame, metres."""
     status: tuple[KeypointStatus, ...]
@@ -140,6 +141,7 @@ def match(
     params: MatchParams = MatchParams(),
     seed: int = 0,
     backend: FeatureBackend | None = None,
+    fine_from: float = 0.0,
 ) -> MatchResult:
     """Match ``template`` in ``cloud`` (paper, "Knowledge Template Matching").
 
@@ -151,6 +153,10 @@ def match(
         seed: seed of the RANSAC sampling; the same inputs and seed give the same result.
         backend: the backend that made ``cloud``'s features, checked against the
             template's when given.
+        fine_from: "fine" refines only a coarse fit whose inliers are at least this share of
+            the keypoints, and otherwise returns the coarse result (method "coarse"): a caller
+            that will discard a weak fit (the tracker, :mod:`kdil_studio.matching.track`) does
+            not pay for refining it. 0 always refines.
 
     Returns:
         The :class:`MatchResult`. "coarse" reports the transformed template (matched for
@@ -163,12 +169,14 @@ def match(
         fallback, with ``ok`` False.
 
     Raises:
-        InputError: unknown method, empty cloud or a cloud without features.
+        InputError: unknown method, ``fine_from`` outside [0, 1], empty cloud or a cloud without features.
         BackendMismatchError: ``backend`` is not the template's, or the feature
             dimensions differ.
     """
     if method not in METHODS:
         raise InputError(f"unknown matching method {method!r}; use one of {', '.join(METHODS)}")
+    if not 0.0 <= fine_from <= 1.0:
+        raise InputError(f"fine_from is a share of the keypoints, in [0, 1]; got {fine_from!r}")
     if cloud.features is None:
         raise InputError("the cloud has no features; lift it with the template's feature backend first")
     if len(cloud) == 0:
@@ -209,9 +217,9 @@ def match(
     counts = np.zeros(k, dtype=np.int32)
     no_fit = dict(transform=None, inliers=np.zeros(k, dtype=bool), top1_positions=top1_positions)
 
-    def finish(**fields: Any) -> MatchResult:
+    def finish(done: str = method, **fields: Any) -> MatchResult:
         timings["total"] = 1000.0 * (time.perf_counter() - start)
-        return MatchResult(method=method, candidate_counts=counts, timings_ms=timings, **fields)
+        return MatchResult(method=done, candidate_counts=counts, timings_ms=timings, **fields)
 
     if method == "top1":
         return finish(
@@ -243,8 +251,9 @@ def match(
         )
 
     coarse_fields = dict(transform=fit.transform, inliers=fit.inliers, top1_positions=top1_positions)
-    if method == "coarse":
+    if method == "coarse" or inlier_share(fit.inliers) < fine_from:
         return finish(
+            "coarse",
             positions=fit.positions,
             status=tuple(KeypointStatus.MATCHED if i else KeypointStatus.INFERRED for i in fit.inliers),
             point_index=fit.index,
@@ -274,6 +283,11 @@ def match(
         fine_transform=fine_transform,
         **coarse_fields,
     )
+
+
+def inlier_share(inliers: np.ndarray) -> float:
+    """The share of the (K,) bool coarse ``inliers`` that are True: how much of the template a fit explains."""
+    return float(np.mean(inliers))
 
 
 def _describe(backend: FeatureBackend) -> str:

@@ -12,6 +12,8 @@ where its keypoints were last seen:
    coarse inliers (:attr:`MatchResult.inliers`; for ``top1``, the fraction within the
    feature threshold) — is below :attr:`TrackParams.min_score`, or the neighbourhood holds too
    few points, the full coarse fit over every object point is run instead, as on the first frame.
+   The tracked fit is then not refined (``match``'s ``fine_from``): its fine stage, a template
+   surface's ICP above all, would be thrown away.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from kdil_studio.errors import InputError
 from kdil_studio.geometry.scene import SceneCloud
 from kdil_studio.matching.dataset import DatasetMatcher, FrameMatch
 from kdil_studio.matching.params import MatchParams
-from kdil_studio.matching.pipeline import MatchResult, match
+from kdil_studio.matching.pipeline import MatchResult, inlier_share, match
 
 
 @dataclass(frozen=True)
@@ -72,7 +74,7 @@ def fit_score(result: MatchResult, feature_threshold: float) -> float:
     feature distance is within ``feature_threshold``."""
     if result.method == "top1":
         return float(np.mean(result.feature_distance <= feature_threshold))
-    return float(np.mean(result.inliers)) if result.ok else 0.0
+    return inlier_share(result.inliers) if result.ok else 0.0
 
 
 def neighbourhood(points: np.ndarray, previous: np.ndarray, radius: float) -> np.ndarray:
@@ -101,7 +103,7 @@ def track_scene(matcher: DatasetMatcher, scene: SceneCloud, previous: Sequence[n
         score, result = 0.0, None
         if len(near) >= params.min_points:
             result = match(template, cloud.select(near), method=matcher.method, seed=matcher.seed,
-                           backend=matcher.backend)
+                           backend=matcher.backend, fine_from=params.min_score)
             score = fit_score(result, threshold)
         if result is not None and score >= params.min_score:
             modes.append(TrackMode.TRACKED)
