@@ -95,7 +95,8 @@ def test_a_tracked_fit_that_will_be_discarded_is_not_refined(pushed, monkeypatch
     full = observer.observe(after, cameras)
     refined, crops = [], []
     for name in ("refine", "refine_parts", "refine_surface"):
-        monkeypatch.setattr(pipeline, name, lambda *a, _f=getattr(pipeline, name), **k: refined.append(1) or _f(*a, **k))
+        monkeypatch.setattr(pipeline, name,
+                            lambda *a, _f=getattr(pipeline, name), **k: refined.append(1) or _f(*a, **k))
 
     def crop_match(*args, **kwargs):
         result = pipeline.match(*args, **kwargs)

@@ -143,7 +143,8 @@ def same_template(draft: dict[str, Any], path: str | Path) -> bool:
     except (FormatError, NotFoundError):
         return False
     kps = draft["keypoints"]
-    return template.name == draft["name"] and same_points(draft.get("surface"), template.surface) and len(kps) == len(template.keypoints) and all(
+    return template.name == draft["name"] and same_points(draft.get("surface"), template.surface) \
+        and len(kps) == len(template.keypoints) and all(
         kp["name"] == t.name and kp.get("part") == t.part and views == t.views
         and [float(x) for x in t.position] == [float(x) for x in kp["position"]]
         and len(feature) == len(t.feature)
